@@ -1,0 +1,309 @@
+"""Tabletop segmentation: find the table plane and the clusters of points standing on it.
+
+The pipeline follows the original ROS tabletop segmenter (DESIGN.md section 6): crop to the
+workspace, voxel-downsample (3 mm), fit the table plane with RANSAC, keep the points above the
+table top, and split them into Euclidean clusters (3 cm tolerance, at least 300 points).
+
+:func:`segment_cloud` is the pure algorithm; :class:`PointCloudSegmenter` is its Drake system.
+Failure is never an exception for a bad cloud: the result carries no clusters and a ``reason``.
+"""
+
+import dataclasses as dc
+
+import numpy as np
+import open3d as o3d
+import trimesh
+from pydrake.common.value import AbstractValue
+from pydrake.perception import PointCloud
+from pydrake.systems.framework import LeafSystem
+from scipy.spatial import ConvexHull, Delaunay, QhullError
+
+
+@dc.dataclass(frozen=True)
+class SegmenterParams:
+    """Parameters of :func:`segment_cloud` (defaults: the original implementation's)."""
+
+    workspace_min: tuple[float, float, float] = (0.2, -0.7, 0.3)  # world frame crop box (m)
+    workspace_max: tuple[float, float, float] = (1.3, 0.7, 1.6)
+    voxel_size: float = 0.003
+    plane_voxel_size: float = 0.01  # RANSAC runs on this coarser cloud, then is refined
+    plane_distance: float = 0.01  # RANSAC inlier threshold
+    plane_iterations: int = 500
+    max_table_tilt_deg: float = 15.0  # a plane steeper than this is a wall, not the table
+    min_table_points: int = 1000
+    max_plane_attempts: int = 3
+    # Points closer to the plane than this belong to the table: about 4 sigma of the stereo noise
+    # at 1 m, so the noisy table top does not leak into the clusters.
+    above_table_margin: float = 0.012
+    # Isolated noise points above the table (fewer than outlier_neighbors within outlier_radius)
+    # are dropped before clustering, so they neither form clusters nor bridge two objects.
+    outlier_radius: float = 0.01
+    outlier_neighbors: int = 6
+    cluster_tolerance: float = 0.03
+    min_cluster_points: int = 300
+    seed: int = 0
+
+
+@dc.dataclass(frozen=True)
+class TablePlane:
+    """The table top: unit ``normal`` (pointing up) and ``offset`` so that n . p + offset = 0."""
+
+    normal: np.ndarray  # (3,)
+    offset: float
+    hull_xy: np.ndarray  # (K, 2) convex hull of the table points in the world xy plane
+    n_points: int
+
+    def height_above(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance (m) of (N, 3) points above the plane."""
+        return points @ self.normal + self.offset
+
+    @property
+    def height(self) -> float:
+        """Height of the plane at the world origin's vertical (exact for a level table)."""
+        return float(-self.offset / self.normal[2])
+
+
+@dc.dataclass(frozen=True)
+class Cluster:
+    """Points of one object candidate, in the world frame.
+
+    ``X_WB`` is the principal bounding box frame: origin at the centre of the box's footprint on
+    the table plane, z along the table normal, x along the major axis of the points projected on
+    the plane. ``extents`` is (a, b, h): the box size along x (a >= b), y, and its height above the
+    table.
+    """
+
+    points: np.ndarray  # (N, 3)
+    centroid: np.ndarray  # (3,)
+    X_WB: np.ndarray  # (4, 4)
+    extents: np.ndarray  # (3,)
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points)
+
+
+@dc.dataclass(frozen=True)
+class SegmentationResult:
+    """The output of :func:`segment_cloud`. No clusters means nothing found; ``reason`` says why."""
+
+    table: TablePlane | None
+    clusters: list[Cluster]
+    reason: str = ""
+    n_input_points: int = 0
+    n_valid_points: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return len(self.clusters) > 0
+
+
+def principal_box(points: np.ndarray, normal: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray]:
+    """Principal bounding box of points standing on a plane.
+
+    The footprint is the minimum-area rectangle around the points projected on the plane (exact for
+    a box seen from any side, unlike the principal axes of a partial view); its longer side is x.
+
+    Parameters
+    ----------
+    points : (N, 3) points above the plane.
+    normal, offset : the plane n . p + offset = 0 with n pointing up.
+
+    Returns
+    -------
+    X_WB : (4, 4) box frame (origin on the plane below the box centre, z = normal).
+    extents : (3,) box size (a, b, h) with a >= b.
+    """
+    z = normal / np.linalg.norm(normal)
+    # An in-plane basis (u, v) fixed by the world x axis, so results do not depend on point order.
+    u = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    u /= np.linalg.norm(u)
+    v = np.cross(z, u)
+    uv = points @ np.column_stack([u, v])
+    T_RP, (a, b) = trimesh.bounds.oriented_bounds_2D(uv)  # T_RP maps plane coords to the rectangle's
+    R_PR = T_RP[:2, :2].T
+    centre = -R_PR @ T_RP[:2, 2]
+    major, minor = (R_PR[:, 0], R_PR[:, 1]) if a >= b else (R_PR[:, 1], -R_PR[:, 0])
+    if major[0] < 0 or (major[0] == 0 and major[1] < 0):  # fix the sign: x points away from the robot
+        major, minor = -major, -minor
+    x_axis = major[0] * u + major[1] * v
+    y_axis = np.cross(z, x_axis)
+    centre_3d = centre[0] * u + centre[1] * v
+    origin = centre_3d - (centre_3d @ z + offset) * z  # project onto the plane
+    X = np.eye(4)
+    X[:3, :3] = np.column_stack([x_axis, y_axis, z])
+    X[:3, 3] = origin
+    heights = points @ z + offset
+    extents = np.array([max(a, b), min(a, b), max(float(heights.max()), 0.0)])
+    return X, extents
+
+
+def _crop(points: np.ndarray, params: SegmenterParams) -> np.ndarray:
+    lo, hi = np.asarray(params.workspace_min), np.asarray(params.workspace_max)
+    keep = np.all((points >= lo) & (points <= hi), axis=1)
+    return points[keep]
+
+
+def _sorted_voxels(pcd: o3d.geometry.PointCloud, voxel_size: float):
+    """Voxel-downsampled cloud and its points in lexicographic order.
+
+    Open3D's output order follows a hash map; sorting makes every later step independent of it.
+    """
+    down_pcd = pcd.voxel_down_sample(voxel_size)
+    down = np.asarray(down_pcd.points)
+    return down_pcd, down[np.lexsort(down.T[::-1])]
+
+
+def _refit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares plane through points: (unit normal pointing up, offset)."""
+    centre = points.mean(axis=0)
+    normal = np.linalg.svd(points - centre, full_matrices=False)[2][-1]
+    if normal[2] < 0:
+        normal = -normal
+    return normal, float(-normal @ centre)
+
+
+def _find_table(pcd: o3d.geometry.PointCloud, points: np.ndarray, params: SegmenterParams):
+    """Largest near-horizontal plane: (normal, offset, inlier mask over ``points``) or None.
+
+    RANSAC runs on a coarse voxel grid (fast and just as good at finding the plane); its inliers on
+    the full-resolution cloud are then refitted by least squares.
+    """
+    o3d.utility.random.seed(params.seed)
+    _, coarse = _sorted_voxels(pcd, params.plane_voxel_size)
+    min_coarse = max(3, int(params.min_table_points * (params.voxel_size / params.plane_voxel_size) ** 2))
+    cos_tilt = np.cos(np.deg2rad(params.max_table_tilt_deg))
+    for _ in range(params.max_plane_attempts):
+        if len(coarse) < min_coarse:
+            break
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(coarse))
+        model, inliers = pcd.segment_plane(
+            distance_threshold=params.plane_distance,
+            ransac_n=3,
+            num_iterations=params.plane_iterations,
+        )
+        inliers = np.asarray(inliers, dtype=int)
+        if len(inliers) < min_coarse:
+            break
+        normal = np.asarray(model[:3], float)
+        normal /= np.linalg.norm(normal)
+        if abs(normal[2]) >= cos_tilt:
+            normal, offset = _refit_plane(coarse[inliers])
+            mask = np.abs(points @ normal + offset) < params.plane_distance
+            if mask.sum() >= params.min_table_points:
+                normal, offset = _refit_plane(points[mask])
+                mask = np.abs(points @ normal + offset) < params.plane_distance
+                return normal, offset, mask
+        coarse = np.delete(coarse, inliers, axis=0)  # a wall or an object's side: look again
+    return None
+
+
+def segment_cloud(points: np.ndarray, params: SegmenterParams = SegmenterParams()) -> SegmentationResult:
+    """Segment a tabletop cloud into the table plane and object clusters.
+
+    Parameters
+    ----------
+    points : (N, 3) points in the world frame (z up); rows with NaN or inf are ignored.
+    params : segmentation parameters.
+
+    Returns
+    -------
+    SegmentationResult with clusters sorted by size (largest first). It has no clusters, and a
+    ``reason``, for an empty or all-invalid cloud, a cloud with no table, or when every cluster is
+    below ``params.min_cluster_points``.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    n_input = len(points)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    n_valid = len(points)
+    counts = dict(n_input_points=n_input, n_valid_points=n_valid)
+    if n_input == 0:
+        return SegmentationResult(None, [], "empty cloud", **counts)
+    if n_valid == 0:
+        return SegmentationResult(None, [], "no finite points in the cloud", **counts)
+    points = _crop(points, params)
+    if len(points) == 0:
+        return SegmentationResult(None, [], "no points inside the workspace", **counts)
+    # One conversion to Open3D of the full cloud (the costly step); the rest works on voxels.
+    fine_pcd, down = _sorted_voxels(
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)), params.voxel_size
+    )
+    found = _find_table(fine_pcd, down, params)
+    if found is None:
+        return SegmentationResult(None, [], "no table plane found", **counts)
+    normal, offset, inliers = found
+    table_xy = down[inliers, :2]
+    try:
+        hull = ConvexHull(table_xy)
+    except QhullError:
+        return SegmentationResult(None, [], "table points are degenerate", **counts)
+    table = TablePlane(normal, offset, table_xy[hull.vertices], int(inliers.sum()))
+
+    height = down @ normal + offset
+    above = height > params.above_table_margin
+    above &= Delaunay(table.hull_xy).find_simplex(down[:, :2]) >= 0  # standing on the table
+    candidates = down[above]
+    if len(candidates) > 0 and params.outlier_neighbors > 0:
+        cpcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(candidates))
+        _, kept = cpcd.remove_radius_outlier(params.outlier_neighbors, params.outlier_radius)
+        candidates = candidates[np.sort(np.asarray(kept, dtype=int))]
+    if len(candidates) == 0:
+        return SegmentationResult(table, [], "nothing above the table", **counts)
+
+    # Euclidean clustering = DBSCAN with min_points 1 (connected components at the tolerance).
+    cpcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(candidates))
+    labels = np.asarray(cpcd.cluster_dbscan(eps=params.cluster_tolerance, min_points=1))
+    clusters = []
+    sizes = np.bincount(labels[labels >= 0]) if np.any(labels >= 0) else np.zeros(0, int)
+    for label in np.flatnonzero(sizes >= params.min_cluster_points):
+        pts = candidates[labels == label]
+        X_WB, extents = principal_box(pts, normal, offset)
+        clusters.append(Cluster(pts, pts.mean(axis=0), X_WB, extents))
+    if not clusters:
+        largest = int(sizes.max()) if len(sizes) else 0
+        return SegmentationResult(
+            table, [],
+            f"every cluster is below the minimum size of {params.min_cluster_points} points "
+            f"(largest has {largest})",
+            **counts,
+        )
+    clusters.sort(key=lambda c: (-c.n_points, *np.round(c.centroid, 6)))
+    return SegmentationResult(table, clusters, "", **counts)
+
+
+def point_cloud_to_numpy(cloud: PointCloud) -> np.ndarray:
+    """(N, 3) points of a Drake PointCloud, invalid (non-finite) pixels included."""
+    return np.asarray(cloud.xyzs()).T.copy()
+
+
+class PointCloudSegmenter(LeafSystem):
+    """Segments the table and the objects on it from a world-frame point cloud.
+
+    .. pydrake_system::
+
+        name: PointCloudSegmenter
+        input_ports:
+        - point_cloud
+        output_ports:
+        - segmentation
+
+    ``segmentation`` is a :class:`SegmentationResult` (abstract value).
+    """
+
+    def __init__(self, params: SegmenterParams = SegmenterParams()):
+        super().__init__()
+        self._params = params
+        self.point_cloud_input_port = self.DeclareAbstractInputPort(
+            "point_cloud", AbstractValue.Make(PointCloud())
+        )
+        self.segmentation_output_port = self.DeclareAbstractOutputPort(
+            "segmentation",
+            lambda: AbstractValue.Make(SegmentationResult(None, [], "not evaluated")),
+            self._calc_segmentation,
+        )
+
+    def _calc_segmentation(self, context, output):
+        cloud = self.point_cloud_input_port.Eval(context)
+        output.set_value(segment_cloud(point_cloud_to_numpy(cloud), self._params))
