@@ -1,0 +1,273 @@
+"""The ``drake-grasp`` command line.
+
+Each sub-command parses its options, calls library functions and reports: a human summary on
+standard error and JSON (also written to ``--json FILE``) on standard output.
+"""
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_X, DEFAULT_Y, DEFAULT_YAW = 0.65, 0.0, 0.0
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+class CliError(Exception):
+    """A user-facing error: printed without a traceback, exit status 2."""
+
+
+# --- models ------------------------------------------------------------------------------------
+
+
+def cmd_models(args) -> int:
+    from drake_grasp import object_models
+    from drake_grasp.reports import write_json
+
+    if args.regenerate:
+        out = Path(args.out) if args.out else None
+        start = time.perf_counter()
+        models = object_models.generate_database(out) if out else object_models.generate_database()
+        _log(f"regenerated {len(models)} models in {time.perf_counter() - start:.1f} s")
+        return 0
+    database = object_models.load_database()
+    rows = []
+    for name in sorted(database):
+        m = database[name]
+        rows.append({
+            "name": m.name, "class": m.object_class, "dimensions": [round(d, 4) for d in m.dimensions],
+            "symmetric": m.symmetric, "mass": round(m.mass, 4), "test_set": m.test_set,
+        })
+    if args.json is not None:
+        text = write_json({"models": rows}, None if args.json == "-" else args.json)
+        if args.json == "-":
+            print(text)
+        return 0
+    print(f"{'name':<22} {'class':<11} {'dx':>6} {'dy':>6} {'dz':>6} {'sym':>4} {'mass':>6} test")
+    for r in rows:
+        dx, dy, dz = r["dimensions"]
+        print(f"{r['name']:<22} {r['class']:<11} {dx:6.3f} {dy:6.3f} {dz:6.3f} "
+              f"{'yes' if r['symmetric'] else 'no':>4} {r['mass']:6.3f} {'*' if r['test_set'] else ''}")
+    n_test = sum(r["test_set"] for r in rows)
+    print(f"{len(rows)} models, {len({r['class'] for r in rows})} classes, {n_test} in the test set")
+    return 0
+
+
+# --- scene -------------------------------------------------------------------------------------
+
+
+def _scenario_from_args(args):
+    from drake_grasp.scenario import ObjectPlacement, load_scenario
+
+    scenario = load_scenario(args.scenario) if args.scenario else load_scenario()
+    if args.object or args.object_mesh:
+        if args.object_mesh and not Path(args.object_mesh).is_file():
+            raise CliError(f"mesh file not found: {args.object_mesh}")
+        scenario.objects = [ObjectPlacement(
+            model=args.object or "", mesh=str(args.object_mesh or ""),
+            x=DEFAULT_X if args.x is None else args.x,
+            y=DEFAULT_Y if args.y is None else args.y,
+            yaw=DEFAULT_YAW if args.yaw is None else args.yaw,
+        )]
+    if not scenario.objects:
+        raise CliError("give --object NAME, --object-mesh PATH or a --scenario file with objects")
+    if args.seed is not None:
+        scenario.seed = args.seed
+    from drake_grasp.scenario import validate_scenario
+
+    validate_scenario(scenario)
+    return scenario
+
+
+def _start_meshcat(enabled: bool):
+    if not enabled:
+        return None
+    from pydrake.geometry import Meshcat
+
+    meshcat = Meshcat()
+    _log(f"Meshcat: {meshcat.web_url()}")
+    return meshcat
+
+
+def _finish_meshcat(meshcat, html: str | None) -> None:
+    if meshcat is None:
+        return
+    if html:
+        Path(html).write_text(meshcat.StaticHtml())
+        _log(f"saved Meshcat page to {html}")
+    if sys.stdin.isatty():
+        input(f"Meshcat is serving {meshcat.web_url()}; press Enter to exit. ")
+
+
+def run_scene(scenario, *, meshcat=None, save_cloud=None, plot=None) -> dict:
+    """Build the scene, let it settle, render, segment; return the JSON report."""
+    from drake_grasp.reports import pose_summary, segmentation_summary
+    from drake_grasp.scene import build_scene, observe
+
+    start = time.perf_counter()
+    scene = build_scene(scenario, meshcat=meshcat)
+    build_s = time.perf_counter() - start
+    obs, simulator = observe(scene)
+    if meshcat is not None:
+        from drake_grasp.visualization import draw_segmentation
+
+        scene.diagram.ForcedPublish(simulator.get_context())
+        draw_segmentation(meshcat, obs.points, obs.segmentation)
+    if save_cloud:
+        import open3d as o3d
+
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obs.points))
+        if not o3d.io.write_point_cloud(str(save_cloud), pcd):
+            raise CliError(f"could not write the cloud to {save_cloud}")
+    if plot:
+        from drake_grasp.visualization import plot_segmentation
+
+        names = ", ".join(o.model.name for o in scene.objects)
+        plot_segmentation(obs.points, obs.segmentation, plot, title=names)
+    report = {
+        "object": scene.objects[0].model.name,
+        "objects": [o.model.name for o in scene.objects],
+        "true_pose": pose_summary(obs.true_poses[0]),
+        "true_poses": [pose_summary(p) for p in obs.true_poses],
+        "seed": scenario.seed,
+        "n_cloud_points": int(len(obs.points)),
+        "table_height": scenario.table.height,
+    }
+    report.update(segmentation_summary(obs.segmentation))
+    report["timings"] = {"build_s": round(build_s, 4), "settle_s": round(obs.settle_s, 4),
+                         "render_s": round(obs.render_s, 4), "segment_s": round(obs.segment_s, 4)}
+    return report
+
+
+def cmd_scene(args) -> int:
+    from drake_grasp.reports import write_json
+
+    scenario = _scenario_from_args(args)
+    meshcat = _start_meshcat(args.meshcat)
+    report = run_scene(scenario, meshcat=meshcat, save_cloud=args.save_cloud, plot=args.plot)
+    print(write_json(report, args.json))
+    n = len(report["clusters"])
+    _log(f"{report['object']}: {report['n_cloud_points']} cloud points, {n} cluster(s)"
+         + (f" ({report['reason']})" if report["reason"] else ""))
+    _finish_meshcat(meshcat, args.html)
+    return 0
+
+
+# --- bench -------------------------------------------------------------------------------------
+
+
+def cmd_bench(args) -> int:
+    if args.what == "core":
+        from drake_grasp.core import bench
+
+        rows = bench.run_core_benchmark()
+        bench.print_table(rows) if hasattr(bench, "print_table") else print(rows)
+        return 0
+    raise CliError(f"unknown benchmark {args.what!r}")
+
+
+# --- demo --------------------------------------------------------------------------------------
+
+
+def cmd_demo(args) -> int:
+    from drake_grasp.reports import write_json
+    from drake_grasp.scenario import ObjectPlacement, load_scenario
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model=args.object, x=DEFAULT_X, y=DEFAULT_Y, yaw=0.4)]
+    scenario.seed = args.seed
+    meshcat = _start_meshcat(args.meshcat)
+    _log(f"demo: {args.object} on the table, seen by the PR2 head camera")
+    report = run_scene(scenario, meshcat=meshcat, save_cloud=out / "cloud.ply", plot=out / "segmentation.png")
+    write_json(report, out / "scene.json")
+    t = report["timings"]
+    _log(f"  rendered {report['n_cloud_points']} points in {t['render_s']:.2f} s, "
+         f"segmented in {t['segment_s']:.2f} s")
+    for i, c in enumerate(report["clusters"]):
+        _log(f"  cluster {i}: {c['n_points']} points, centroid {c['centroid']}, extents {c['extents']}")
+    true = report["true_pose"]
+    if report["clusters"]:
+        c = report["clusters"][0]["box_center"]
+        _log(f"  true position ({true['x']:.3f}, {true['y']:.3f}); cluster box centre "
+             f"({c[0]:.3f}, {c[1]:.3f})")
+    _log(f"wrote {out / 'scene.json'}, {out / 'cloud.ply'}, {out / 'segmentation.png'}")
+    _finish_meshcat(meshcat, args.html)
+    return 0 if report["clusters"] else 1
+
+
+# --- parser ------------------------------------------------------------------------------------
+
+
+def _add_object_options(p, required: bool = False) -> None:
+    group = p.add_mutually_exclusive_group(required=required)
+    group.add_argument("--object", metavar="NAME", help="a database model (see `drake-grasp models`)")
+    group.add_argument("--object-mesh", metavar="PATH", help="your own mesh (OBJ, STL, PLY, glTF; metres, z up)")
+    p.add_argument("--x", type=float, help=f"object position on the table (default {DEFAULT_X})")
+    p.add_argument("--y", type=float, help=f"(default {DEFAULT_Y})")
+    p.add_argument("--yaw", type=float, help=f"object yaw in radians (default {DEFAULT_YAW})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="drake-grasp",
+        description="Collaborative grasp planning with multiple object representations, in Drake.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("models", help="list the object model database")
+    p.add_argument("--json", nargs="?", const="-", metavar="FILE", help="write JSON (to stdout without FILE)")
+    p.add_argument("--regenerate", action="store_true", help="regenerate the database deterministically")
+    p.add_argument("--out", metavar="DIR", help="with --regenerate: write here instead of models/objects")
+    p.set_defaults(func=cmd_models)
+
+    p = sub.add_parser("scene", help="build a tabletop scene, render the head camera cloud, segment it")
+    _add_object_options(p)
+    p.add_argument("--scenario", metavar="FILE.yaml", help="a scenario file (several objects, camera, table)")
+    p.add_argument("--seed", type=int, help="stereo-noise seed (default 0)")
+    p.add_argument("--meshcat", action="store_true", help="show the scene, cloud and clusters in Meshcat")
+    p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
+    p.add_argument("--save-cloud", metavar="FILE.ply", help="write the noisy cloud (PLY or PCD)")
+    p.add_argument("--plot", metavar="FILE.png", help="write a top/side view of the segmentation")
+    p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
+    p.set_defaults(func=cmd_scene)
+
+    p = sub.add_parser("bench", help="benchmarks")
+    p.add_argument("what", choices=["core"], help="which benchmark")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="the main job: perceive an object as the PR2 would")
+    p.add_argument("--object", default="can_soup", help="database model (default can_soup)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--meshcat", action="store_true")
+    p.add_argument("--html", metavar="FILE.html")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except CliError as e:
+        _log(f"error: {e}")
+        return 2
+    except (KeyError, ValueError, FileNotFoundError, OSError) as e:
+        # Library errors are written for users (unknown model, bad mesh, bad scenario);
+        # DRAKE_GRASP_DEBUG=1 shows the traceback instead.
+        if os.environ.get("DRAKE_GRASP_DEBUG"):
+            raise
+        message = e.args[0] if isinstance(e, KeyError) and e.args else e
+        _log(f"error: {message}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Drawing clouds, clusters and tables: Meshcat for interactive views, matplotlib for files."""
+
+import numpy as np
+from pydrake.geometry import Meshcat, Rgba
+from pydrake.math import RigidTransform
+from pydrake.perception import BaseField, PointCloud
+
+from drake_grasp.segmentation import SegmentationResult
+
+#: Distinct colours for clusters (tab10 without grey), RGB in [0, 1].
+CLUSTER_COLOURS = np.array(
+    [
+        [0.12, 0.47, 0.71], [1.00, 0.50, 0.05], [0.17, 0.63, 0.17], [0.84, 0.15, 0.16],
+        [0.58, 0.40, 0.74], [0.55, 0.34, 0.29], [0.89, 0.47, 0.76], [0.74, 0.74, 0.13],
+        [0.09, 0.75, 0.81],
+    ]
+)
+
+
+def cluster_colour(index: int) -> np.ndarray:
+    return CLUSTER_COLOURS[index % len(CLUSTER_COLOURS)]
+
+
+def draw_points(meshcat: Meshcat, path: str, points: np.ndarray, rgb, point_size: float = 0.003) -> None:
+    """Show (N, 3) points in one colour (``rgb`` (3,)) or per point (``rgb`` (N, 3)), in [0, 1]."""
+    points = np.asarray(points, float)
+    cloud = PointCloud(len(points), BaseField.kXYZs | BaseField.kRGBs)
+    cloud.mutable_xyzs()[:] = points.T
+    colours = np.broadcast_to(np.asarray(rgb, float), points.shape)
+    cloud.mutable_rgbs()[:] = np.clip(colours * 255, 0, 255).astype(np.uint8).T
+    meshcat.SetObject(path, cloud, point_size)
+
+
+def draw_segmentation(meshcat: Meshcat, points: np.ndarray, result: SegmentationResult, prefix: str = "perception") -> None:
+    """Show the full cloud in grey and each cluster in a distinct colour with its bounding box."""
+    from pydrake.geometry import Box
+
+    meshcat.Delete(prefix)
+    if len(points):
+        draw_points(meshcat, f"{prefix}/cloud", points, [0.6, 0.6, 0.6], point_size=0.002)
+    for i, cluster in enumerate(result.clusters):
+        colour = cluster_colour(i)
+        draw_points(meshcat, f"{prefix}/clusters/{i}/points", cluster.points, colour, point_size=0.004)
+        a, b, h = cluster.extents
+        X_WB = RigidTransform(cluster.X_WB) @ RigidTransform([0.0, 0.0, h / 2])
+        meshcat.SetObject(f"{prefix}/clusters/{i}/box", Box(a, b, h), Rgba(*colour, 0.25))
+        meshcat.SetTransform(f"{prefix}/clusters/{i}/box", X_WB)
+
+
+def plot_segmentation(points: np.ndarray, result: SegmentationResult, path, title: str = "") -> None:
+    """Write a PNG: top view and side view of the cloud with the clusters and their boxes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (top, side) = plt.subplots(1, 2, figsize=(11, 5))
+    step = max(1, len(points) // 30000)  # keep the figure light
+    for ax, (i, j), label in ((top, (0, 1), "y"), (side, (0, 2), "z")):
+        ax.scatter(points[::step, i], points[::step, j], s=0.3, c="0.7", rasterized=True)
+        for k, cluster in enumerate(result.clusters):
+            ax.scatter(cluster.points[:, i], cluster.points[:, j], s=1.0, color=cluster_colour(k),
+                       label=f"cluster {k}: {cluster.n_points} pts", rasterized=True)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel(f"{label} (m)")
+        ax.set_aspect("equal")
+    for k, cluster in enumerate(result.clusters):
+        a, b, _ = cluster.extents
+        corners = np.array([[a, b], [-a, b], [-a, -b], [a, -b], [a, b]]) / 2
+        R, p = cluster.X_WB[:2, :2], cluster.X_WB[:2, 3]
+        ring = corners @ R.T + p
+        top.plot(ring[:, 0], ring[:, 1], color=cluster_colour(k), lw=1.5)
+    if result.clusters:
+        centre = np.mean([c.centroid for c in result.clusters], axis=0)
+        top.set_xlim(centre[0] - 0.3, centre[0] + 0.3)
+        top.set_ylim(centre[1] - 0.3, centre[1] + 0.3)
+        side.set_xlim(centre[0] - 0.3, centre[0] + 0.3)
+        side.set_ylim(centre[2] - 0.25, centre[2] + 0.25)
+        top.legend(loc="upper right", fontsize=8, markerscale=6)
+    top.set_title("top view")
+    side.set_title("side view")
+    fig.suptitle(title or (result.reason or "segmentation"))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
