@@ -1,0 +1,99 @@
+"""The tabletop scene: settled objects, the head camera cloud, segmentation, determinism."""
+
+import numpy as np
+import pytest
+
+from drake_grasp.object_models import UnknownModelError, load_database, test_set
+from drake_grasp.scenario import ObjectPlacement, load_scenario
+from drake_grasp.scene import build_scene, observe
+
+
+def _scenario(*placements, seed=0):
+    scenario = load_scenario()
+    scenario.objects = list(placements)
+    scenario.seed = seed
+    return scenario
+
+
+def _one_per_class(names):
+    database = load_database()
+    seen, picked = set(), []
+    for name in sorted(names):
+        cls = database[name].object_class
+        if cls not in seen:
+            seen.add(cls)
+            picked.append(name)
+    return picked
+
+
+TEST_OBJECTS = _one_per_class(test_set())
+
+
+@pytest.mark.parametrize("name", TEST_OBJECTS[:5])
+def test_one_cluster_at_the_object(name):
+    placement = ObjectPlacement(model=name, x=0.66, y=0.03, yaw=0.7)
+    obs, simulator = observe(build_scene(_scenario(placement)))
+    seg = obs.segmentation
+    assert seg.ok, seg.reason
+    assert len(seg.clusters) == 1
+    cluster = seg.clusters[0]
+    assert cluster.n_points >= 300
+    true = obs.true_poses[0].translation()
+    assert np.hypot(*(cluster.centroid[:2] - true[:2])) < 0.03
+    assert abs(seg.table.height - 0.72) < 0.003
+
+
+def test_object_settles_on_the_table():
+    name = TEST_OBJECTS[0]
+    scene = build_scene(_scenario(ObjectPlacement(model=name, x=0.7, y=-0.05, yaw=1.0)))
+    obs, simulator = observe(scene)
+    X_WO = obs.true_poses[0]
+    # Resting on the table top: neither floating nor sunk in (hydroelastic penetration is tiny).
+    assert X_WO.translation()[2] == pytest.approx(0.72, abs=0.002)
+    assert X_WO.rotation().matrix()[2, 2] > np.cos(np.deg2rad(1.0))  # still upright
+    plant_context = scene.plant.GetMyContextFromRoot(simulator.get_context())
+    assert np.abs(scene.plant.GetVelocities(plant_context)).max() < 1e-3
+    np.testing.assert_allclose(X_WO.translation()[:2], [0.7, -0.05], atol=2e-3)
+
+
+def test_same_seed_same_cloud_other_seed_other_cloud():
+    name = TEST_OBJECTS[0]
+    clouds = []
+    for seed in (5, 5, 6):
+        obs, _ = observe(build_scene(_scenario(ObjectPlacement(model=name), seed=seed)))
+        clouds.append(obs.points)
+    np.testing.assert_array_equal(clouds[0], clouds[1])
+    assert clouds[0].shape != clouds[2].shape or not np.array_equal(clouds[0], clouds[2])
+
+
+def test_several_objects_give_several_clusters():
+    names = TEST_OBJECTS[:3]
+    placements = [ObjectPlacement(model=n, x=0.68, y=y) for n, y in zip(names, (-0.2, 0.0, 0.2))]
+    obs, _ = observe(build_scene(_scenario(*placements)))
+    seg = obs.segmentation
+    assert len(seg.clusters) == 3, seg.reason
+    for pose in obs.true_poses:
+        p = pose.translation()
+        nearest = min(np.hypot(*(c.centroid[:2] - p[:2])) for c in seg.clusters)
+        assert nearest < 0.04
+
+
+def test_user_mesh_in_the_scene(tmp_path):
+    import trimesh
+
+    mesh = trimesh.creation.cylinder(radius=0.03, height=0.1, sections=40)
+    path = tmp_path / "my_can.stl"
+    mesh.export(path)
+    obs, _ = observe(build_scene(_scenario(ObjectPlacement(mesh=str(path), x=0.65, y=0.0))))
+    assert len(obs.segmentation.clusters) == 1
+    assert obs.segmentation.clusters[0].extents[2] == pytest.approx(0.1, abs=0.012)
+
+
+def test_unknown_model_is_a_clear_error():
+    with pytest.raises(UnknownModelError):
+        build_scene(_scenario(ObjectPlacement(model="no_such_model_xyz")))
+
+
+def test_scene_without_objects_is_rejected():
+    with pytest.raises(ValueError, match="no objects"):
+        build_scene(_scenario())
