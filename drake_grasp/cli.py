@@ -161,11 +161,25 @@ def cmd_scene(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    from drake_grasp.reports import write_json
+
     if args.what == "core":
         from drake_grasp.core import bench
 
         rows = bench.run_core_benchmark()
-        bench.print_table(rows) if hasattr(bench, "print_table") else print(rows)
+        bench.print_table(rows)
+        if args.json:
+            write_json({"rows": rows}, args.json)
+        return 0
+    if args.what == "scene":
+        from drake_grasp.bench_scene import print_summary, run_scene_benchmark
+        from drake_grasp.object_models import test_set
+
+        names = args.objects or test_set()
+        result = run_scene_benchmark(names, poses_per_object=args.poses, seed=args.seed)
+        print_summary(result["summary"])
+        if args.json:
+            write_json(result, args.json)
         return 0
     raise CliError(f"unknown benchmark {args.what!r}")
 
@@ -238,7 +252,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_scene)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["core"], help="which benchmark")
+    p.add_argument("what", choices=["core", "scene"],
+                   help="core: regression speed; scene: render and segment the test objects")
+    p.add_argument("--poses", type=int, default=3, help="scene: random poses per object (default 3)")
+    p.add_argument("--objects", nargs="+", metavar="NAME", help="scene: models (default: the test set)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("demo", help="the main job: perceive an object as the PR2 would")

@@ -1,0 +1,79 @@
+"""Perception benchmark: render and segment every test object at random poses.
+
+Reports the median render and segment times, the cluster sizes, and how many scenes give exactly
+one cluster of at least the minimum size near the object (what the planners need).
+Run with ``drake-grasp bench scene [--poses 3] [--seed 0] [--json FILE]``.
+"""
+
+import numpy as np
+from tqdm import tqdm
+
+from drake_grasp.scenario import ObjectPlacement, load_scenario
+
+
+def random_poses(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) object poses (x, y, yaw) spread over the robot's usual workspace on the table."""
+    return np.column_stack([
+        rng.uniform(0.58, 0.75, n), rng.uniform(-0.15, 0.15, n), rng.uniform(-np.pi, np.pi, n)
+    ])
+
+
+def run_scene_benchmark(names: list[str], poses_per_object: int = 3, seed: int = 0,
+                        progress: bool = True) -> dict:
+    """Render and segment each named model at ``poses_per_object`` random poses.
+
+    Returns
+    -------
+    dict with per-scene ``rows`` and a ``summary`` (medians, counts).
+    """
+    from drake_grasp.scene import build_scene, observe
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    jobs = [(name, pose) for name in names for pose in random_poses(poses_per_object, rng)]
+    for name, (x, y, yaw) in tqdm(jobs, desc="scenes", disable=not progress):
+        scenario = load_scenario()
+        scenario.objects = [ObjectPlacement(model=name, x=float(x), y=float(y), yaw=float(yaw))]
+        scenario.seed = seed
+        obs, _ = observe(build_scene(scenario))
+        seg = obs.segmentation
+        p_WO = obs.true_poses[0].translation()
+        offsets = [float(np.hypot(*(c.centroid[:2] - p_WO[:2]))) for c in seg.clusters]
+        rows.append({
+            "object": name, "x": float(x), "y": float(y), "yaw": float(yaw),
+            "n_cloud_points": int(len(obs.points)),
+            "n_clusters": len(seg.clusters),
+            "cluster_sizes": [c.n_points for c in seg.clusters],
+            "centroid_offsets": [round(o, 4) for o in offsets],
+            "reason": seg.reason,
+            "render_s": obs.render_s, "segment_s": obs.segment_s,
+        })
+    one = [r for r in rows if r["n_clusters"] == 1 and r["cluster_sizes"][0] >= 300]
+    near = [r for r in one if r["centroid_offsets"][0] < 0.03]
+    sizes = [s for r in rows for s in r["cluster_sizes"]]
+    summary = {
+        "scenes": len(rows),
+        "exactly_one_cluster_300": len(one),
+        "one_cluster_within_3cm": len(near),
+        "median_render_s": float(np.median([r["render_s"] for r in rows])),
+        "median_segment_s": float(np.median([r["segment_s"] for r in rows])),
+        "cluster_size_min": int(min(sizes)) if sizes else 0,
+        "cluster_size_median": float(np.median(sizes)) if sizes else 0.0,
+        "cluster_size_max": int(max(sizes)) if sizes else 0,
+        "failures": [
+            {k: r[k] for k in ("object", "x", "y", "yaw", "n_clusters", "cluster_sizes", "reason")}
+            for r in rows if r not in one
+        ],
+    }
+    return {"summary": summary, "rows": rows}
+
+
+def print_summary(summary: dict) -> None:
+    print(f"scenes: {summary['scenes']}")
+    print(f"exactly one cluster >= 300 points: {summary['exactly_one_cluster_300']}"
+          f" (centroid within 3 cm: {summary['one_cluster_within_3cm']})")
+    print(f"median render {summary['median_render_s']:.3f} s, median segment {summary['median_segment_s']:.3f} s")
+    print(f"cluster sizes: min {summary['cluster_size_min']}, median {summary['cluster_size_median']:.0f},"
+          f" max {summary['cluster_size_max']}")
+    for f in summary["failures"]:
+        print(f"  failed: {f}")
