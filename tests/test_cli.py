@@ -1,0 +1,91 @@
+"""The drake-grasp command line: JSON contracts and clear errors."""
+
+import json
+
+import pytest
+
+from drake_grasp.cli import main
+from drake_grasp.object_models import load_database, test_set
+
+
+def test_models_json(capsys):
+    assert main(["models", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["models"]
+    assert len(rows) >= 70
+    assert {"name", "class", "dimensions", "symmetric", "test_set"} <= set(rows[0])
+    assert sum(r["test_set"] for r in rows) == 25
+
+
+def test_models_table(capsys):
+    assert main(["models"]) == 0
+    out = capsys.readouterr().out
+    assert "25 in the test set" in out
+
+
+def test_scene_json_report(tmp_path, capsys):
+    name = sorted(test_set())[0]
+    out = tmp_path / "scene.json"
+    cloud = tmp_path / "cloud.ply"
+    assert main(["scene", "--object", name, "--x", "0.68", "--y", "0.05", "--yaw", "0.3",
+                 "--seed", "2", "--json", str(out), "--save-cloud", str(cloud)]) == 0
+    report = json.loads(out.read_text())
+    assert report == json.loads(capsys.readouterr().out)
+    assert report["object"] == name
+    assert set(report["true_pose"]) == {"x", "y", "z", "yaw"}
+    assert report["true_pose"]["x"] == pytest.approx(0.68, abs=0.003)
+    assert report["table_height"] == 0.72
+    assert report["n_cloud_points"] > 1000
+    (cluster,) = report["clusters"]
+    assert cluster["n_points"] >= 300 and len(cluster["centroid"]) == 3 and len(cluster["extents"]) == 3
+    assert {"render_s", "segment_s"} <= set(report["timings"])
+    import open3d as o3d
+
+    assert len(o3d.io.read_point_cloud(str(cloud)).points) == report["n_cloud_points"]
+
+
+def test_scene_meshcat_draws_clusters(tmp_path):
+    from pydrake.geometry import Meshcat
+
+    from drake_grasp.cli import run_scene
+    from drake_grasp.scenario import ObjectPlacement, load_scenario
+
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model=sorted(test_set())[0])]
+    meshcat = Meshcat()
+    report = run_scene(scenario, meshcat=meshcat)
+    assert len(report["clusters"]) == 1
+    assert meshcat.HasPath("/drake/perception/cloud")
+    assert meshcat.HasPath("/drake/perception/clusters/0/points")
+    assert meshcat.HasPath("/drake/perception/clusters/0/box")
+    assert meshcat.HasPath("/drake/visualizer")  # the scene itself
+    html = meshcat.StaticHtml()
+    assert len(html) > 10000
+
+
+def test_unknown_object_is_a_clear_error(capsys):
+    assert main(["scene", "--object", "no_such_model"]) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "no_such_model" in err
+
+
+def test_unreadable_mesh_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "broken.obj"
+    bad.write_text("this is not a mesh\n")
+    assert main(["scene", "--object-mesh", str(bad)]) == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def test_missing_mesh_file(tmp_path, capsys):
+    assert main(["scene", "--object-mesh", str(tmp_path / "nope.stl")]) == 2
+    assert "mesh file not found" in capsys.readouterr().err
+
+
+def test_object_off_the_table(capsys):
+    name = sorted(load_database())[0]
+    assert main(["scene", "--object", name, "--x", "3.0"]) == 2
+    assert "not above the table" in capsys.readouterr().err
+
+
+def test_scene_needs_an_object(capsys):
+    assert main(["scene"]) == 2
+    assert "--object" in capsys.readouterr().err
