@@ -1,0 +1,1 @@
+"""Collaborative grasp-planning core (placeholder; filled in below)."""

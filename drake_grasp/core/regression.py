@@ -1,0 +1,274 @@
+"""Data-driven regression of grasp confidence over known grasps (paper Sec. III, Eq. 2-3).
+
+    L(g, r)   = sum_h c_h N(g, h) / sum_h N(g, h)
+    C(s|g, r) = min(L(g, r), c_h* N(g, h*)),   h* = argmax_h N(g, h)
+
+Far from every known grasp the second term drives the confidence to 0 (0 / 0 is defined as 0):
+empty regions are evidence of failure.
+
+Two evaluation paths give the same numbers:
+
+* ``method="dense"``: every (query, known) pair, in chunks; the exact reference.
+* ``method="truncated"`` (default): only pairs whose kernel can exceed exp(-cutoff^2 / 2)
+  (e^-8 = 3.4e-4 for cutoff_sigmas = 4), found with a k-d tree. The tree indexes
+  ``[p / sigma_p, sqrt(kappa / 2) x]`` with x the approach axis: since
+  ``-log N >= |dp|^2 / (2 sigma_p^2) + kappa / 4 |dx|^2``, a ball of radius ``cutoff`` holds
+  every such pair -- all pairs closer than ``cutoff * sigma_p`` whose approach directions are
+  not too different -- and the embedding distance v gives the kernel directly:
+  ``log N = -v^2 / 2 - kappa min(d1^2, d2^2)`` with d1, d2 the overlaps of the query quaternion
+  with the known grasp's two half-turn-equivalent quaternions. Each dropped pair has N below the
+  cutoff value, so the absolute error is at most (sum of dropped kernels) / (sum of kept ones);
+  in practice ~1e-7 at the default cutoff on object-scale data, see the tests.
+
+For a rotationally symmetric model (``symmetry_axis``), the regression is the limit of a
+regression against a densely rotated copy of the known set; see :mod:`.symmetry`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import symmetry as _sym
+from ._validation import as_poses, as_vector, positive_scalar
+from .similarity import log_similarity_dense, quaternion_pair_features, unit_quaternions
+
+_METHODS = ("truncated", "dense")
+#: Queries handled per k-d tree call; bounds the memory of the pair list.
+_QUERY_CHUNK = 4096
+#: Elements of one dense (queries x known) block.
+_DENSE_BLOCK = 1 << 22
+
+
+def _combine_terms(i, j, w_sum, w_max, c, n_query):
+    """Eq. 2-3 from per-pair kernel weights.
+
+    Parameters
+    ----------
+    i, j : ndarray (P,)
+        Query and known index of each pair.
+    w_sum : ndarray (P,)
+        Kernel weight entering the weighted average L.
+    w_max : ndarray (P,)
+        Kernel value used to pick h* and in c_h* N(g, h*).
+    c : ndarray (M,)
+        Known confidences.
+
+    Returns
+    -------
+    ndarray (n_query,)
+    """
+    M = len(c)
+    S = np.bincount(i, weights=w_sum, minlength=n_query)
+    A = np.bincount(i, weights=w_sum * c[j], minlength=n_query)
+    n_max = np.zeros(n_query)
+    np.maximum.at(n_max, i, w_max)
+    # h*: the most similar known grasp; ties go to the lowest index (like numpy argmax).
+    hit = w_max == n_max[i]
+    j_star = np.full(n_query, M, dtype=np.intp)
+    np.minimum.at(j_star, i[hit], j[hit])
+    c_ext = np.append(c, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        L = np.where(S > 0, A / np.where(S > 0, S, 1.0), 0.0)
+    return np.minimum(L, c_ext[j_star] * n_max)
+
+
+class GraspRegressor:
+    """Confidence regression over a fixed set of known grasps, with a prebuilt spatial index.
+
+    Known grasps are precomputed offline per model, so building the index once and evaluating
+    many query batches is the intended use; :func:`regress` is the one-shot functional form.
+    An instance is a valid evaluator for :func:`~drake_grasp.core.combine` and
+    :func:`~drake_grasp.core.robust`.
+
+    Parameters
+    ----------
+    X_known : array_like (M, 4, 4) or GraspSet
+        Known grasp poses in the model frame.
+    c_known : array_like (M,), optional
+        Their confidences; defaults to ``X_known.confidence`` when a GraspSet is given.
+    sigma_p : float, default 0.01
+        Positional bandwidth (m).
+    kappa : float, default 10.0
+        Orientation concentration.
+    symmetry_axis : array_like (3,), optional
+        Axis of rotational symmetry of the model, in the model frame, through its origin.
+    cutoff_sigmas : float, default 4.0
+        Truncation radius of the sparse path (pairs with N < exp(-cutoff^2 / 2) are skipped).
+    leafsize : int, default 16
+        Leaf size of the k-d trees.
+    workers : int, default 1
+        Threads used by the k-d tree queries (1 keeps the timing single-core).
+    """
+
+    def __init__(self, X_known, c_known=None, sigma_p: float = 0.01, kappa: float = 10.0,
+                 symmetry_axis=None, cutoff_sigmas: float = 4.0, leafsize: int = 16,
+                 workers: int = 1):
+        if c_known is None:
+            if not hasattr(X_known, "confidence"):
+                raise ValueError("c_known is required unless X_known is a GraspSet")
+            c_known = X_known.confidence
+        self.X_known = as_poses(X_known, "X_known")
+        self.c_known = as_vector(c_known, len(self.X_known), "c_known")
+        self.sigma_p = positive_scalar(sigma_p, "sigma_p")
+        self.kappa = positive_scalar(kappa, "kappa", allow_zero=True)
+        self.cutoff_sigmas = positive_scalar(cutoff_sigmas, "cutoff_sigmas")
+        self.leafsize = int(leafsize)
+        self.workers = int(workers)
+        self.symmetric = symmetry_axis is not None
+        self._tree = None
+        if self.symmetric:
+            self._R_MA = _sym.axis_frame(symmetry_axis)
+            self.symmetry_axis = self._R_MA[:, 2].copy()
+            self._rho, self._z, self._Rc = _sym.reduce_poses(self.X_known, self._R_MA)
+        else:
+            self.symmetry_axis = None
+            self._featT = np.ascontiguousarray(
+                quaternion_pair_features(self.X_known[:, :3, :3]).T)  # (8, M)
+
+    def __len__(self) -> int:
+        return len(self.c_known)
+
+    # -- index -------------------------------------------------------------------------------
+    def _embed(self, X):
+        a = np.sqrt(self.kappa / 2.0)
+        return np.hstack([X[:, :3, 3] / self.sigma_p, a * X[:, :3, 0]])
+
+    def build_index(self) -> "GraspRegressor":
+        """Build the k-d tree of the truncated path now (otherwise built on first use)."""
+        if self._tree is None and len(self) > 0:
+            if self.symmetric:
+                pts = _sym.index_embedding(self._rho, self._z, self._Rc, self.sigma_p,
+                                           self.kappa)
+            else:
+                pts = self._embed(self.X_known)
+            self._tree = cKDTree(pts, leafsize=self.leafsize)
+        return self
+
+    # -- evaluation --------------------------------------------------------------------------
+    def __call__(self, X_query, method: str = "truncated") -> np.ndarray:
+        """Regressed confidence of each query grasp.
+
+        Parameters
+        ----------
+        X_query : array_like (N, 4, 4) or (4, 4), or GraspSet
+            Query poses, in the model frame.
+        method : {"truncated", "dense"}
+
+        Returns
+        -------
+        ndarray (N,)
+        """
+        if method not in _METHODS:
+            raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+        Xq = as_poses(X_query, "X_query")
+        n = len(Xq)
+        if n == 0 or len(self) == 0:
+            return np.zeros(n)
+        if self.symmetric:
+            return self._symmetric(Xq, method)
+        if method == "dense":
+            return self._dense(Xq)
+        self.build_index()
+        out = np.empty(n)
+        for s in range(0, n, _QUERY_CHUNK):
+            out[s:s + _QUERY_CHUNK] = self._truncated(Xq[s:s + _QUERY_CHUNK])
+        return out
+
+    def _truncated(self, Xq):
+        n = len(Xq)
+        qtree = cKDTree(self._embed(Xq), leafsize=self.leafsize)
+        pairs = qtree.sparse_distance_matrix(self._tree, self.cutoff_sigmas,
+                                             output_type="ndarray")
+        i = np.ascontiguousarray(pairs["i"], dtype=np.intp)
+        j = np.ascontiguousarray(pairs["j"], dtype=np.intp)
+        v = np.ascontiguousarray(pairs["v"])
+        # Struct-of-arrays gathers (one contiguous row per quaternion component) keep the
+        # per-pair work to a handful of streaming numpy operations.
+        G = np.take(unit_quaternions(Xq[:, :3, :3]).T, i, axis=1)  # (4, P)
+        H = np.take(self._featT, j, axis=1)  # (8, P)
+        d1 = G[0] * H[0] + G[1] * H[1] + G[2] * H[2] + G[3] * H[3]
+        d2 = G[0] * H[4] + G[1] * H[5] + G[2] * H[6] + G[3] * H[7]
+        d1 *= d1
+        d2 *= d2
+        # log N = -v^2/2 - kappa min(d1^2, d2^2): see the module docstring.
+        logn = np.minimum(d1, d2, out=d1)
+        logn *= -self.kappa
+        logn -= 0.5 * v * v
+        N = np.exp(logn, out=logn)
+        return _combine_terms(i, j, N, N, self.c_known, n)
+
+    def _dense(self, Xq):
+        M = len(self)
+        out = np.empty(len(Xq))
+        rows = max(1, _DENSE_BLOCK // M)
+        for s in range(0, len(Xq), rows):
+            N = np.exp(log_similarity_dense(Xq[s:s + rows], self.X_known, self.sigma_p,
+                                            self.kappa))
+            S = N.sum(axis=1)
+            A = N @ self.c_known
+            k = np.argmax(N, axis=1)
+            n_star = N[np.arange(len(N)), k]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                L = np.where(S > 0, A / np.where(S > 0, S, 1.0), 0.0)
+            out[s:s + rows] = np.minimum(L, self.c_known[k] * n_star)
+        return out
+
+    def _symmetric(self, Xq, method):
+        n, M = len(Xq), len(self)
+        rho_q, z_q, Rc_q = _sym.reduce_poses(Xq, self._R_MA)
+        if method == "dense":
+            # Every pair, whole circle: exact up to quadrature.
+            i = np.repeat(np.arange(n), M)
+            j = np.tile(np.arange(M), n)
+            budget = None
+        else:
+            self.build_index()
+            emb = _sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa)
+            pairs = cKDTree(emb, leafsize=self.leafsize).sparse_distance_matrix(
+                self._tree, self.cutoff_sigmas, output_type="ndarray")
+            i = pairs["i"].astype(np.intp)
+            j = pairs["j"].astype(np.intp)
+            budget = self.cutoff_sigmas ** 2 - pairs["v"] ** 2
+        integral, log_sup = _sym.pair_integrals(rho_q, z_q, Rc_q, self._rho, self._z, self._Rc,
+                                                i, j, budget, self.sigma_p, self.kappa)
+        return _combine_terms(i, j, integral, np.exp(log_sup), self.c_known, n)
+
+
+def regress(X_query, X_known, c_known=None, sigma_p: float = 0.01, kappa: float = 10.0,
+            symmetry_axis=None, method: str = "truncated", cutoff_sigmas: float = 4.0
+            ) -> np.ndarray:
+    """Regressed confidence C(s|g, r) of query grasps from known grasps (Eq. 2-3).
+
+    Parameters
+    ----------
+    X_query : array_like (N, 4, 4) or (4, 4), or GraspSet
+        Query grasp poses, in the model frame.
+    X_known : array_like (M, 4, 4), or GraspSet
+        Known grasp poses, in the model frame.
+    c_known : array_like (M,), optional
+        Known confidences (default: ``X_known.confidence`` for a GraspSet).
+    sigma_p, kappa : float
+        Kernel bandwidths, see :func:`~drake_grasp.core.similarity`.
+    symmetry_axis : array_like (3,), optional
+        Rotational symmetry axis of the model (model frame, through the origin). The result is
+        then the regression against a densely rotated copy of the known set, and is invariant
+        to rotating a query about the axis.
+    method : {"truncated", "dense"}
+        Sparse k-d tree evaluation (fast) or every pair (exact reference).
+    cutoff_sigmas : float, default 4.0
+        Truncation of the sparse path.
+
+    Returns
+    -------
+    ndarray (N,)
+        Confidences; 0 far from every known grasp.
+
+    Notes
+    -----
+    This builds an index on every call; to evaluate many batches against the same known
+    grasps, build a :class:`GraspRegressor` once.
+    """
+    reg = GraspRegressor(X_known, c_known, sigma_p=sigma_p, kappa=kappa,
+                         symmetry_axis=symmetry_axis, cutoff_sigmas=cutoff_sigmas)
+    return reg(X_query, method=method)
