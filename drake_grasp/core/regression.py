@@ -9,16 +9,19 @@ empty regions are evidence of failure.
 Two evaluation paths give the same numbers:
 
 * ``method="dense"``: every (query, known) pair, in chunks; the exact reference.
-* ``method="truncated"`` (default): only pairs whose kernel can exceed exp(-cutoff^2 / 2)
-  (e^-8 = 3.4e-4 for cutoff_sigmas = 4), found with a k-d tree. The tree indexes
-  ``[p / sigma_p, sqrt(kappa / 2) x]`` with x the approach axis: since
-  ``-log N >= |dp|^2 / (2 sigma_p^2) + kappa / 4 |dx|^2``, a ball of radius ``cutoff`` holds
-  every such pair -- all pairs closer than ``cutoff * sigma_p`` whose approach directions are
-  not too different -- and the embedding distance v gives the kernel directly:
-  ``log N = -v^2 / 2 - kappa min(d1^2, d2^2)`` with d1, d2 the overlaps of the query quaternion
-  with the known grasp's two half-turn-equivalent quaternions. Each dropped pair has N below the
-  cutoff value, so the absolute error is at most (sum of dropped kernels) / (sum of kept ones);
-  in practice ~1e-7 at the default cutoff on object-scale data, see the tests.
+* ``method="truncated"`` (default): only pairs within ``cutoff_sigmas`` (4 by default) in the
+  index space ``e = [p / sigma_p, sqrt(kappa / 2) x]`` (x the approach axis). Because
+  ``-log N >= |dp|^2 / (2 sigma_p^2) + kappa / 4 |dx|^2 = |de|^2 / 2``, every skipped pair has
+  N < exp(-cutoff^2 / 2) = e^-8 = 3.4e-4: all pairs farther apart than ``cutoff * sigma_p``
+  (4 cm) are skipped, and so are closer pairs whose approach directions differ enough. The
+  pairs come from a ``scipy.spatial.cKDTree`` over ``e`` (``sparse_distance_matrix``) or from a
+  uniform cell grid over the positions followed by the same test (O(1) per query at bounded
+  density); ``index="auto"`` picks by size and density. On the pairs, the kernel follows from
+  the index distance v and two quaternion dot products d1 = q_g.q_h, d2 = q_g.q_h' (q_h' the
+  half-turned copy): ``log N = -v^2 / 2 - kappa min(d1^2, d2^2)`` (expand v^2 and use
+  x_g.x_h = 2 (d1^2 + d2^2) - 1). The absolute error is at most (sum of skipped kernels) /
+  (sum of kept ones): ~1e-14 at the paper's grasp density (~500 per object), ~1e-4 on sets
+  twenty times denser (``cutoff_sigmas=6`` gives ~1e-7 there); see the tests.
 
 For a rotationally symmetric model (``symmetry_axis``), the regression is the limit of a
 regression against a densely rotated copy of the known set; see :mod:`.symmetry`.
@@ -31,16 +34,25 @@ from scipy.spatial import cKDTree
 
 from . import symmetry as _sym
 from ._validation import as_poses, as_vector, positive_scalar
+from .neighbors import CellGrid
 from .similarity import log_similarity_dense, quaternion_pair_features, unit_quaternions
 
 _METHODS = ("truncated", "dense")
+_INDEXES = ("auto", "grid", "kdtree")
+#: ``index="auto"`` uses the cell grid for large known sets (at least _GRID_MIN_KNOWN grasps)
+#: of bounded density (at most _GRID_MAX_CANDIDATES grid candidates per query): there its O(1)
+#: cost per query beats the k-d tree's O(log M). Small sets, and very dense ones where the
+#: tree's pruning in the 6-D index space beats filtering grid candidates, use the k-d tree.
+#: Both indexes return the same pairs; the thresholds only affect speed (measured crossovers).
+_GRID_MIN_KNOWN = 20000
+_GRID_MAX_CANDIDATES = 150
 #: Queries handled per k-d tree call; bounds the memory of the pair list.
 _QUERY_CHUNK = 4096
 #: Elements of one dense (queries x known) block.
 _DENSE_BLOCK = 1 << 22
 
 
-def _combine_terms(i, j, w_sum, w_max, c, n_query):
+def _combine_terms(i, j, w_sum, w_max, c, n_query, tie_order=None):
     """Eq. 2-3 from per-pair kernel weights.
 
     Parameters
@@ -52,7 +64,10 @@ def _combine_terms(i, j, w_sum, w_max, c, n_query):
     w_max : ndarray (P,)
         Kernel value used to pick h* and in c_h* N(g, h*).
     c : ndarray (M,)
-        Known confidences.
+        Known confidences, indexed like ``j``.
+    tie_order : ndarray (M,), optional
+        Original index of each known grasp; among equally similar grasps h* is the one with
+        the lowest original index, as in the dense path. Default: ``j`` itself.
 
     Returns
     -------
@@ -64,13 +79,17 @@ def _combine_terms(i, j, w_sum, w_max, c, n_query):
     n_max = np.zeros(n_query)
     np.maximum.at(n_max, i, w_max)
     # h*: the most similar known grasp; ties go to the lowest index (like numpy argmax).
-    hit = w_max == n_max[i]
-    j_star = np.full(n_query, M, dtype=np.intp)
-    np.minimum.at(j_star, i[hit], j[hit])
-    c_ext = np.append(c, 0.0)
+    hit = np.flatnonzero(w_max == n_max[i])
+    ih, jh = i[hit], j[hit]
+    rank = jh if tie_order is None else tie_order[jh]
+    best = np.full(n_query, M, dtype=np.intp)
+    np.minimum.at(best, ih, rank)
+    c_star = np.zeros(n_query)
+    sel = rank == best[ih]
+    c_star[ih[sel]] = c[jh[sel]]
     with np.errstate(invalid="ignore", divide="ignore"):
         L = np.where(S > 0, A / np.where(S > 0, S, 1.0), 0.0)
-    return np.minimum(L, c_ext[j_star] * n_max)
+    return np.minimum(L, c_star * n_max)
 
 
 class GraspRegressor:
@@ -94,16 +113,21 @@ class GraspRegressor:
     symmetry_axis : array_like (3,), optional
         Axis of rotational symmetry of the model, in the model frame, through its origin.
     cutoff_sigmas : float, default 4.0
-        Truncation radius of the sparse path (pairs with N < exp(-cutoff^2 / 2) are skipped).
+        Truncation radius of the sparse path (in units of sigma_p for positions; see the
+        module notes): skipped pairs have N < exp(-cutoff_sigmas^2 / 2).
+    index : {"auto", "grid", "kdtree"}, default "auto"
+        Spatial index of the sparse path: a uniform cell grid, a k-d tree, or whichever is
+        expected to be faster for the data. They return the same pairs, so the choice affects
+        speed only. The symmetric path always uses a k-d tree over its reduced coordinates.
     leafsize : int, default 16
         Leaf size of the k-d trees.
     workers : int, default 1
-        Threads used by the k-d tree queries (1 keeps the timing single-core).
+        Threads used by k-d tree queries (1 keeps the timing single-core).
     """
 
     def __init__(self, X_known, c_known=None, sigma_p: float = 0.01, kappa: float = 10.0,
-                 symmetry_axis=None, cutoff_sigmas: float = 4.0, leafsize: int = 16,
-                 workers: int = 1):
+                 symmetry_axis=None, cutoff_sigmas: float = 4.0, index: str = "auto",
+                 leafsize: int = 16, workers: int = 1):
         if c_known is None:
             if not hasattr(X_known, "confidence"):
                 raise ValueError("c_known is required unless X_known is a GraspSet")
@@ -113,36 +137,50 @@ class GraspRegressor:
         self.sigma_p = positive_scalar(sigma_p, "sigma_p")
         self.kappa = positive_scalar(kappa, "kappa", allow_zero=True)
         self.cutoff_sigmas = positive_scalar(cutoff_sigmas, "cutoff_sigmas")
+        if index not in _INDEXES:
+            raise ValueError(f"index must be one of {_INDEXES}, got {index!r}")
+        self.index = index
         self.leafsize = int(leafsize)
         self.workers = int(workers)
         self.symmetric = symmetry_axis is not None
-        self._tree = None
+        self._built = False
         if self.symmetric:
             self._R_MA = _sym.axis_frame(symmetry_axis)
             self.symmetry_axis = self._R_MA[:, 2].copy()
             self._rho, self._z, self._Rc = _sym.reduce_poses(self.X_known, self._R_MA)
         else:
             self.symmetry_axis = None
-            self._featT = np.ascontiguousarray(
-                quaternion_pair_features(self.X_known[:, :3, :3]).T)  # (8, M)
 
     def __len__(self) -> int:
         return len(self.c_known)
 
-    # -- index -------------------------------------------------------------------------------
-    def _embed(self, X):
-        a = np.sqrt(self.kappa / 2.0)
-        return np.hstack([X[:, :3, 3] / self.sigma_p, a * X[:, :3, 0]])
+    @property
+    def radius(self) -> float:
+        """Positional truncation radius in metres (``cutoff_sigmas * sigma_p``)."""
+        return self.cutoff_sigmas * self.sigma_p
 
+    # -- index -------------------------------------------------------------------------------
     def build_index(self) -> "GraspRegressor":
-        """Build the k-d tree of the truncated path now (otherwise built on first use)."""
-        if self._tree is None and len(self) > 0:
-            if self.symmetric:
-                pts = _sym.index_embedding(self._rho, self._z, self._Rc, self.sigma_p,
-                                           self.kappa)
-            else:
-                pts = self._embed(self.X_known)
+        """Build the spatial index of the truncated path now (otherwise built on first use)."""
+        if self._built or len(self) == 0:
+            return self
+        if self.symmetric:
+            pts = _sym.index_embedding(self._rho, self._z, self._Rc, self.sigma_p, self.kappa)
             self._tree = cKDTree(pts, leafsize=self.leafsize)
+        else:
+            p = self.X_known[:, :3, 3]
+            self._grid = CellGrid(p, self.radius)
+            order = self._grid.order
+            # Known grasps are stored in grid order so that the gathers of neighbouring
+            # candidates touch neighbouring memory.
+            self._order = order
+            self._emb = np.ascontiguousarray(self._embed(self.X_known[order]))  # (M, 6)
+            self._featT = np.ascontiguousarray(
+                quaternion_pair_features(self.X_known[order, :3, :3]).T)  # (8, M)
+            self._c_sorted = self.c_known[order]
+            self._tree = (cKDTree(self._emb, leafsize=self.leafsize)
+                          if self.index in ("auto", "kdtree") else None)
+        self._built = True
         return self
 
     # -- evaluation --------------------------------------------------------------------------
@@ -175,28 +213,69 @@ class GraspRegressor:
             out[s:s + _QUERY_CHUNK] = self._truncated(Xq[s:s + _QUERY_CHUNK])
         return out
 
+    def pairs(self, X_query):
+        """Truncated (query, known) pairs and squared index distances (non-symmetric path).
+
+        Returns
+        -------
+        i : ndarray (P,)
+            Query indices.
+        k : ndarray (P,)
+            Known indices in index order (``self._order[k]`` is the index in ``X_known``).
+        v2 : ndarray (P,)
+            Squared distances in the index space [p / sigma_p, sqrt(kappa / 2) x], all
+            <= ``cutoff_sigmas**2``.
+        """
+        if self.symmetric:
+            raise ValueError("pairs() is defined for the non-symmetric path only")
+        return self._pairs(as_poses(X_query, "X_query"))
+
+    def _embed(self, X):
+        """Index coordinates [p / sigma_p, sqrt(kappa / 2) x], shape (N, 6)."""
+        return np.hstack([X[:, :3, 3] * (1.0 / self.sigma_p),
+                          np.sqrt(self.kappa / 2.0) * X[:, :3, 0]])
+
+    def _pairs(self, Xq):
+        self.build_index()
+        eq = self._embed(Xq)
+        c = self.cutoff_sigmas
+        use_grid = self.index == "grid"
+        if use_grid or (self.index == "auto" and len(self) >= _GRID_MIN_KNOWN):
+            qi, lo, lengths = self._grid.ranges(Xq[:, :3, 3])
+            if self.index == "auto":
+                use_grid = (len(self) >= _GRID_MIN_KNOWN
+                            and lengths.sum() <= _GRID_MAX_CANDIDATES * len(Xq))
+        if use_grid:
+            i, k = CellGrid.expand(qi, lo, lengths)
+            diff = np.take(self._emb, k, axis=0)
+            diff -= np.take(eq, i, axis=0)
+            diff *= diff
+            v2 = diff.sum(axis=1)
+            keep = v2 <= c * c
+            return i[keep], k[keep], v2[keep]
+        res = cKDTree(eq, leafsize=self.leafsize).sparse_distance_matrix(
+            self._tree, c, output_type="ndarray")
+        v = np.ascontiguousarray(res["v"])
+        return (np.ascontiguousarray(res["i"], dtype=np.intp),
+                np.ascontiguousarray(res["j"], dtype=np.intp), v * v)
+
     def _truncated(self, Xq):
         n = len(Xq)
-        qtree = cKDTree(self._embed(Xq), leafsize=self.leafsize)
-        pairs = qtree.sparse_distance_matrix(self._tree, self.cutoff_sigmas,
-                                             output_type="ndarray")
-        i = np.ascontiguousarray(pairs["i"], dtype=np.intp)
-        j = np.ascontiguousarray(pairs["j"], dtype=np.intp)
-        v = np.ascontiguousarray(pairs["v"])
+        i, k, v2 = self._pairs(Xq)
         # Struct-of-arrays gathers (one contiguous row per quaternion component) keep the
         # per-pair work to a handful of streaming numpy operations.
         G = np.take(unit_quaternions(Xq[:, :3, :3]).T, i, axis=1)  # (4, P)
-        H = np.take(self._featT, j, axis=1)  # (8, P)
+        H = np.take(self._featT, k, axis=1)  # (8, P)
         d1 = G[0] * H[0] + G[1] * H[1] + G[2] * H[2] + G[3] * H[3]
-        d2 = G[0] * H[4] + G[1] * H[5] + G[2] * H[6] + G[3] * H[7]
+        dd = G[0] * H[4] + G[1] * H[5] + G[2] * H[6] + G[3] * H[7]
         d1 *= d1
-        d2 *= d2
-        # log N = -v^2/2 - kappa min(d1^2, d2^2): see the module docstring.
-        logn = np.minimum(d1, d2, out=d1)
+        dd *= dd
+        # log N = -v^2 / 2 - kappa min(d1^2, d2^2): see the module docstring.
+        logn = np.minimum(d1, dd, out=d1)
         logn *= -self.kappa
-        logn -= 0.5 * v * v
+        logn -= 0.5 * v2
         N = np.exp(logn, out=logn)
-        return _combine_terms(i, j, N, N, self.c_known, n)
+        return _combine_terms(i, k, N, N, self._c_sorted, n, tie_order=self._order)
 
     def _dense(self, Xq):
         M = len(self)
@@ -236,8 +315,8 @@ class GraspRegressor:
 
 
 def regress(X_query, X_known, c_known=None, sigma_p: float = 0.01, kappa: float = 10.0,
-            symmetry_axis=None, method: str = "truncated", cutoff_sigmas: float = 4.0
-            ) -> np.ndarray:
+            symmetry_axis=None, method: str = "truncated", cutoff_sigmas: float = 4.0,
+            index: str = "auto") -> np.ndarray:
     """Regressed confidence C(s|g, r) of query grasps from known grasps (Eq. 2-3).
 
     Parameters
@@ -257,7 +336,10 @@ def regress(X_query, X_known, c_known=None, sigma_p: float = 0.01, kappa: float 
     method : {"truncated", "dense"}
         Sparse k-d tree evaluation (fast) or every pair (exact reference).
     cutoff_sigmas : float, default 4.0
-        Truncation of the sparse path.
+        Truncation of the sparse path: pairs farther apart than cutoff_sigmas * sigma_p are
+        ignored (and closer ones whose kernel is provably below exp(-cutoff_sigmas^2 / 2)).
+    index : {"auto", "grid", "kdtree"}
+        Spatial index of the sparse path (speed only; same result).
 
     Returns
     -------
@@ -270,5 +352,5 @@ def regress(X_query, X_known, c_known=None, sigma_p: float = 0.01, kappa: float 
     grasps, build a :class:`GraspRegressor` once.
     """
     reg = GraspRegressor(X_known, c_known, sigma_p=sigma_p, kappa=kappa,
-                         symmetry_axis=symmetry_axis, cutoff_sigmas=cutoff_sigmas)
+                         symmetry_axis=symmetry_axis, cutoff_sigmas=cutoff_sigmas, index=index)
     return reg(X_query, method=method)
