@@ -1,0 +1,203 @@
+"""Regression of grasp confidence (Eq. 2-3): hand values, truncated vs dense, symmetry."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from drake_grasp.core import GraspRegressor, GraspSet, regress, robust, similarity
+
+
+def pose(p=(0.0, 0.0, 0.0), rotvec=(0.0, 0.0, 0.0)):
+    X = np.eye(4)
+    X[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    X[:3, 3] = p
+    return X
+
+
+def object_data(n_known, n_query, side, seed):
+    """Known grasps in a cube of the given side, random orientations; queries near them."""
+    rng = np.random.default_rng(seed)
+    Xk = np.tile(np.eye(4), (n_known, 1, 1))
+    Xk[:, :3, :3] = Rotation.random(n_known, random_state=rng).as_matrix()
+    Xk[:, :3, 3] = rng.uniform(0, side, (n_known, 3))
+    c = rng.uniform(0, 1, n_known)
+    src = rng.integers(0, n_known, n_query)
+    Xq = Xk[src].copy()
+    Xq[:, :3, 3] += rng.normal(0, 0.01, (n_query, 3))
+    tilt = Rotation.from_rotvec(rng.normal(0, 0.3, (n_query, 3)))
+    Xq[:, :3, :3] = (Rotation.from_matrix(Xq[:, :3, :3]) * tilt).as_matrix()
+    return Xk, c, Xq
+
+
+METHODS = [dict(method="dense"), dict(index="kdtree"), dict(index="grid"), dict(index="auto")]
+
+
+@pytest.mark.parametrize("kw", METHODS)
+def test_hand_computed_two_grasp_line(kw):
+    # Known: h1 at x = 0 with c = 1, h2 at x = 2 cm with c = 0, same orientation.
+    Xk = np.stack([pose((0, 0, 0)), pose((0.02, 0, 0))])
+    c = np.array([1.0, 0.0])
+    Xq = np.stack([pose((0.0, 0, 0)), pose((0.01, 0, 0)), pose((-0.015, 0, 0))])
+    out = regress(Xq, Xk, c, **kw)
+    # x = 0:     N = (1, e^-2);         L = 1 / (1 + e^-2) = 0.880797; c*N* = 1      -> 0.880797
+    # x = 1 cm:  N = (e^-1/2, e^-1/2);  L = 0.5; h* = h1 (tie, lowest index), c*N* = 0.6065 -> 0.5
+    # x = -1.5:  N = (e^-1.125, e^-6.125); L = 0.993307; c*N* = e^-1.125 = 0.324652 -> 0.324652
+    np.testing.assert_allclose(out, [1 / (1 + np.exp(-2)), 0.5, np.exp(-1.125)], atol=1e-12)
+
+
+@pytest.mark.parametrize("kw", METHODS)
+def test_isolated_known_grasps_return_their_confidence(kw):
+    # Known grasps 1 m apart: each query at a known grasp sees only that grasp (N = 1).
+    Xk = np.stack([pose((i * 1.0, 0, 0), rotvec=(0, 0.3 * i, 0)) for i in range(4)])
+    c = np.array([0.9, 0.2, 0.55, 0.0])
+    np.testing.assert_allclose(regress(Xk, Xk, c, **kw), c, atol=1e-12)
+    # A half-turned copy about the approach axis is the same grasp.
+    np.testing.assert_allclose(regress(Xk @ pose(rotvec=(np.pi, 0, 0)), Xk, c, **kw), c,
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("kw", METHODS)
+def test_far_from_every_known_grasp_is_zero(kw):
+    Xk, c, _ = object_data(200, 1, 0.2, seed=1)
+    far = np.stack([pose((2.0, 2.0, 2.0)), pose((-1.0, 0.1, 0.1))])
+    np.testing.assert_array_equal(regress(far, Xk, c, **kw), [0.0, 0.0])
+    assert regress(far, Xk[:0], c[:0], **kw).tolist() == [0.0, 0.0]  # no known grasps
+    assert regress(far[:0], Xk, c, **kw).shape == (0,)
+
+
+def test_dense_matches_the_formula_with_explicit_similarity():
+    Xk, c, Xq = object_data(300, 50, 0.1, seed=2)
+    N = similarity(Xq, Xk)
+    L = (N @ c) / N.sum(1)
+    h = N.argmax(1)
+    ref = np.minimum(L, c[h] * N[np.arange(len(N)), h])
+    np.testing.assert_allclose(regress(Xq, Xk, c, method="dense"), ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("index", ["kdtree", "grid", "auto"])
+def test_truncated_equals_dense_at_object_density(index):
+    # 1000 known grasps over a 0.2 m object: about twice the paper's 539 per model.
+    Xk, c, Xq = object_data(1000, 1000, 0.2, seed=3)
+    reg = GraspRegressor(Xk, c, index=index)
+    np.testing.assert_allclose(reg(Xq), reg(Xq, method="dense"), atol=1e-6)
+
+
+def test_truncation_error_within_its_bound_on_a_very_dense_set():
+    # 3000 grasps in a 0.1 m cube: ~40x the paper's density, where truncation shows.
+    Xk, c, Xq = object_data(3000, 300, 0.1, seed=4)
+    dense = regress(Xq, Xk, c, method="dense")
+    N = similarity(Xq, Xk)
+    small = N < np.exp(-8.0)  # every skipped pair is in here
+    dropped = np.where(small, N, 0).sum(1)
+    kept = np.where(small, 0, N).sum(1)
+    ok = N.max(1) >= np.exp(-8.0)  # h* is kept
+    err = np.abs(regress(Xq, Xk, c) - dense)
+    assert np.all(err[ok] <= dropped[ok] / kept[ok] + 1e-12)
+    assert err.max() > 1e-8  # the test data does exercise the truncation
+    # A wider cutoff makes the truncated path as accurate as asked.
+    wide = regress(Xq, Xk, c, cutoff_sigmas=6.0)
+    np.testing.assert_allclose(wide, dense, atol=1e-6)
+
+
+def test_indexes_agree_on_dense_and_sparse_sets():
+    for n, side in ((3000, 0.1), (30000, 1.2)):
+        Xk, c, Xq = object_data(n, 500, side, seed=5)
+        a = GraspRegressor(Xk, c, index="grid")(Xq)
+        b = GraspRegressor(Xk, c, index="kdtree")(Xq)
+        np.testing.assert_allclose(a, b, atol=1e-12)
+        reg = GraspRegressor(Xk, c, index="kdtree")
+        i, k, v2 = reg.pairs(Xq)
+        assert np.all(v2 <= 16.0 + 1e-9) and len(i) == len(k)
+
+
+def test_regressor_accepts_grasp_sets_and_validates():
+    Xk, c, Xq = object_data(100, 10, 0.1, seed=6)
+    known = GraspSet(Xk, 0.05, c, "model")
+    np.testing.assert_allclose(GraspRegressor(known)(GraspSet(Xq, 0.05)), regress(Xq, Xk, c))
+    with pytest.raises(ValueError, match="method"):
+        regress(Xq, Xk, c, method="exact")
+    with pytest.raises(ValueError, match="index"):
+        GraspRegressor(Xk, c, index="octree")
+    with pytest.raises(ValueError, match="length"):
+        GraspRegressor(Xk, c[:-1])
+    with pytest.raises(ValueError, match="c_known"):
+        GraspRegressor(Xk)
+    with pytest.raises(ValueError, match="symmetry_axis"):
+        GraspRegressor(Xk, c, symmetry_axis=[0, 0, 0])
+
+
+def test_regressor_is_an_evaluator_for_robust():
+    Xk, c, Xq = object_data(200, 20, 0.1, seed=7)
+    reg = GraspRegressor(Xk, c)
+    out = robust(reg)(Xq)
+    assert out.shape == (20,) and np.all((out >= 0) & (out <= 1))
+
+
+# -- rotationally symmetric models ----------------------------------------------------------
+def rotation_about(axis, angles):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    T = np.tile(np.eye(4), (len(angles), 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.outer(angles, axis)).as_matrix()
+    return T
+
+
+def symmetric_data(axis, seed, n_known=40, n_query=40):
+    """Known grasps around a symmetry axis through the origin (a can-like object)."""
+    rng = np.random.default_rng(seed)
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    rho = rng.uniform(0.0, 0.06, n_known)
+    phi = rng.uniform(-np.pi, np.pi, n_known)
+    h = rng.uniform(0.0, 0.12, n_known)
+    Xk = np.tile(np.eye(4), (n_known, 1, 1))
+    Xk[:, :3, 3] = (rho * np.cos(phi))[:, None] * e1 + (rho * np.sin(phi))[:, None] * e2 \
+        + h[:, None] * axis
+    Xk[:, :3, :3] = Rotation.random(n_known, random_state=rng).as_matrix()
+    c = rng.uniform(0, 1, n_known)
+    src = rng.integers(0, n_known, n_query)
+    Xq = Xk[src].copy()
+    Xq[:, :3, 3] += rng.normal(0, 0.01, (n_query, 3))
+    Xq[:, :3, :3] = (Rotation.from_matrix(Xq[:, :3, :3])
+                     * Rotation.from_rotvec(rng.normal(0, 0.4, (n_query, 3)))).as_matrix()
+    Xq = rotation_about(axis, rng.uniform(-np.pi, np.pi, n_query)) @ Xq  # other azimuths
+    return Xk, c, Xq
+
+
+@pytest.mark.parametrize("axis", [(0, 0, 1), (0.3, -0.2, 1.0)])
+def test_symmetric_regression_is_invariant_to_rotating_the_query(axis):
+    Xk, c, Xq = symmetric_data(axis, seed=8)
+    reg = GraspRegressor(Xk, c, symmetry_axis=axis)
+    base = reg(Xq)
+    assert base.max() > 0.1  # the queries do see the known grasps
+    rng = np.random.default_rng(9)
+    for _ in range(3):
+        turned = rotation_about(axis, rng.uniform(-np.pi, np.pi, len(Xq))) @ Xq
+        np.testing.assert_allclose(reg(turned), base, atol=1e-9)
+        np.testing.assert_allclose(reg(turned, method="dense"), reg(Xq, method="dense"),
+                                   atol=1e-9)
+    # Without the symmetry the sparse known set does not cover the rotated queries.
+    plain = regress(Xq, Xk, c)
+    assert np.abs(plain - base).max() > 0.1
+
+
+@pytest.mark.parametrize("axis", [(0, 0, 1), (0.3, -0.2, 1.0)])
+def test_symmetric_regression_equals_dense_regression_on_a_rotated_copy(axis):
+    Xk, c, Xq = symmetric_data(axis, seed=10)
+    K = 2880  # copies 0.125 deg apart: at most 0.07 mm between neighbouring copies
+    copies = (rotation_about(axis, np.arange(K) * 2 * np.pi / K)[:, None] @ Xk[None])
+    reference = regress(Xq, copies.reshape(-1, 4, 4), np.tile(c, K), method="dense")
+    reg = GraspRegressor(Xk, c, symmetry_axis=axis)
+    np.testing.assert_allclose(reg(Xq, method="dense"), reference, atol=5e-5)
+    np.testing.assert_allclose(reg(Xq), reference, atol=3e-4)  # plus the e^-8 truncation
+    assert reference.max() > 0.1
+
+
+def test_symmetric_regression_on_the_axis_and_far_away():
+    # A single known grasp on the axis: L = c and the best rotated copy is the grasp itself.
+    Xk = np.stack([pose((0, 0, 0.05), rotvec=(0, -np.pi / 2, 0))])  # approach along z
+    c = np.array([0.7])
+    out = regress(Xk, Xk, c, symmetry_axis=(0, 0, 1))
+    np.testing.assert_allclose(out, [0.7], atol=1e-9)
+    assert regress(pose((0.0, 0, 1.0)), Xk, c, symmetry_axis=(0, 0, 1))[0] == 0.0
