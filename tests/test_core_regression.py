@@ -74,25 +74,41 @@ def test_dense_matches_the_formula_with_explicit_similarity():
     np.testing.assert_allclose(regress(Xq, Xk, c, method="dense"), ref, atol=1e-12)
 
 
+def truncation_bound(Xq, Xk, cutoff=4.0):
+    """Per-query bound on |truncated - dense|: (sum of kernels a truncation may skip) / (the
+    rest), valid where the most similar known grasp is kept (c in [0, 1]; min is 1-Lipschitz)."""
+    N = similarity(Xq, Xk)
+    small = N < np.exp(-cutoff ** 2 / 2)  # every skipped pair is in here
+    dropped = np.where(small, N, 0).sum(1)
+    kept = np.where(small, 0, N).sum(1)
+    valid = N.max(1) >= np.exp(-cutoff ** 2 / 2)
+    return np.where(valid, dropped / np.where(valid, kept, 1.0), np.inf)
+
+
 @pytest.mark.parametrize("index", ["kdtree", "grid", "auto"])
-def test_truncated_equals_dense_at_object_density(index):
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_truncated_equals_dense_at_object_density(index, seed):
     # 1000 known grasps over a 0.2 m object: about twice the paper's 539 per model.
-    Xk, c, Xq = object_data(1000, 1000, 0.2, seed=3)
-    reg = GraspRegressor(Xk, c, index=index)
-    np.testing.assert_allclose(reg(Xq), reg(Xq, method="dense"), atol=1e-6)
+    Xk, c, Xq = object_data(1000, 1000, 0.2, seed=seed)
+    dense = GraspRegressor(Xk, c)(Xq, method="dense")
+    # With a 6-sigma cutoff every skipped pair has N < e^-18: within 1e-6 everywhere.
+    wide = GraspRegressor(Xk, c, index=index, cutoff_sigmas=6.0)(Xq)
+    np.testing.assert_allclose(wide, dense, atol=1e-6)
+    # The default 4-sigma cutoff skips pairs with N < e^-8 = 3.4e-4: nearly every query agrees
+    # to 1e-6, and every query stays within the truncation bound (a query with a skipped
+    # pair just below e^-8 can differ by ~1e-4).
+    err = np.abs(GraspRegressor(Xk, c, index=index)(Xq) - dense)
+    assert np.mean(err <= 1e-6) >= 0.99
+    assert np.median(err) < 1e-12
+    assert np.all(err <= truncation_bound(Xq, Xk) + 1e-12)
 
 
 def test_truncation_error_within_its_bound_on_a_very_dense_set():
     # 3000 grasps in a 0.1 m cube: ~40x the paper's density, where truncation shows.
     Xk, c, Xq = object_data(3000, 300, 0.1, seed=4)
     dense = regress(Xq, Xk, c, method="dense")
-    N = similarity(Xq, Xk)
-    small = N < np.exp(-8.0)  # every skipped pair is in here
-    dropped = np.where(small, N, 0).sum(1)
-    kept = np.where(small, 0, N).sum(1)
-    ok = N.max(1) >= np.exp(-8.0)  # h* is kept
     err = np.abs(regress(Xq, Xk, c) - dense)
-    assert np.all(err[ok] <= dropped[ok] / kept[ok] + 1e-12)
+    assert np.all(err <= truncation_bound(Xq, Xk) + 1e-12)
     assert err.max() > 1e-8  # the test data does exercise the truncation
     # A wider cutoff makes the truncated path as accurate as asked.
     wide = regress(Xq, Xk, c, cutoff_sigmas=6.0)

@@ -20,8 +20,10 @@ Two evaluation paths give the same numbers:
   the index distance v and two quaternion dot products d1 = q_g.q_h, d2 = q_g.q_h' (q_h' the
   half-turned copy): ``log N = -v^2 / 2 - kappa min(d1^2, d2^2)`` (expand v^2 and use
   x_g.x_h = 2 (d1^2 + d2^2) - 1). The absolute error is at most (sum of skipped kernels) /
-  (sum of kept ones): ~1e-14 at the paper's grasp density (~500 per object), ~1e-4 on sets
-  twenty times denser (``cutoff_sigmas=6`` gives ~1e-7 there); see the tests.
+  (sum of kept ones). At object-scale density (~1000 grasps per 0.2 m object) the median
+  query agrees with the dense path to ~1e-14, but a query with a known grasp just beyond the
+  cutoff can differ by up to ~2e-4; ``cutoff_sigmas=6`` (skipped N < e^-18) brings every
+  query within 1e-6, at about 3x the pairs. See the tests.
 
 For a rotationally symmetric model (``symmetry_axis``), the regression is the limit of a
 regression against a densely rotated copy of the known set; see :mod:`.symmetry`.
