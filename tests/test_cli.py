@@ -5,7 +5,8 @@ import json
 import pytest
 
 from drake_grasp.cli import main
-from drake_grasp.object_models import load_database, test_set
+from drake_grasp import object_models
+from drake_grasp.object_models import load_database
 
 
 def test_models_json(capsys):
@@ -23,7 +24,7 @@ def test_models_table(capsys):
 
 
 def test_scene_json_report(tmp_path, capsys):
-    name = sorted(test_set())[0]
+    name = sorted(object_models.test_set())[0]
     out = tmp_path / "scene.json"
     cloud = tmp_path / "cloud.ply"
     assert main(["scene", "--object", name, "--x", "0.68", "--y", "0.05", "--yaw", "0.3",
@@ -50,7 +51,7 @@ def test_scene_meshcat_draws_clusters(tmp_path):
     from drake_grasp.scenario import ObjectPlacement, load_scenario
 
     scenario = load_scenario()
-    scenario.objects = [ObjectPlacement(model=sorted(test_set())[0])]
+    scenario.objects = [ObjectPlacement(model=sorted(object_models.test_set())[0])]
     meshcat = Meshcat()
     report = run_scene(scenario, meshcat=meshcat)
     assert len(report["clusters"]) == 1

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from drake_grasp.object_models import UnknownModelError, load_database, test_set
+from drake_grasp import object_models
+from drake_grasp.object_models import UnknownModelError, load_database
 from drake_grasp.scenario import ObjectPlacement, load_scenario
 from drake_grasp.scene import build_scene, observe
 
@@ -26,7 +27,7 @@ def _one_per_class(names):
     return picked
 
 
-TEST_OBJECTS = _one_per_class(test_set())
+TEST_OBJECTS = _one_per_class(object_models.test_set())
 
 
 @pytest.mark.parametrize("name", TEST_OBJECTS[:5])
