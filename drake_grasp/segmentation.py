@@ -16,7 +16,7 @@ import trimesh
 from pydrake.common.value import AbstractValue
 from pydrake.perception import PointCloud
 from pydrake.systems.framework import LeafSystem
-from scipy.spatial import ConvexHull, Delaunay, QhullError
+from scipy.spatial import ConvexHull, QhullError
 
 
 @dc.dataclass(frozen=True)
@@ -30,7 +30,8 @@ class SegmenterParams:
     plane_distance: float = 0.01  # RANSAC inlier threshold
     plane_iterations: int = 500
     max_table_tilt_deg: float = 15.0  # a plane steeper than this is a wall, not the table
-    min_table_points: int = 1000
+    plane_max_points: int = 40000  # the table is fitted on at most about this many points
+    min_table_area: float = 0.04  # m^2; a table is larger than what stands on it
     max_plane_attempts: int = 3
     # Points closer to the plane than this belong to the table: about 4 sigma of the stereo noise
     # at 1 m, so the noisy table top does not leak into the clusters.
@@ -51,7 +52,7 @@ class TablePlane:
     normal: np.ndarray  # (3,)
     offset: float
     hull_xy: np.ndarray  # (K, 2) convex hull of the table points in the world xy plane
-    n_points: int
+    n_points: int  # plane inliers on the coarse grid the plane was fitted on
 
     def height_above(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (m) of (N, 3) points above the plane."""
@@ -144,14 +145,14 @@ def _crop(points: np.ndarray, params: SegmenterParams) -> np.ndarray:
     return points[keep]
 
 
-def _sorted_voxels(pcd: o3d.geometry.PointCloud, voxel_size: float):
-    """Voxel-downsampled cloud and its points in lexicographic order.
+def _voxels(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Voxel-downsampled points in lexicographic order.
 
     Open3D's output order follows a hash map; sorting makes every later step independent of it.
     """
-    down_pcd = pcd.voxel_down_sample(voxel_size)
-    down = np.asarray(down_pcd.points)
-    return down_pcd, down[np.lexsort(down.T[::-1])]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    down = np.asarray(pcd.voxel_down_sample(voxel_size).points)
+    return down[np.lexsort(down.T[::-1])]
 
 
 def _refit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
@@ -163,18 +164,18 @@ def _refit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
     return normal, float(-normal @ centre)
 
 
-def _find_table(pcd: o3d.geometry.PointCloud, points: np.ndarray, params: SegmenterParams):
-    """Largest near-horizontal plane: (normal, offset, inlier mask over ``points``) or None.
+def _find_table(points: np.ndarray, params: SegmenterParams):
+    """Largest near-horizontal plane of table size: (normal, offset, inliers (K, 3)) or None.
 
-    RANSAC runs on a coarse voxel grid (fast and just as good at finding the plane); its inliers on
-    the full-resolution cloud are then refitted by least squares.
+    RANSAC runs on a coarse voxel grid (the plane needs no detail, and the table is most of the
+    cloud); the plane is then refitted by least squares to the points near it, twice with a
+    shrinking band so that object bases and noise tails do not tilt or lift it.
     """
     o3d.utility.random.seed(params.seed)
-    _, coarse = _sorted_voxels(pcd, params.plane_voxel_size)
-    min_coarse = max(3, int(params.min_table_points * (params.voxel_size / params.plane_voxel_size) ** 2))
+    coarse = _voxels(points, params.plane_voxel_size)
     cos_tilt = np.cos(np.deg2rad(params.max_table_tilt_deg))
     for _ in range(params.max_plane_attempts):
-        if len(coarse) < min_coarse:
+        if len(coarse) < 3:
             break
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(coarse))
         model, inliers = pcd.segment_plane(
@@ -183,17 +184,22 @@ def _find_table(pcd: o3d.geometry.PointCloud, points: np.ndarray, params: Segmen
             num_iterations=params.plane_iterations,
         )
         inliers = np.asarray(inliers, dtype=int)
-        if len(inliers) < min_coarse:
+        if len(inliers) < 3:
             break
         normal = np.asarray(model[:3], float)
         normal /= np.linalg.norm(normal)
         if abs(normal[2]) >= cos_tilt:
             normal, offset = _refit_plane(coarse[inliers])
-            mask = np.abs(points @ normal + offset) < params.plane_distance
-            if mask.sum() >= params.min_table_points:
-                normal, offset = _refit_plane(points[mask])
-                mask = np.abs(points @ normal + offset) < params.plane_distance
-                return normal, offset, mask
+            on_plane = coarse[np.abs(coarse @ normal + offset) < params.plane_distance]
+            try:
+                area = ConvexHull(on_plane[:, :2]).volume  # a 2D hull's "volume" is its area
+            except QhullError:
+                area = 0.0
+            if area >= params.min_table_area:
+                for band in (params.plane_distance, params.plane_distance / 2):
+                    near = points[np.abs(points @ normal + offset) < band]
+                    normal, offset = _refit_plane(near)
+                return normal, offset, on_plane
         coarse = np.delete(coarse, inliers, axis=0)  # a wall or an object's side: look again
     return None
 
@@ -226,25 +232,20 @@ def segment_cloud(points: np.ndarray, params: SegmenterParams = SegmenterParams(
     points = _crop(points, params)
     if len(points) == 0:
         return SegmentationResult(None, [], "no points inside the workspace", **counts)
-    # One conversion to Open3D of the full cloud (the costly step); the rest works on voxels.
-    fine_pcd, down = _sorted_voxels(
-        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)), params.voxel_size
-    )
-    found = _find_table(fine_pcd, down, params)
+    # The table is found on a decimated copy: a plane needs no detail, and converting the whole
+    # cloud to Open3D would cost more than everything else together.
+    step = max(1, len(points) // params.plane_max_points)
+    found = _find_table(points[::step], params)
     if found is None:
         return SegmentationResult(None, [], "no table plane found", **counts)
-    normal, offset, inliers = found
-    table_xy = down[inliers, :2]
-    try:
-        hull = ConvexHull(table_xy)
-    except QhullError:
-        return SegmentationResult(None, [], "table points are degenerate", **counts)
-    table = TablePlane(normal, offset, table_xy[hull.vertices], int(inliers.sum()))
+    normal, offset, on_plane = found
+    hull = ConvexHull(on_plane[:, :2])
+    table = TablePlane(normal, offset, on_plane[hull.vertices, :2], len(on_plane))
 
-    height = down @ normal + offset
-    above = height > params.above_table_margin
-    above &= Delaunay(table.hull_xy).find_simplex(down[:, :2]) >= 0  # standing on the table
-    candidates = down[above]
+    above = points[points @ normal + offset > params.above_table_margin]
+    # Standing on the table: inside every edge of its hull (Qhull's facets a.x + b.y + c <= 0).
+    above = above[np.all(above[:, :2] @ hull.equations[:, :2].T + hull.equations[:, 2] <= 1e-9, axis=1)]
+    candidates = _voxels(above, params.voxel_size) if len(above) else above
     if len(candidates) > 0 and params.outlier_neighbors > 0:
         cpcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(candidates))
         _, kept = cpcd.remove_radius_outlier(params.outlier_neighbors, params.outlier_radius)
