@@ -3,7 +3,7 @@
 import numpy as np
 from pydrake.geometry import Meshcat, Rgba
 from pydrake.math import RigidTransform
-from pydrake.perception import BaseField, PointCloud
+from pydrake.perception import BaseField, Fields, PointCloud
 
 from drake_grasp.segmentation import SegmentationResult
 
@@ -24,7 +24,7 @@ def cluster_colour(index: int) -> np.ndarray:
 def draw_points(meshcat: Meshcat, path: str, points: np.ndarray, rgb, point_size: float = 0.003) -> None:
     """Show (N, 3) points in one colour (``rgb`` (3,)) or per point (``rgb`` (N, 3)), in [0, 1]."""
     points = np.asarray(points, float)
-    cloud = PointCloud(len(points), BaseField.kXYZs | BaseField.kRGBs)
+    cloud = PointCloud(len(points), Fields(BaseField.kXYZs | BaseField.kRGBs))
     cloud.mutable_xyzs()[:] = points.T
     colours = np.broadcast_to(np.asarray(rgb, float), points.shape)
     cloud.mutable_rgbs()[:] = np.clip(colours * 255, 0, 255).astype(np.uint8).T
