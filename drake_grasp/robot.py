@@ -73,12 +73,20 @@ HOME_Q_ARM = np.array([-1.6, 0.2, -1.6, -1.7, 2.5, -1.3, -1.4])
 
 
 def model_dir() -> Path:
-    """Folder of the PR2 model files (``models/pr2``)."""
+    """Folder of the PR2 model files: ``models/pr2`` of the model database, of a source checkout
+    (beside the package) or of an installed wheel (``drake_grasp/models/pr2``), the first that has them.
+    """
+    here = Path(__file__).resolve().parent
+    candidates = []
     try:
-        root = paths.models_dir()
+        candidates.append(paths.models_dir() / "pr2")
     except FileNotFoundError:  # the object database may not be generated yet
-        root = Path(__file__).resolve().parent.parent / "models"
-    return root / "pr2"
+        pass
+    candidates += [here.parent / "models" / "pr2", here / "models" / "pr2"]
+    for path in candidates:
+        if (path / "pr2_right_arm.sdf").is_file():
+            return path
+    raise FileNotFoundError("PR2 model not found; looked in " + ", ".join(str(p) for p in candidates))
 
 
 def arm_sdf_path() -> Path:
