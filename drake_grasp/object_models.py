@@ -48,6 +48,8 @@ LINK_NAME = "body"
 GRIPPER_MAX_OPENING = 0.09
 #: Decimal places of vertex coordinates in the OBJ files (0.1 micrometre).
 OBJ_DIGITS = 7
+#: Decimal places of the vertex normals in the OBJ files.
+NORMAL_DIGITS = 3
 #: Lowest height (m) at which a horizontal section counts for ``min_section_width`` (half a pad).
 SECTION_MIN_HEIGHT = 0.012
 
@@ -369,16 +371,21 @@ def quantize_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def obj_text(mesh: trimesh.Trimesh, name: str) -> str:
-    """OBJ text of a (quantized) mesh: vertices and triangles only, fixed precision."""
-    text = trimesh.exchange.obj.export_obj(
-        mesh,
-        include_normals=False,
-        include_color=False,
-        include_texture=False,
-        digits=OBJ_DIGITS,
-        header=f"drake_grasp object model {name} (metres, object frame O)",
-    )
-    return text if text.endswith("\n") else text + "\n"
+    """OBJ text of a (quantized) mesh: vertices, per-vertex normals and triangles, fixed precision.
+
+    Drake's VTK renderer refuses OBJ files without normals, so every vertex carries its (area-weighted)
+    normal; faces reference the normal of the same index (``f a//a b//b c//c``).
+    """
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    normals = np.round(np.asarray(mesh.vertex_normals, dtype=np.float64), NORMAL_DIGITS) + 0.0
+    faces = np.asarray(mesh.faces, dtype=np.int64) + 1
+    vfmt = f"v %.{OBJ_DIGITS}f %.{OBJ_DIGITS}f %.{OBJ_DIGITS}f"
+    nfmt = f"vn %.{NORMAL_DIGITS}f %.{NORMAL_DIGITS}f %.{NORMAL_DIGITS}f"
+    lines = [f"# drake_grasp object model {name} (metres, object frame O)"]
+    lines += [vfmt % tuple(v) for v in verts.tolist()]
+    lines += [nfmt % tuple(n) for n in normals.tolist()]
+    lines += ["f %d//%d %d//%d %d//%d" % (a, a, b, b, c, c) for a, b, c in faces.tolist()]
+    return "\n".join(lines) + "\n"
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -27,7 +27,7 @@ CS = mf.CrossSection
 MF = mf.Manifold
 
 #: Facets around the symmetry axis of every revolved shape.
-REVOLVE_SEGMENTS = 48
+REVOLVE_SEGMENTS = 40
 #: Facets per full turn of the rounded corners of cross-sections.
 FILLET_SEGMENTS = 16
 #: Tiny tolerance (m) for removing collinear cross-section vertices.
@@ -187,7 +187,7 @@ def _handle(
     thickness: float,
     width: float,
     tube_segments: int = 12,
-    arc_segments: int = 72,
+    arc_segments: int = 60,
 ) -> MF:
     """A C-shaped handle on the +x side whose ends are buried in the middle of the wall.
 
@@ -471,4 +471,4 @@ def wine_glass(
         -wall, mf.JoinType.Round, 2.0, FILLET_SEGMENTS
     )
     shell = _round_convex(outer - cavity, 0.45 * wall)
-    return _finish(_revolve(shell, 40), open_top=True, wall=wall, symmetric=True)
+    return _finish(_revolve(shell), open_top=True, wall=wall, symmetric=True)

@@ -143,6 +143,7 @@ def test_shells_are_hollow_and_solids_are_not(db, meshes):
 
 
 def test_sdf_models_load_in_drake_with_meta_mass_and_valid_inertia(db, meshes):
+    from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
     from pydrake.multibody.parsing import Parser
     from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
     from pydrake.multibody.tree import SpatialInertia
@@ -150,6 +151,8 @@ def test_sdf_models_load_in_drake_with_meta_mass_and_valid_inertia(db, meshes):
 
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.001)
+    # with a renderer the visuals get the perception role: VTK must accept the OBJ (it needs normals)
+    scene_graph.AddRenderer("vtk", MakeRenderEngineVtk(RenderEngineVtkParams()))
     parser = Parser(plant)
     instances = {}
     for name, model in sorted(db.items()):
@@ -181,6 +184,9 @@ def test_sdf_models_load_in_drake_with_meta_mass_and_valid_inertia(db, meshes):
         assert friction.dynamic_friction() == pytest.approx(meta["friction"]["mu_dynamic"])
         shape = inspector.GetShape(geometry)
         assert Path(shape.source().path()).resolve() == model.mesh_path.resolve()
+        (visual,) = plant.GetVisualGeometriesForBody(body)
+        assert inspector.GetPerceptionProperties(visual) is not None, name
+    builder.Build()  # hydroelastic representations of every rigid mesh are built by now
 
 
 def _rotational(inertia):

@@ -90,6 +90,7 @@ def test_default_output_folder_is_in_the_cache(tmp_path):
 
 
 def test_user_model_loads_in_drake(tmp_path):
+    from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
     from pydrake.multibody.parsing import Parser
     from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
     from pydrake.systems.framework import DiagramBuilder
@@ -99,7 +100,8 @@ def test_user_model_loads_in_drake(tmp_path):
     model = prepare_user_mesh(path, name="my_mug", out_dir=tmp_path / "mug")
     assert not model.symmetric and model.symmetry_axis is None
     builder = DiagramBuilder()
-    plant, _ = AddMultibodyPlantSceneGraph(builder, time_step=0.001)
+    plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.001)
+    scene_graph.AddRenderer("vtk", MakeRenderEngineVtk(RenderEngineVtkParams()))  # needs OBJ normals
     (instance,) = Parser(plant).AddModels(str(model.sdf_path))
     plant.Finalize()
     body = plant.GetBodyByName(om.LINK_NAME, instance)
