@@ -1,0 +1,502 @@
+"""Truncated distance fields of the object models, cached on disk, packed for vectorised lookups.
+
+The recognizer (:mod:`drake_grasp.recognition`) scores a point cluster against a model by the mean
+truncated distance from the points to the model surface (DESIGN.md section 6, the original ROS
+tabletop object detector). Looking that distance up in a precomputed grid is what makes fitting ~90
+models per cluster cheap. Each field is
+
+* a regular grid of cell centres in the model frame O (2 mm cells) covering the mesh's bounding box
+  grown by the truncation distance (5 cm) sideways and upwards, and by two cells downwards (points
+  are never below the table, which is O's z = 0 plane);
+* the **unsigned** distance from each cell centre to the mesh surface, truncated at 5 cm and
+  quantised to ``uint8`` (0.2 mm steps): 73 MB for the 87-model database instead of 290 MB as
+  float32, well below the stereo noise and the cell size in precision.
+
+Distances are exact to the nearest triangle near the surface (where the score is decided) and come
+from a Euclidean distance transform further out (where only the pull towards the surface matters).
+Candidate triangles for the exact part are those of the surface samples (every 3 mm, as the original)
+and of the triangle centroids nearest to each cell.
+
+Fields are cached under ``paths.cache_dir() / "distance_fields"`` in files named by the model, the
+SHA-256 of the mesh file and a hash of the field parameters, so a changed mesh or changed parameters
+build a new field, and an unchanged one loads in milliseconds.
+
+:class:`FieldBank` concatenates many fields into one flat array so a single vectorised trilinear
+lookup serves every (model, hypothesis, point) triple at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from drake_grasp import paths
+
+#: Bump when the way fields are computed or stored changes: old cache files are then ignored.
+FIELD_FORMAT_VERSION = 1
+CACHE_SUBDIR = "distance_fields"
+_QMAX = 255  # uint8 quantisation: value q means q / 255 * truncation
+
+
+@dc.dataclass(frozen=True)
+class DistanceFieldParams:
+    """How a field is computed (defaults: the original implementation's, DESIGN.md section 6).
+
+    Attributes
+    ----------
+    cell_size : grid spacing (m).
+    truncation : distances are clipped at this value (m); the grid extends this far beyond the mesh.
+    sample_spacing : spacing of the surface samples used to find candidate triangles (m).
+    below_cells : cells kept below the model's lowest point (z = 0, the table): points never go there.
+    exact_band : cells closer than this to the surface get exact point-triangle distances (m).
+    candidates : nearest surface samples whose triangles are tested per cell in the exact band.
+    seed : surface sampling seed.
+    """
+
+    cell_size: float = 0.002
+    truncation: float = 0.05
+    sample_spacing: float = 0.003
+    below_cells: int = 2
+    exact_band: float = 0.008
+    candidates: int = 6
+    seed: int = 0
+
+    def key(self) -> str:
+        """Short hash of the parameters (and the storage format) for cache file names."""
+        text = json.dumps({"v": FIELD_FORMAT_VERSION, **dc.asdict(self)}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+@dc.dataclass(frozen=True, eq=False)
+class DistanceField:
+    """Truncated unsigned distance to a mesh surface on a regular grid in the model frame O.
+
+    Attributes
+    ----------
+    grid : (nx, ny, nz) uint8 quantised distances; ``grid * scale`` is in metres.
+    origin : (3,) position in O of the centre of cell (0, 0, 0) (m).
+    cell_size : grid spacing (m).
+    truncation : distance returned for every point outside the grid or farther than this (m).
+    mesh_sha256 : SHA-256 of the mesh file the field was built from ("" if built from memory).
+    name : model name (informational).
+    """
+
+    grid: np.ndarray
+    origin: np.ndarray
+    cell_size: float
+    truncation: float
+    mesh_sha256: str = ""
+    name: str = ""
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.grid.shape)
+
+    @property
+    def scale(self) -> float:
+        """Metres per quantisation step."""
+        return self.truncation / _QMAX
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.grid.nbytes)
+
+    def distance(self, p_OQ: np.ndarray) -> np.ndarray:
+        """Trilinearly interpolated truncated distance (m) at (N, 3) points in frame O -> (N,)."""
+        bank = FieldBank.from_fields([self])
+        return bank.lookup(np.zeros(len(p_OQ), np.intp), np.asarray(p_OQ, float))[0]
+
+    def distance_and_gradient(self, p_OQ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (N,) and their gradients (N, 3) in frame O at (N, 3) points in frame O."""
+        bank = FieldBank.from_fields([self])
+        d, g = bank.lookup(np.zeros(len(p_OQ), np.intp), np.asarray(p_OQ, float), gradient=True)
+        return d, g
+
+
+# ---------------------------------------------------------------------------------------------------
+# Building
+
+
+def mesh_file_sha256(path: Path) -> str:
+    """SHA-256 of a mesh file's bytes (the cache key: any edit to the mesh rebuilds its field)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _surface_candidates(mesh: trimesh.Trimesh, params: DistanceFieldParams) -> tuple[np.ndarray, np.ndarray]:
+    """Points on the surface, each with the index of its triangle: (K, 3), (K,).
+
+    Even samples every ``sample_spacing`` plus every triangle's centroid, so that small triangles
+    (fine tessellation, sharp features) are represented even where the even sampling skips them.
+    """
+    count = max(16, int(np.ceil(mesh.area / params.sample_spacing**2)))
+    samples, faces = trimesh.sample.sample_surface_even(
+        mesh, count, radius=0.5 * params.sample_spacing, seed=params.seed
+    )
+    points = np.concatenate([samples, mesh.triangles_center])
+    face_ids = np.concatenate([faces, np.arange(len(mesh.faces))])
+    return points, face_ids.astype(np.intp)
+
+
+def build_distance_field(
+    mesh: trimesh.Trimesh, params: DistanceFieldParams = DistanceFieldParams(), *, name: str = "",
+    mesh_sha256: str = "",
+) -> DistanceField:
+    """Compute the truncated distance field of a mesh given in its object frame O.
+
+    Parameters
+    ----------
+    mesh : triangle mesh in frame O (metres; the lowest point at z = 0 for a database model).
+    params : grid and sampling parameters.
+    name, mesh_sha256 : recorded in the result.
+
+    Returns
+    -------
+    DistanceField whose grid covers the mesh bounds grown by ``truncation`` in x, y and +z and by
+    ``below_cells`` cells in -z.
+    """
+    if len(mesh.faces) == 0:
+        raise ValueError(f"mesh {name!r} has no triangles")
+    h, trunc = params.cell_size, params.truncation
+    lo, hi = np.asarray(mesh.bounds[0], float), np.asarray(mesh.bounds[1], float)
+    margin_lo = np.array([trunc, trunc, params.below_cells * h])
+    origin = lo - margin_lo
+    shape = np.ceil((hi + trunc - origin) / h).astype(int) + 1
+    axes = [origin[i] + h * np.arange(shape[i]) for i in range(3)]
+
+    points, face_ids = _surface_candidates(mesh, params)
+    # Far field: Euclidean distance transform from the cells holding surface points (error below
+    # one cell diagonal, irrelevant far from the surface where only the pull direction matters).
+    cells = np.clip(np.round((points - origin) / h).astype(int), 0, shape - 1)
+    occupied = np.ones(shape, bool)
+    occupied[cells[:, 0], cells[:, 1], cells[:, 2]] = False
+    far = ndimage.distance_transform_edt(occupied, sampling=h)
+    dist = np.minimum(far, trunc).astype(np.float64)
+
+    # Near band: exact distance to the best of the candidate triangles of the nearest samples.
+    band = np.argwhere(far < params.exact_band)
+    p_band = origin + h * band
+    k = min(params.candidates, len(points))
+    _, nearest = cKDTree(points).query(p_band, k=k)
+    nearest = nearest.reshape(len(p_band), k)
+    tri_ids = face_ids[nearest]  # (B, k)
+    closest = trimesh.triangles.closest_point(
+        mesh.triangles[tri_ids.ravel()], np.repeat(p_band, k, axis=0)
+    )
+    exact = np.linalg.norm(closest - np.repeat(p_band, k, axis=0), axis=1).reshape(-1, k).min(axis=1)
+    dist[band[:, 0], band[:, 1], band[:, 2]] = np.minimum(exact, trunc)
+
+    grid = np.round(dist / trunc * _QMAX).astype(np.uint8)
+    del axes
+    return DistanceField(grid, origin, h, trunc, mesh_sha256, name)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Disk cache
+
+
+def field_cache_dir(cache: Path | None = None) -> Path:
+    """Folder of cached fields (``cache`` overrides ``paths.cache_dir() / 'distance_fields'``)."""
+    path = Path(cache) if cache is not None else paths.cache_dir() / CACHE_SUBDIR
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def field_cache_path(name: str, mesh_sha256: str, params: DistanceFieldParams, cache: Path | None = None) -> Path:
+    """Where the field of ``name`` with that mesh hash and those parameters is stored."""
+    return field_cache_dir(cache) / f"{name}-{mesh_sha256[:16]}-{params.key()}.npz"
+
+
+def save_field(field: DistanceField, path: Path) -> None:
+    """Write a field atomically (a concurrent reader never sees a partial file)."""
+    path = Path(path)
+    header = json.dumps({
+        "format": FIELD_FORMAT_VERSION, "name": field.name, "mesh_sha256": field.mesh_sha256,
+        "cell_size": field.cell_size, "truncation": field.truncation,
+    })
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            # Uncompressed: loading every field must be fast, and disk is cheap here.
+            np.savez(f, grid=field.grid, origin=field.origin, header=np.array(header))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_field(path: Path) -> DistanceField:
+    """Read a field written by :func:`save_field`."""
+    with np.load(path, allow_pickle=False) as data:
+        header = json.loads(str(data["header"]))
+        if header.get("format") != FIELD_FORMAT_VERSION:
+            raise ValueError(f"{path}: field format {header.get('format')} != {FIELD_FORMAT_VERSION}")
+        return DistanceField(
+            np.ascontiguousarray(data["grid"]), np.asarray(data["origin"], float), float(header["cell_size"]),
+            float(header["truncation"]), str(header["mesh_sha256"]), str(header["name"]),
+        )
+
+
+def load_or_build_field(
+    name: str, mesh_path: Path, params: DistanceFieldParams = DistanceFieldParams(), *,
+    cache: Path | None = None, mesh_loader=None,
+) -> tuple[DistanceField, bool]:
+    """The cached field of a mesh file, built and cached if missing or stale.
+
+    Parameters
+    ----------
+    name : model name (part of the cache file name).
+    mesh_path : the mesh file; its SHA-256 keys the cache.
+    params : field parameters (their hash keys the cache).
+    cache : cache folder (default ``paths.cache_dir() / 'distance_fields'``).
+    mesh_loader : callable returning the trimesh (default: ``trimesh.load(mesh_path)``).
+
+    Returns
+    -------
+    (field, built): ``built`` is True when the field had to be computed.
+    """
+    sha = mesh_file_sha256(mesh_path)
+    path = field_cache_path(name, sha, params, cache)
+    if path.is_file():
+        try:
+            return load_field(path), False
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+            pass  # corrupt or old: rebuild below
+    mesh = mesh_loader() if mesh_loader is not None else trimesh.load(mesh_path, force="mesh", process=False)
+    field = build_distance_field(mesh, params, name=name, mesh_sha256=sha)
+    save_field(field, path)
+    # Stale fields of the same model (older meshes or parameters) are removed to keep the cache small.
+    for old in path.parent.glob(f"{name}-*.npz"):
+        if old != path and old.name.count("-") == path.name.count("-"):
+            old.unlink(missing_ok=True)
+    return field, True
+
+
+# ---------------------------------------------------------------------------------------------------
+# Packed bank for vectorised lookups
+
+
+@dc.dataclass(frozen=True, eq=False)
+class FieldBank:
+    """Many distance fields packed into one flat ``uint8`` array.
+
+    Attributes
+    ----------
+    names : (F,) model names, in bank order.
+    data : (sum of cells,) all grids, C order, concatenated.
+    offsets : (F,) start of each grid in ``data``.
+    shapes : (F, 3) grid shapes.
+    origins : (F, 3) cell (0, 0, 0) centres in each model's frame O (m).
+    cell_size, truncation : shared by every field (m).
+    """
+
+    names: tuple[str, ...]
+    data: np.ndarray
+    offsets: np.ndarray
+    shapes: np.ndarray
+    origins: np.ndarray
+    cell_size: float
+    truncation: float
+
+    @classmethod
+    def from_fields(cls, fields: Sequence[DistanceField]) -> "FieldBank":
+        if not fields:
+            raise ValueError("no distance fields to pack")
+        h, trunc = fields[0].cell_size, fields[0].truncation
+        for f in fields:
+            if f.cell_size != h or f.truncation != trunc:
+                raise ValueError("fields in one bank must share cell size and truncation")
+        sizes = np.array([f.grid.size for f in fields], np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        data = np.empty(int(sizes.sum()), np.uint8)
+        for f, o, s in zip(fields, offsets, sizes):
+            data[o:o + s] = f.grid.ravel()
+        return cls(
+            tuple(f.name for f in fields), data, offsets,
+            np.array([f.shape for f in fields], np.int64), np.array([f.origin for f in fields], float),
+            float(h), float(trunc),
+        )
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the bank's arrays."""
+        return int(self.data.nbytes + self.offsets.nbytes + self.shapes.nbytes + self.origins.nbytes)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def field(self, name: str) -> DistanceField:
+        """One field back out of the bank (a view, no copy)."""
+        i = self.index(name)
+        n = int(np.prod(self.shapes[i]))
+        grid = self.data[self.offsets[i]:self.offsets[i] + n].reshape(self.shapes[i])
+        return DistanceField(grid, self.origins[i].copy(), self.cell_size, self.truncation, "", name)
+
+    def lookup(self, field_ids: np.ndarray, p_OQ: np.ndarray, gradient: bool = False):
+        """Trilinear truncated distance (and gradient) of points, each in its own field.
+
+        Parameters
+        ----------
+        field_ids : (H,) field index per group of points (or a scalar).
+        p_OQ : (H, M, 3) points, group h in the frame O of field ``field_ids[h]`` (m); or (N, 3)
+            points with (N,) ``field_ids`` (one field per point).
+        gradient : also return the gradient of the interpolant.
+
+        Returns
+        -------
+        d : (H, M) (or (N,)) distances in metres; ``truncation`` outside the grid.
+        g : (H, M, 3) (or (N, 3)) gradients in frame O (zero outside the grid); None unless
+            ``gradient``.
+        """
+        p = np.asarray(p_OQ)
+        flat = p.ndim == 2
+        if flat:  # one field per point: groups of one point
+            p = p[:, None, :]
+        fid = np.broadcast_to(np.asarray(field_ids, np.intp), p.shape[:1])
+        d, g = self.lookup_xyz(fid, p[..., 0], p[..., 1], p[..., 2], gradient)
+        if flat:
+            d = d[:, 0]
+            g = None if g is None else g[:, 0]
+        return d, g
+
+    def lookup_xyz(self, fid: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, gradient: bool = False):
+        """:meth:`lookup` with the coordinates as separate (H, M) arrays (the fitter's fast path).
+
+        Parameters
+        ----------
+        fid : (H,) field index per group (row).
+        x, y, z : (H, M) coordinates in the frames O of the rows' fields (m).
+        gradient : also return the gradient.
+
+        Returns
+        -------
+        d : (H, M) distances (m); g : (H, M, 3) gradients or None.
+        """
+        # Per-row constants broadcast over the row's points (cheaper than per-point gathers), float32
+        # arithmetic (0.1 um resolution over a 1 m grid is plenty), and no reductions over small axes.
+        f = np.float32
+        inv_h = f(1.0 / self.cell_size)
+        shapes = self.shapes[fid]
+        origins = self.origins[fid].astype(f)
+        ux = (np.asarray(x, f) - origins[:, 0:1]) * inv_h
+        uy = (np.asarray(y, f) - origins[:, 1:2]) * inv_h
+        uz = (np.asarray(z, f) - origins[:, 2:3]) * inv_h
+        fx, fy, fz = np.floor(ux), np.floor(uy), np.floor(uz)
+        tx, ty, tz = ux - fx, uy - fy, uz - fz
+        ix, iy, iz = fx.astype(np.intp), fy.astype(np.intp), fz.astype(np.intp)
+        inside = (ix >= 0) & (iy >= 0) & (iz >= 0)
+        inside &= ix <= (shapes[:, 0:1] - 2)
+        inside &= iy <= (shapes[:, 1:2] - 2)
+        inside &= iz <= (shapes[:, 2:3] - 2)
+        sz = shapes[:, 2:3]
+        sy = shapes[:, 1:2] * sz
+        base = self.offsets[fid][:, None] + ix * sy + iy * sz + iz
+        outside = ~inside
+        base[outside] = 0  # any valid index: the value is replaced below
+        data = self.data
+        c000 = data[base].astype(f)
+        c001 = data[base + 1].astype(f)
+        c010 = data[base + sz].astype(f)
+        c011 = data[base + (sz + 1)].astype(f)
+        c100 = data[base + sy].astype(f)
+        c101 = data[base + (sy + 1)].astype(f)
+        c110 = data[base + (sy + sz)].astype(f)
+        c111 = data[base + (sy + sz + 1)].astype(f)
+        e00 = c001 - c000  # differences along z of the four z-edges of the cell
+        e01 = c011 - c010
+        e10 = c101 - c100
+        e11 = c111 - c110
+        c00 = c000 + e00 * tz
+        c01 = c010 + e01 * tz
+        c10 = c100 + e10 * tz
+        c11 = c110 + e11 * tz
+        c0 = c00 + (c01 - c00) * ty
+        c1 = c10 + (c11 - c10) * ty
+        q = c0 + (c1 - c0) * tx
+        scale = self.truncation / _QMAX
+        d = q.astype(np.float64) * scale
+        d[outside] = self.truncation
+        if not gradient:
+            return d, None
+        g = np.empty(d.shape + (3,))
+        g[..., 0] = c1 - c0
+        g[..., 1] = (c01 - c00) + ((c11 - c10) - (c01 - c00)) * tx
+        ez0 = e00 + (e01 - e00) * ty
+        ez1 = e10 + (e11 - e10) * ty
+        g[..., 2] = ez0 + (ez1 - ez0) * tx
+        g *= scale / self.cell_size
+        g[outside] = 0.0
+        return d, g
+
+    def nearest_xyz(self, fid: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Distance at the nearest cell centre: a quarter of the trilinear cost, for coarse searches.
+
+        Same arguments as :meth:`lookup_xyz`; returns (H, M) distances (m), off by at most about
+        0.9 cell sizes from the trilinear value.
+        """
+        f = np.float32
+        inv_h = f(1.0 / self.cell_size)
+        shapes = self.shapes[fid]
+        origins = self.origins[fid].astype(f)
+        ix = np.rint((np.asarray(x, f) - origins[:, 0:1]) * inv_h).astype(np.intp)
+        iy = np.rint((np.asarray(y, f) - origins[:, 1:2]) * inv_h).astype(np.intp)
+        iz = np.rint((np.asarray(z, f) - origins[:, 2:3]) * inv_h).astype(np.intp)
+        inside = (ix >= 0) & (iy >= 0) & (iz >= 0)
+        inside &= ix < shapes[:, 0:1]
+        inside &= iy < shapes[:, 1:2]
+        inside &= iz < shapes[:, 2:3]
+        sz = shapes[:, 2:3]
+        base = self.offsets[fid][:, None] + (ix * shapes[:, 1:2] + iy) * sz + iz
+        outside = ~inside
+        base[outside] = 0
+        d = self.data[base] * (self.truncation / _QMAX)
+        d[outside] = self.truncation
+        return d
+
+    def subset(self, keep: Iterable[str]) -> "FieldBank":
+        """A bank of only the named fields (shares nothing; used rarely, e.g. by tests)."""
+        fields = [self.field(n) for n in keep]
+        return FieldBank.from_fields(fields)
+
+
+def load_bank(
+    models: Mapping[str, "object"], params: DistanceFieldParams = DistanceFieldParams(), *,
+    cache: Path | None = None, progress: bool = False,
+) -> tuple[FieldBank, list[str]]:
+    """Load (building where needed) the fields of database models and pack them.
+
+    Parameters
+    ----------
+    models : name -> ObjectModel (anything with ``mesh_path`` and ``load_mesh()``).
+    params : field parameters.
+    cache : cache folder override.
+    progress : show a tqdm bar (useful when fields have to be built: ~1-3 s per model).
+
+    Returns
+    -------
+    (bank, built): the bank in sorted-name order and the names whose field was (re)built.
+    """
+    from tqdm import tqdm
+
+    names = sorted(models)
+    fields, built = [], []
+    for name in tqdm(names, desc="distance fields", disable=not progress):
+        m = models[name]
+        field, was_built = load_or_build_field(name, m.mesh_path, params, cache=cache, mesh_loader=m.load_mesh)
+        fields.append(dc.replace(field, name=name))
+        if was_built:
+            built.append(name)
+    return FieldBank.from_fields(fields), built

@@ -1,0 +1,1060 @@
+"""Object recognition by fitting every database model to a point cluster (paper Sec. IV-A).
+
+For each model of the database, the recognizer fits the model's pose on the table plane to the
+cluster: x and y start from the cluster centroid; yaw is fitted as well for models that are not
+rotationally symmetric, from several starting angles; z follows from the table (the model frame's
+origin sits on the plane). The fit is Levenberg-Marquardt on the truncated distances from the points
+to the model surface, looked up with their gradient in the model's precomputed distance field
+(:mod:`drake_grasp.distance_field`). The raw score is the mean truncated distance from the cluster
+points to the fitted model surface (m); a calibration curve (Fig. 3,
+:mod:`drake_grasp.recognition_calibration`) turns it into the probability that the detection names
+the right model.
+
+Speed comes from doing every model and every starting angle in one vectorised lookup, coarse to
+fine: all hypotheses run a few iterations on ~150 points, then only the promising models (and, per
+model, the promising starting angles) continue on ~400 points; the final score uses every point.
+
+:func:`recognize_cluster` is the pure algorithm; :class:`ObjectRecognizer` its Drake system;
+:func:`recognize_report` the JSON report behind ``drake-grasp recognize``; :func:`draw_detections`
+shows the detections in Meshcat.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import functools
+import json
+import math
+import time
+import warnings
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from scipy.stats import norm
+
+from drake_grasp import paths
+from drake_grasp.distance_field import DistanceFieldParams, FieldBank, load_bank
+from drake_grasp.segmentation import Cluster, SegmentationResult, TablePlane
+
+# ---------------------------------------------------------------------------------------------------
+# Errors
+
+
+class RecognitionError(ValueError):
+    """Recognition cannot run on this input (the message says why)."""
+
+
+class InvalidPointsError(RecognitionError):
+    """The cluster points are not an (N, 3) array of finite numbers."""
+
+
+class ClusterTooSmallError(RecognitionError):
+    """The cluster has fewer points than the recognizer's minimum."""
+
+
+class EmptyDatabaseError(RecognitionError):
+    """No model is left to match against (every model excluded, or an empty database)."""
+
+
+class NoClusterError(RecognitionError):
+    """Segmentation found no object cluster to recognise (the message carries its reason)."""
+
+
+class CalibrationWarning(UserWarning):
+    """The recognition calibration file is missing or unreadable; the original's curve is used."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# Parameters and results
+
+
+@dc.dataclass(frozen=True)
+class RecognizerParams:
+    """Parameters of :func:`recognize_cluster`.
+
+    Attributes
+    ----------
+    field : distance-field parameters (2 mm cells, 5 cm truncation, 3 mm surface samples).
+    viewpoint : world position of the camera that saw the cluster (m); the default is the PR2 head
+        camera of the default scenario. Only the direction from it to the cluster matters (stage 0).
+    yaw_starts : starting angles for models that are not rotationally symmetric, spread evenly from
+        the yaw of the cluster's principal axis.
+    search_points : cluster points used by the stage-0 shift search.
+    search_range : shifts searched, away from the viewpoint, as fractions of the model's radius.
+    search_step : largest spacing of the searched shifts (m).
+    search_separation, search_second_margin : a second local minimum of a hypothesis' shift profile,
+        at least this many steps from the best and scoring within the margin (m), also goes on.
+    search_models, search_margin, search_yaws : hypotheses entering stage 1: the best models, any model
+        within the margin (m) of the best, and per non-symmetric model its best starting angles.
+    max_iterations : iterations per hypothesis, stages 1 and 2 together (the original's 100).
+    coarse_iterations : iterations of stage 1.
+    coarse_points, fine_points : cluster points used in stages 1 and 2 (a fixed random subset).
+    refine_models, refine_margin, yaw_keep : hypotheses entering stage 2 (as for stage 1); at least
+        the requested number of detections.
+    max_step : largest translation per iteration (m); keeps a step inside the field's basin.
+    max_yaw_step : largest yaw change per iteration (rad).
+    tolerance : an iteration moving less than this (m, or rad times 5 cm) ends that hypothesis.
+    min_cluster_points : smaller clusters are rejected (the segmenter's own minimum).
+    seed : seed of the point subsets.
+    """
+
+    field: DistanceFieldParams = DistanceFieldParams()
+    viewpoint: tuple[float, float, float] = (0.07, 0.0, 1.54)
+    yaw_starts: int = 8
+    search_points: int = 40
+    search_range: tuple[float, float] = (-0.25, 0.7)
+    search_step: float = 0.002
+    search_separation: int = 2
+    search_second_margin: float = 0.001
+    search_models: int = 30
+    search_margin: float = 0.003
+    search_yaws: int = 5
+    max_iterations: int = 100
+    coarse_iterations: int = 15
+    coarse_points: int = 100
+    fine_points: int = 300
+    refine_models: int = 12
+    refine_margin: float = 0.001
+    yaw_keep: int = 2
+    max_step: float = 0.02
+    max_yaw_step: float = 0.5
+    tolerance: float = 2e-5
+    min_cluster_points: int = 300
+    seed: int = 0
+
+
+@dc.dataclass(frozen=True, eq=False)
+class Detection:
+    """One recognition hypothesis: a database model at its fitted pose.
+
+    Attributes
+    ----------
+    model : model name.
+    object_class : the model's class (e.g. "mug").
+    X_WO : (4, 4) fitted pose of the model frame O in the world.
+    x, y, yaw : the same pose as table-plane coordinates (m, m, rad); ``yaw`` is 0 for a rotationally
+        symmetric model (any yaw fits it equally).
+    score : raw score, the mean truncated distance from the cluster points to the model surface (m).
+    probability : calibrated probability that this detection names the right model, in [0, 1].
+    iterations : fitting iterations used by the winning hypothesis.
+    """
+
+    model: str
+    object_class: str
+    X_WO: np.ndarray
+    x: float
+    y: float
+    yaw: float
+    score: float
+    probability: float
+    iterations: int = 0
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary: model, class, pose {x, y, z, yaw}, score (m), probability."""
+        return {
+            "model": self.model,
+            "object_class": self.object_class,
+            "pose": {"x": round(self.x, 6), "y": round(self.y, 6), "z": round(float(self.X_WO[2, 3]), 6),
+                     "yaw": round(self.yaw, 6)},
+            "score": round(self.score, 7),
+            "probability": round(self.probability, 6),
+        }
+
+
+@dc.dataclass(frozen=True, eq=False)
+class RecognitionResult:
+    """Output of :class:`ObjectRecognizer`: the detections of one cluster, best first.
+
+    No detections means nothing was recognised; ``reason`` says why.
+    """
+
+    detections: tuple[Detection, ...]
+    cluster_index: int = -1
+    reason: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return len(self.detections) > 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# The recognition database: fields plus the facts the fitter needs
+
+
+@dc.dataclass(frozen=True, eq=False)
+class RecognitionDatabase:
+    """Distance fields of the models to recognise, with their symmetry and class.
+
+    Attributes
+    ----------
+    bank : packed distance fields, one per model, in ``names`` order.
+    names : (F,) model names (sorted).
+    symmetric : (F,) True for rotationally symmetric models (yaw is not fitted).
+    object_class : (F,) class names.
+    radius : (F,) half the larger horizontal dimension of each model (m): the scale of the stage-0
+        shift search.
+    models : name -> ObjectModel (for meshes, e.g. when drawing detections).
+    """
+
+    bank: FieldBank
+    names: tuple[str, ...]
+    symmetric: np.ndarray
+    object_class: tuple[str, ...]
+    radius: np.ndarray
+    models: Mapping[str, object]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def active_mask(self, exclude: Iterable[str] = ()) -> np.ndarray:
+        """(F,) boolean mask of the models left after ``exclude``.
+
+        Raises
+        ------
+        UnknownModelError
+            If ``exclude`` names a model that is not in this database.
+        EmptyDatabaseError
+            If nothing is left.
+        """
+        from drake_grasp.object_models import UnknownModelError
+
+        if isinstance(exclude, str):
+            exclude = [exclude]
+        mask = np.ones(len(self.names), bool)
+        index = {n: i for i, n in enumerate(self.names)}
+        for name in exclude:
+            if name not in index:
+                raise UnknownModelError(name, self.names)
+            mask[index[name]] = False
+        if not mask.any():
+            raise EmptyDatabaseError(
+                f"no model left to recognise: all {len(self.names)} models of the database are excluded"
+                if len(self.names) else "the recognition database is empty"
+            )
+        return mask
+
+
+def load_recognition_database(
+    models: Mapping[str, object] | None = None, params: DistanceFieldParams = DistanceFieldParams(), *,
+    cache: Path | None = None, progress: bool = False,
+) -> RecognitionDatabase:
+    """Load the distance fields (building any that are missing) of ``models``.
+
+    Parameters
+    ----------
+    models : name -> ObjectModel; default: the whole database (``object_models.load_database()``).
+    params : distance-field parameters.
+    cache : distance-field cache folder override.
+    progress : show progress (worth it when fields must be built, ~1-3 s per model).
+    """
+    if models is None:
+        from drake_grasp.object_models import load_database
+
+        models = load_database()
+    if not models:
+        raise EmptyDatabaseError("the recognition database is empty: no object models were given")
+    bank, _ = load_bank(models, params, cache=cache, progress=progress)
+    names = bank.names
+    return RecognitionDatabase(
+        bank, names, np.array([bool(models[n].symmetric) for n in names]),
+        tuple(str(models[n].object_class) for n in names),
+        np.array([0.5 * max(models[n].dimensions[0], models[n].dimensions[1]) for n in names]), dict(models),
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def _default_database(root: str, stamp: int, params: DistanceFieldParams) -> RecognitionDatabase:
+    from drake_grasp.object_models import load_database
+
+    return load_recognition_database(load_database(Path(root)), params, progress=True)
+
+
+def default_database(params: DistanceFieldParams = DistanceFieldParams()) -> RecognitionDatabase:
+    """The whole model database's fields, loaded once per process (reloaded if the manifest changes)."""
+    root = paths.objects_dir().resolve()
+    try:
+        stamp = (root / "manifest.json").stat().st_mtime_ns
+    except FileNotFoundError:
+        stamp = -1
+    return _default_database(str(root), stamp, params)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Calibration: raw score -> probability of a correct detection
+
+
+#: The original implementation's curve (DESIGN.md section 5), in metres.
+ORIGINAL_TWO_GAUSSIANS = {
+    "k": 0.8, "correct_mean": 0.002335, "correct_sd": 0.000622,
+    "incorrect_mean": 0.003524, "incorrect_sd": 0.000769,
+}
+
+
+@dc.dataclass(frozen=True)
+class RecognitionCalibration:
+    """Maps raw recognition scores (m) to probabilities of a correct detection.
+
+    ``kind`` is ``"logistic"``: P(s) = k / (1 + exp((s - s0) / w)), or ``"two_gaussians"``:
+    P(s) = k p_c(s) / (p_c(s) + p_i(s)) with normal densities p_c (correct) and p_i (incorrect);
+    below the score where the latter peaks it is held at its peak, so P never increases with s.
+    """
+
+    kind: str
+    parameters: Mapping[str, float]
+    source: str = ""
+
+    def probability(self, score) -> np.ndarray:
+        """Probabilities (same shape as ``score``, in [0, 1]) for raw scores in metres."""
+        s = np.asarray(score, float)
+        p = self.parameters
+        if self.kind == "logistic":
+            z = np.clip((s - p["s0"]) / p["w"], -500.0, 500.0)
+            out = p["k"] / (1.0 + np.exp(z))
+        elif self.kind == "two_gaussians":
+            s = _clamp_two_gaussians(s, p)
+            log_c = norm.logpdf(s, p["correct_mean"], p["correct_sd"])
+            log_i = norm.logpdf(s, p["incorrect_mean"], p["incorrect_sd"])
+            out = p["k"] / (1.0 + np.exp(np.clip(log_i - log_c, -500.0, 500.0)))
+        else:
+            raise ValueError(f"unknown calibration kind {self.kind!r}")
+        return np.clip(out, 0.0, 1.0)
+
+
+def _clamp_two_gaussians(s: np.ndarray, p: Mapping[str, float]) -> np.ndarray:
+    """Scores moved to where log(p_c / p_i) is monotone decreasing (it is a quadratic in s).
+
+    d/ds log(p_c / p_i) = a s - b with a = 1/sd_i^2 - 1/sd_c^2 and b = m_i/sd_i^2 - m_c/sd_c^2: with
+    a < 0 (the usual, wider incorrect scores) the ratio peaks at s* = b / a and falls beyond it, so
+    s is held at s* below it; with a > 0 the ratio rises again beyond s* and s is held there.
+    """
+    a = 1.0 / p["incorrect_sd"] ** 2 - 1.0 / p["correct_sd"] ** 2
+    b = p["incorrect_mean"] / p["incorrect_sd"] ** 2 - p["correct_mean"] / p["correct_sd"] ** 2
+    if a < 0:
+        return np.maximum(s, b / a)
+    if a > 0:
+        return np.minimum(s, b / a)
+    return s
+
+
+FALLBACK_CALIBRATION = RecognitionCalibration(
+    "two_gaussians", ORIGINAL_TWO_GAUSSIANS, "fallback: the original implementation's two Gaussians"
+)
+
+
+def calibration_path() -> Path:
+    """``models/calibration/recognition.json`` of the model database."""
+    try:
+        root = paths.models_dir()
+    except FileNotFoundError:
+        root = Path(paths.__file__).resolve().parent.parent / "models"
+    return root / "calibration" / "recognition.json"
+
+
+@functools.lru_cache(maxsize=8)
+def _load_calibration_cached(path: str, stamp: int) -> RecognitionCalibration:
+    try:
+        data = json.loads(Path(path).read_text())
+        return RecognitionCalibration(
+            str(data["kind"]), {k: float(v) for k, v in data["parameters"].items()}, str(path)
+        )
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        warnings.warn(
+            f"recognition calibration {path} is unusable ({exc}); using the original implementation's "
+            "two Gaussians (correct 2.335 +- 0.622 mm, incorrect 3.524 +- 0.769 mm, k = 0.8)",
+            CalibrationWarning, stacklevel=3,
+        )
+        return FALLBACK_CALIBRATION
+
+
+def load_calibration(path: Path | None = None) -> RecognitionCalibration:
+    """The committed recognition calibration, or the original's curve (with a warning) without one.
+
+    Parameters
+    ----------
+    path : calibration JSON; default :func:`calibration_path`.
+    """
+    path = Path(path) if path is not None else calibration_path()
+    try:
+        stamp = path.stat().st_mtime_ns
+    except FileNotFoundError:
+        stamp = -1
+    if stamp == -1:
+        return _missing_calibration(str(path))
+    return _load_calibration_cached(str(path), stamp)
+
+
+@functools.lru_cache(maxsize=8)
+def _missing_calibration(path: str) -> RecognitionCalibration:
+    # Cached so the warning appears once per process and path, not once per cluster.
+    warnings.warn(
+        f"recognition calibration {path} not found (run `drake-grasp calibrate recognition`); using the "
+        "original implementation's two Gaussians (correct 2.335 +- 0.622 mm, incorrect 3.524 +- 0.769 mm, "
+        "k = 0.8)",
+        CalibrationWarning, stacklevel=4,
+    )
+    return FALLBACK_CALIBRATION
+
+
+# ---------------------------------------------------------------------------------------------------
+# Geometry helpers
+
+
+def table_frame(table: TablePlane | float) -> np.ndarray:
+    """X_WT (4, 4): a frame on the table plane, z along its normal, x along world x projected.
+
+    Parameters
+    ----------
+    table : the segmented table plane, or the height (m) of a level table.
+
+    The origin is the plane's point straight above (or below) the world origin, so for a level table
+    T is W shifted up to the table top and table-frame x, y are world x, y.
+    """
+    if isinstance(table, TablePlane):
+        n = np.asarray(table.normal, float)
+        n = n / np.linalg.norm(n)
+        if n[2] <= 0.5:
+            raise RecognitionError(f"table normal {n.round(3).tolist()} is not pointing up")
+        offset = float(table.offset)
+    else:
+        height = float(table)
+        if not math.isfinite(height):
+            raise RecognitionError(f"table height {height} is not finite")
+        n, offset = np.array([0.0, 0.0, 1.0]), -height
+    x = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    x /= np.linalg.norm(x)
+    X = np.eye(4)
+    X[:3, :3] = np.column_stack([x, np.cross(n, x), n])
+    X[:3, 3] = [0.0, 0.0, -offset / n[2]]
+    return X
+
+
+def _pose_in_world(X_WT: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    X_TO = np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    return X_WT @ X_TO
+
+
+def _wrap(angle):
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _validate_points(points) -> np.ndarray:
+    try:
+        p = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidPointsError(f"cluster points are not numeric: {exc}") from None
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InvalidPointsError(f"cluster points must have shape (N, 3), got {p.shape}")
+    bad = ~np.all(np.isfinite(p), axis=1)
+    if bad.any():
+        raise InvalidPointsError(
+            f"{int(bad.sum())} of {len(p)} cluster points are NaN or infinite; drop invalid pixels first "
+            "(segment_cloud does)"
+        )
+    return p
+
+
+# ---------------------------------------------------------------------------------------------------
+# The fitter
+
+
+def _model_points(q: np.ndarray, theta: np.ndarray):
+    """Points q (M, 3) in T seen from each hypothesis' model frame: p_O = Rz(-yaw) (q - t).
+
+    Returns (H, M) float32 arrays x, y, z and the (H, 1) cos, sin of the yaws (float32 halves the
+    memory traffic; 0.1 um resolution is plenty against 2 mm cells).
+    """
+    f = np.float32
+    c = np.cos(theta[:, 2]).astype(f)[:, None]
+    s = np.sin(theta[:, 2]).astype(f)[:, None]
+    q = q.astype(f, copy=False)
+    dx = q[:, 0] - theta[:, 0:1].astype(f)
+    dy = q[:, 1] - theta[:, 1:2].astype(f)
+    px = c * dx + s * dy
+    py = c * dy - s * dx
+    pz = np.broadcast_to(q[:, 2], px.shape)
+    return px, py, pz, c, s
+
+
+def _evaluate(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np.ndarray, jacobian: bool):
+    """Residuals (and Jacobians) of hypotheses.
+
+    Parameters
+    ----------
+    fid : (H,) field index of each hypothesis.
+    q : (M, 3) points in the table frame T.
+    theta : (H, 3) poses (x, y, yaw) of the model frame O in T.
+
+    Returns
+    -------
+    d : (H, M) truncated distances; J : (H, M, 3) their derivatives by (x, y, yaw), if asked.
+    """
+    px, py, pz, c, s = _model_points(q, theta)
+    d, g = bank.lookup_xyz(fid, px, py, pz, gradient=jacobian)
+    if not jacobian:
+        return d, None
+    gx, gy = g[..., 0], g[..., 1]
+    J = np.empty(d.shape + (3,))
+    J[..., 0] = gy * s - gx * c  # d p_O / dx = -Rz(-yaw) e_x
+    J[..., 1] = -(gx * s + gy * c)  # d p_O / dy = -Rz(-yaw) e_y
+    J[..., 2] = gx * py - gy * px  # d p_O / dyaw = (p_Oy, -p_Ox, 0)
+    return d, J
+
+
+def _levenberg_marquardt(
+    bank: FieldBank, fid: np.ndarray, symmetric: np.ndarray, q: np.ndarray, theta: np.ndarray,
+    iterations: int, params: RecognizerParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Minimise the sum of squared truncated distances of ``q`` over each hypothesis' pose.
+
+    Every hypothesis runs at most ``iterations`` steps; converged ones leave the active set so the
+    vectorised work shrinks as the fit settles. Points beyond the truncation have zero gradient and
+    so drop out of the normal equations: the fit is robust to stray points by construction.
+
+    Returns
+    -------
+    theta : (H, 3) fitted poses; iters : (H,) iterations used.
+    """
+    theta = theta.copy()
+    H = len(theta)
+    iters = np.zeros(H, int)
+    if H == 0 or iterations <= 0:
+        return theta, iters
+    d, J = _evaluate(bank, fid, q, theta, True)
+    cost = np.einsum("hm,hm->h", d, d)
+    lam = np.full(H, 1e-3)
+    active = np.arange(H)
+    free = np.where(symmetric, 0.0, 1.0)  # yaw is fixed for rotationally symmetric models
+    eye = np.eye(3)
+    for _ in range(iterations):
+        if active.size == 0:
+            break
+        Ja = J[active]
+        Ja[..., 2] *= free[active, None]
+        A = np.einsum("hmi,hmj->hij", Ja, Ja)
+        b = np.einsum("hmi,hm->hi", Ja, d[active])
+        diag = np.einsum("hii->hi", A)
+        # Marquardt scaling (x, y in metres, yaw in radians) plus a floor so a hypothesis whose points
+        # are all beyond the truncation (zero gradient) gets a zero step instead of a singular system.
+        M = A + (lam[active, None] * diag + 1e-12)[:, :, None] * eye
+        step = -np.linalg.solve(M, b[..., None])[..., 0]
+        step[:, 2] *= free[active]
+        shift = np.hypot(step[:, 0], step[:, 1])
+        step[:, :2] *= np.minimum(1.0, params.max_step / np.maximum(shift, 1e-12))[:, None]
+        step[:, 2] = np.clip(step[:, 2], -params.max_yaw_step, params.max_yaw_step)
+        trial = theta[active] + step
+        d_new, J_new = _evaluate(bank, fid[active], q, trial, True)
+        cost_new = np.einsum("hm,hm->h", d_new, d_new)
+        better = cost_new < cost[active]
+        iters[active] += 1
+        acc = active[better]
+        theta[acc] = trial[better]
+        d[acc], J[acc], cost[acc] = d_new[better], J_new[better], cost_new[better]
+        lam[acc] = np.maximum(lam[acc] * 0.3, 1e-7)
+        lam[active[~better]] *= 10.0
+        moved = np.hypot(step[:, 0], step[:, 1]) + 0.05 * np.abs(step[:, 2])
+        # Done: an accepted step that barely moved while lightly damped (a heavily damped step is
+        # short because of the damping, not because the fit has converged), or no descent at all.
+        done = (better & (moved < params.tolerance) & (lam[active] < 1.0)) | (lam[active] > 1e4)
+        active = active[~done]
+    theta[:, 2] = np.where(symmetric, 0.0, _wrap(theta[:, 2]))
+    return theta, iters
+
+
+def _principal_yaw(q_xy: np.ndarray) -> float:
+    """Yaw of the major principal axis of the points' footprint (a starting angle, nothing more)."""
+    centred = q_xy - q_xy.mean(axis=0)
+    w, v = np.linalg.eigh(centred.T @ centred)
+    major = v[:, np.argmax(w)]
+    return float(math.atan2(major[1], major[0]))
+
+
+def _best_per_model(fid: np.ndarray, score: np.ndarray, n_models: int) -> np.ndarray:
+    """(F,) best score per field index (inf for fields without hypotheses)."""
+    best = np.full(n_models, np.inf)
+    np.minimum.at(best, fid, score)
+    return best
+
+
+def _select(fid: np.ndarray, score: np.ndarray, symmetric: np.ndarray, n_models: int, n_keep: int,
+            margin: float, per_symmetric: int, per_other: int) -> np.ndarray:
+    """Indices (sorted) of the hypotheses that survive a pruning stage.
+
+    The ``n_keep`` best models (by their best hypothesis), plus any model within ``margin`` of the
+    best score, survive; of each surviving model, its best ``per_symmetric`` (rotationally symmetric
+    model) or ``per_other`` hypotheses do.
+    """
+    best = _best_per_model(fid, score, n_models)
+    present = np.flatnonzero(np.isfinite(best))
+    ranked = present[np.argsort(best[present], kind="stable")]
+    survivors = np.zeros(n_models, bool)
+    survivors[ranked[:n_keep]] = True
+    survivors[present[best[present] <= best[ranked[0]] + margin]] = True
+    chosen, taken = [], np.zeros(n_models, int)
+    for h in np.lexsort((score, fid)):  # by model, then by score
+        m = fid[h]
+        if survivors[m] and taken[m] < (per_symmetric if symmetric[h] else per_other):
+            taken[m] += 1
+            chosen.append(h)
+    return np.array(sorted(chosen), np.intp)
+
+
+def _shift_candidates(grid: np.ndarray, min_separation: int, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Best shift of each row of a (H, K) score profile, and a second, distinct local minimum.
+
+    Returns (k1 (H,), k2 (H,)) with k2 = -1 where there is no local minimum at least
+    ``min_separation`` steps from k1 scoring within ``margin`` of it.
+    """
+    H, K = grid.shape
+    k1 = np.argmin(grid, axis=1)
+    padded = np.pad(grid, ((0, 0), (1, 1)), constant_values=np.inf)
+    local = (grid <= padded[:, :-2]) & (grid <= padded[:, 2:]) & np.isfinite(grid)
+    far = np.abs(np.arange(K)[None, :] - k1[:, None]) >= min_separation
+    other = np.where(local & far, grid, np.inf)
+    k2 = np.argmin(other, axis=1)
+    ok = other[np.arange(H), k2] <= grid[np.arange(H), k1] + margin
+    return k1, np.where(ok, k2, -1)
+
+
+def fit_models(
+    points: np.ndarray, table: TablePlane | float, database: RecognitionDatabase, *,
+    exclude: Iterable[str] = (), params: RecognizerParams = RecognizerParams(), keep: int = 10,
+) -> dict:
+    """Fit every (non-excluded) model to a cluster; the numerical core of :func:`recognize_cluster`.
+
+    Stages (all vectorised over every hypothesis of every model):
+
+    0. search: each hypothesis (one per symmetric model, ``yaw_starts`` per other model) is placed at
+       the cluster centroid shifted away from the viewpoint by a range of fractions of the model's
+       radius (a partial view's centroid lies between the object's centre and the camera), scored
+       with nearest-cell lookups; the best shift is the start. Starting on the camera side of a
+       thin-walled model lets the fit match the visible outer wall to the inner wall of the model's
+       near side, a deep local minimum; starting from the best shift avoids it.
+    1. coarse: the ``search_models`` best models' ``search_yaws`` best starts run
+       ``coarse_iterations`` Levenberg-Marquardt iterations on ``coarse_points`` points.
+    2. fine: the ``refine_models`` best models' ``yaw_keep`` best hypotheses continue on
+       ``fine_points`` points, up to ``max_iterations`` in total.
+    3. score: the mean truncated distance over every cluster point; the best hypothesis per model.
+
+    Parameters
+    ----------
+    points : (N, 3) cluster points, world frame, finite, N >= ``params.min_cluster_points``.
+    table : the table plane (or a level table's height).
+    database : the models and their distance fields.
+    exclude : model names left out for this query.
+    params : fitter parameters.
+    keep : number of best models whose fit is refined and returned (at least).
+
+    Returns
+    -------
+    dict with ``names`` (K,) best first, ``field_index`` (K,), ``theta`` (K, 3) poses (x, y, yaw) in
+    T, ``score`` (K,) mean truncated distances over all points (m), ``iterations`` (K,), ``X_WT``
+    (4, 4), and ``search_score`` (F,) the best stage-0 score of every model (inf if excluded).
+    """
+    p_W = _validate_points(points)
+    if len(p_W) < params.min_cluster_points:
+        raise ClusterTooSmallError(
+            f"cluster has {len(p_W)} points; the recognizer needs at least {params.min_cluster_points}"
+        )
+    mask = database.active_mask(exclude)
+    X_WT = table_frame(table)
+    q_all = (p_W - X_WT[:3, 3]) @ X_WT[:3, :3]  # points in T
+    rng = np.random.default_rng(params.seed)
+    order = rng.permutation(len(q_all))
+    q_search = q_all[order[:params.search_points]]
+    q_coarse = q_all[order[:params.coarse_points]]
+    q_fine = q_all[order[:params.fine_points]]
+    bank, F = database.bank, len(database)
+
+    # Hypotheses: one per symmetric model, yaw_starts per other model.
+    models = np.flatnonzero(mask)
+    n_starts = np.where(database.symmetric[models], 1, max(1, params.yaw_starts))
+    fid = np.repeat(models, n_starts)
+    sym = database.symmetric[fid]
+    start_index = np.concatenate([np.arange(n) for n in n_starts])
+    yaw0 = np.where(sym, 0.0, _principal_yaw(q_all[:, :2]) + 2 * np.pi * start_index / max(1, params.yaw_starts))
+    centroid = q_all[:, :2].mean(axis=0)
+
+    # Stage 0: shifts along the horizontal direction from the viewpoint to the centroid.
+    p_TV = (np.asarray(params.viewpoint, float) - X_WT[:3, 3]) @ X_WT[:3, :3]
+    away = centroid - p_TV[:2]
+    away = away / max(np.linalg.norm(away), 1e-9)
+    radius = database.radius[fid]
+    lo, hi = params.search_range
+    n_shift = np.maximum(2, np.ceil((hi - lo) * radius / params.search_step).astype(int) + 1)
+    row_h = np.repeat(np.arange(len(fid)), n_shift)
+    row_k = np.concatenate([np.arange(n) for n in n_shift])
+    frac = lo + (hi - lo) * row_k / (n_shift[row_h] - 1)
+    shift = frac * radius[row_h]
+    rows = np.column_stack([centroid[0] + shift * away[0], centroid[1] + shift * away[1], yaw0[row_h]])
+    px, py, pz, _, _ = _model_points(q_search, rows)
+    s0_rows = bank.nearest_xyz(fid[row_h], px, py, pz).mean(axis=1)
+    grid = np.full((len(fid), int(n_shift.max())), np.inf)
+    grid[row_h, row_k] = s0_rows
+    # A thin-walled open container has a second minimum one wall thickness towards the camera (outer
+    # wall on inner wall, near and far): both minima go on to stage 1, where the fit tells them apart.
+    k1, k2 = _shift_candidates(grid, params.search_separation, params.search_second_margin)
+    two = np.flatnonzero(k2 >= 0)
+    hyp = np.concatenate([np.arange(len(fid)), two])
+    k_best = np.concatenate([k1, k2[two]])
+    s0 = grid[hyp, k_best]
+    shift = (lo + (hi - lo) * k_best / (n_shift[hyp] - 1)) * radius[hyp]
+    theta0 = np.column_stack([centroid[0] + shift * away[0], centroid[1] + shift * away[1], yaw0[hyp]])
+    fid, sym = fid[hyp], sym[hyp]
+    search_score = _best_per_model(fid, s0, F)
+
+    # Stage 1: coarse fit of the promising hypotheses.
+    n_keep = max(params.refine_models, keep)
+    h1 = _select(fid, s0, sym, F, max(params.search_models, n_keep), params.search_margin, 2, params.search_yaws)
+    coarse_iters = min(params.coarse_iterations, params.max_iterations)
+    theta1, it1 = _levenberg_marquardt(bank, fid[h1], sym[h1], q_coarse, theta0[h1], coarse_iters, params)
+    d1, _ = _evaluate(bank, fid[h1], q_coarse, theta1, False)
+    s1 = d1.mean(axis=1)
+
+    # Stage 2: fine fit of the best.
+    k2 = _select(fid[h1], s1, sym[h1], F, n_keep, params.refine_margin, 1, params.yaw_keep)
+    h2 = h1[k2]
+    theta2, it2 = _levenberg_marquardt(
+        bank, fid[h2], sym[h2], q_fine, theta1[k2], params.max_iterations - coarse_iters, params
+    )
+    iters = it1[k2] + it2
+
+    # Stage 3: the raw score on every point, then the best hypothesis per model.
+    d2, _ = _evaluate(bank, fid[h2], q_all, theta2, False)
+    s2 = d2.mean(axis=1)
+    best_h: dict[int, int] = {}
+    for j in np.argsort(s2, kind="stable"):
+        best_h.setdefault(int(fid[h2][j]), int(j))
+    js = np.array(sorted(best_h.values(), key=lambda j: (s2[j], database.names[fid[h2][j]])), np.intp)
+    return {
+        "names": [database.names[i] for i in fid[h2][js]],
+        "field_index": fid[h2][js],
+        "theta": theta2[js],
+        "score": s2[js],
+        "iterations": iters[js],
+        "X_WT": X_WT,
+        "search_score": search_score,
+    }
+
+
+def recognize_cluster(
+    cluster: Cluster | np.ndarray, table: TablePlane | float, database: RecognitionDatabase | None = None, *,
+    exclude: Iterable[str] = (), top: int = 10, params: RecognizerParams = RecognizerParams(),
+    calibration: RecognitionCalibration | None = None,
+) -> list[Detection]:
+    """Recognise one cluster: the best ``top`` models at their fitted poses, best first.
+
+    Parameters
+    ----------
+    cluster : a segmented Cluster, or its (N, 3) world-frame points.
+    table : the table plane the object stands on (``SegmentationResult.table``), or a level table's
+        height (m).
+    database : models to match; default :func:`default_database` (the whole model database).
+    exclude : model names to leave out for this query (the novel-object condition).
+    top : number of detections returned (fewer if fewer models are left).
+    params : fitter parameters.
+    calibration : score -> probability; default :func:`load_calibration`.
+
+    Returns
+    -------
+    list of Detection sorted by increasing score (best first).
+
+    Raises
+    ------
+    InvalidPointsError
+        Points of the wrong shape, or NaN / infinite values.
+    ClusterTooSmallError
+        Fewer than ``params.min_cluster_points`` points.
+    UnknownModelError
+        ``exclude`` names a model that is not in the database (a KeyError).
+    EmptyDatabaseError
+        Nothing left after ``exclude``.
+    """
+    points = cluster.points if isinstance(cluster, Cluster) else cluster
+    if top < 1:
+        raise ValueError(f"top must be at least 1, got {top}")
+    database = database if database is not None else default_database(params.field)
+    calibration = calibration if calibration is not None else load_calibration()
+    fit = fit_models(points, table, database, exclude=exclude, params=params, keep=top)
+    probs = calibration.probability(fit["score"])
+    out = []
+    for name, fi, (x, y, yaw), score, p, it in zip(
+        fit["names"], fit["field_index"], fit["theta"], fit["score"], probs, fit["iterations"]
+    ):
+        X_WO = _pose_in_world(fit["X_WT"], x, y, yaw)
+        yaw_W = float(math.atan2(X_WO[1, 0], X_WO[0, 0]))
+        out.append(Detection(
+            name, database.object_class[fi], X_WO, float(X_WO[0, 3]), float(X_WO[1, 3]), yaw_W,
+            float(score), float(p), int(it),
+        ))
+    return out
+
+
+def recognize_segmentation(
+    segmentation: SegmentationResult, database: RecognitionDatabase | None = None, *, cluster_index: int = 0,
+    exclude: Iterable[str] = (), top: int = 10, params: RecognizerParams = RecognizerParams(),
+    calibration: RecognitionCalibration | None = None,
+) -> RecognitionResult:
+    """Recognise one cluster of a segmentation (default the largest); never raises for bad clouds.
+
+    A segmentation without clusters, or a cluster the recognizer rejects, gives a result without
+    detections and with the ``reason``. Configuration errors (unknown or all-excluding ``exclude``)
+    still raise.
+    """
+    if not segmentation.clusters or segmentation.table is None:
+        return RecognitionResult((), -1, f"no cluster to recognise ({segmentation.reason or 'no table'})")
+    if not 0 <= cluster_index < len(segmentation.clusters):
+        return RecognitionResult(
+            (), -1, f"cluster {cluster_index} requested, segmentation has {len(segmentation.clusters)}"
+        )
+    try:
+        dets = recognize_cluster(
+            segmentation.clusters[cluster_index], segmentation.table, database, exclude=exclude, top=top,
+            params=params, calibration=calibration,
+        )
+    except (InvalidPointsError, ClusterTooSmallError) as exc:
+        return RecognitionResult((), cluster_index, str(exc))
+    return RecognitionResult(tuple(dets), cluster_index, "")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Drake system
+
+
+class ObjectRecognizer(LeafSystem):
+    """Recognises the segmented object against the model database.
+
+    .. pydrake_system::
+
+        name: ObjectRecognizer
+        input_ports:
+        - segmentation
+        output_ports:
+        - detections
+
+    ``segmentation`` is a :class:`~drake_grasp.segmentation.SegmentationResult`; ``detections`` a
+    :class:`RecognitionResult` (abstract values) for the cluster ``cluster_index`` (default 0, the
+    largest). The database is loaded, and ``exclude`` checked, when the system is built.
+    """
+
+    def __init__(
+        self, database: RecognitionDatabase | None = None, *, exclude: Iterable[str] = (), top: int = 10,
+        params: RecognizerParams = RecognizerParams(), calibration: RecognitionCalibration | None = None,
+        cluster_index: int = 0,
+    ):
+        super().__init__()
+        self._database = database if database is not None else default_database(params.field)
+        self._exclude = tuple([exclude] if isinstance(exclude, str) else exclude)
+        self._database.active_mask(self._exclude)  # fail now, not at the first evaluation
+        self._top = int(top)
+        self._params = params
+        self._calibration = calibration if calibration is not None else load_calibration()
+        self._cluster_index = int(cluster_index)
+        self.segmentation_input_port = self.DeclareAbstractInputPort(
+            "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected"))
+        )
+        self.detections_output_port = self.DeclareAbstractOutputPort(
+            "detections", lambda: AbstractValue.Make(RecognitionResult((), -1, "not evaluated")),
+            self._calc_detections,
+        )
+
+    @property
+    def database(self) -> RecognitionDatabase:
+        return self._database
+
+    def _calc_detections(self, context, output):
+        segmentation = self.segmentation_input_port.Eval(context)
+        output.set_value(recognize_segmentation(
+            segmentation, self._database, cluster_index=self._cluster_index, exclude=self._exclude,
+            top=self._top, params=self._params, calibration=self._calibration,
+        ))
+
+
+
+# ---------------------------------------------------------------------------------------------------
+# Meshcat
+
+
+#: Ghost colours by rank (best first): green, orange, red, then blue.
+GHOST_COLOURS = ((0.10, 0.75, 0.25), (1.00, 0.55, 0.05), (0.85, 0.15, 0.15), (0.20, 0.40, 0.85))
+
+
+def draw_detections(meshcat, detections: Sequence[Detection], top: int = 3, *, prefix: str = "detections",
+                    database: RecognitionDatabase | None = None, alpha: float = 0.3) -> None:
+    """Show the best ``top`` detections as translucent ghosts of their models at the fitted poses.
+
+    Parameters
+    ----------
+    meshcat : a pydrake Meshcat.
+    detections : from :func:`recognize_cluster` (best first).
+    top : how many to draw.
+    prefix : Meshcat path; earlier ghosts under it are deleted.
+    database : where to find each model's mesh (default: the object model database).
+    alpha : opacity.
+    """
+    from pydrake.geometry import Mesh, Rgba
+    from pydrake.math import RigidTransform
+
+    meshcat.Delete(prefix)
+    for rank, det in enumerate(detections[:top]):
+        if database is not None and det.model in database.models:
+            model = database.models[det.model]
+        else:
+            from drake_grasp.object_models import get_model
+
+            model = get_model(det.model)
+        colour = GHOST_COLOURS[min(rank, len(GHOST_COLOURS) - 1)]
+        path = f"{prefix}/{rank}_{det.model}"
+        meshcat.SetObject(path, Mesh(str(model.mesh_path)), Rgba(*colour, alpha))
+        meshcat.SetTransform(path, RigidTransform(det.X_WO))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Report for the command line
+
+
+def _read_cloud_file(path: Path) -> np.ndarray:
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"point cloud file not found: {path}")
+    cloud = o3d.io.read_point_cloud(str(path))
+    points = np.asarray(cloud.points, float)
+    if len(points) == 0:
+        raise InvalidPointsError(f"{path}: no points read (is it a PLY/PCD point cloud?)")
+    return points
+
+
+def _nearest_cluster(segmentation: SegmentationResult, p_WO: np.ndarray | None) -> int:
+    if p_WO is None or len(segmentation.clusters) == 1:
+        return 0
+    offsets = [np.hypot(*(c.X_WB[:2, 3] - p_WO[:2])) for c in segmentation.clusters]
+    return int(np.argmin(offsets))
+
+
+def recognize_report(
+    scenario_or_points, *, exclude: Iterable[str] = (), exclude_self: bool = False, top: int = 10,
+    seed: int | None = 0, true_model: str | None = None, meshcat=None, draw_top: int = 3,
+    database: RecognitionDatabase | None = None, params: RecognizerParams | None = None,
+) -> dict:
+    """Recognise the object of a scenario or a cloud and return the JSON report.
+
+    Parameters
+    ----------
+    scenario_or_points : a :class:`~drake_grasp.scenario.Scenario` (rendered with the head camera and
+        segmented; its first object is the one recognised), an (N, 3) world-frame cloud, or the path
+        of a PLY/PCD cloud file (both segmented with the default segmenter).
+    exclude : model names left out of the database for this query.
+    exclude_self : also leave out the true model (the novel-object condition); needs the true model
+        (a scenario's database object, or ``true_model``); ignored for a user mesh.
+    top : number of detections reported.
+    seed : seeds the recognizer's point subsets and, for a scenario, the stereo noise (overriding
+        ``scenario.seed``); ``None`` keeps ``scenario.seed`` for both. Same seed, same report.
+    true_model : the true model's name for a cloud (a scenario knows its own).
+    meshcat : if given, the scene (for a scenario), the segmented cloud and the best ``draw_top``
+        detections (as ghosts) are shown in it.
+    database, params : recognizer database and parameters (defaults: the whole database).
+
+    Returns
+    -------
+    dict with ``detections`` (each ``model``, ``object_class``, ``pose`` {x, y, z, yaw}, ``score`` (m),
+    ``probability``), ``true_model`` and ``true_pose`` (or None), ``true_rank`` (1-based rank of the
+    true model among the detections, or None), ``excluded``, ``cluster`` (points, centroid),
+    ``calibration`` (its source) and ``timings`` {recognize_s, render_s, segment_s}.
+
+    Raises
+    ------
+    NoClusterError
+        Segmentation found no object.
+    InvalidPointsError, ClusterTooSmallError, UnknownModelError, EmptyDatabaseError
+        As :func:`recognize_cluster`.
+    FileNotFoundError
+        A cloud file that does not exist.
+    """
+    from drake_grasp.scenario import Scenario
+    from drake_grasp.segmentation import segment_cloud
+
+    params = params if params is not None else RecognizerParams()
+    timings = {"render_s": None, "segment_s": None, "recognize_s": None}
+    true_pose = None
+    user_mesh = False
+    scene = None
+    if isinstance(scenario_or_points, Scenario):
+        from drake_grasp.scene import build_scene, observe
+
+        scenario = dc.replace(scenario_or_points)
+        if seed is not None:
+            scenario.seed = int(seed)
+        else:
+            seed = int(scenario.seed)
+        scene = build_scene(scenario, meshcat=meshcat)
+        obs, simulator = observe(scene)
+        if meshcat is not None:
+            scene.diagram.ForcedPublish(simulator.get_context())
+        points, segmentation = obs.points, obs.segmentation
+        timings["render_s"], timings["segment_s"] = round(obs.render_s, 4), round(obs.segment_s, 4)
+        placed = scene.objects[0]
+        user_mesh = not scenario.objects[0].model
+        true_model = true_model or placed.model.name
+        X = obs.true_poses[0]
+        yaw = float(math.atan2(X.rotation().matrix()[1, 0], X.rotation().matrix()[0, 0]))
+        p = X.translation()
+        true_pose = {"x": round(float(p[0]), 6), "y": round(float(p[1]), 6), "z": round(float(p[2]), 6),
+                     "yaw": round(yaw, 6)}
+    else:
+        if isinstance(scenario_or_points, (str, Path)):
+            points = _read_cloud_file(Path(scenario_or_points))
+        else:
+            points = np.asarray(scenario_or_points, float)
+            if points.ndim != 2 or points.shape[1] != 3:
+                raise InvalidPointsError(f"cloud must have shape (N, 3), got {points.shape}")
+        seed = 0 if seed is None else int(seed)
+        start = time.perf_counter()
+        segmentation = segment_cloud(points)
+        timings["segment_s"] = round(time.perf_counter() - start, 4)
+        points = points[np.all(np.isfinite(points), axis=1)]
+    params = dc.replace(params, seed=int(seed))
+
+    if not segmentation.clusters:
+        raise NoClusterError(f"no object cluster to recognise: {segmentation.reason or 'segmentation failed'}")
+    database = database if database is not None else default_database(params.field)
+    excluded = [exclude] if isinstance(exclude, str) else list(exclude)
+    if exclude_self:
+        if user_mesh:
+            pass  # the user's mesh is not in the database: nothing to leave out
+        elif true_model is None:
+            raise RecognitionError("exclude_self needs the true model (a scenario object or true_model=...)")
+        elif true_model not in excluded:
+            excluded.append(true_model)
+    p_WO = None if true_pose is None else np.array([true_pose["x"], true_pose["y"]])
+    index = _nearest_cluster(segmentation, p_WO)
+    cluster = segmentation.clusters[index]
+    calibration = load_calibration()
+    start = time.perf_counter()
+    detections = recognize_cluster(
+        cluster, segmentation.table, database, exclude=excluded, top=top, params=params, calibration=calibration,
+    )
+    timings["recognize_s"] = round(time.perf_counter() - start, 4)
+    if meshcat is not None:
+        from drake_grasp.visualization import draw_segmentation
+
+        draw_segmentation(meshcat, points, segmentation)
+        draw_detections(meshcat, detections, draw_top, database=database)
+    names = [d.model for d in detections]
+    return {
+        "detections": [d.to_dict() for d in detections],
+        "true_model": true_model,
+        "true_pose": true_pose,
+        "true_rank": names.index(true_model) + 1 if true_model in names else None,
+        "excluded": excluded,
+        "cluster": {"index": index, "n_points": cluster.n_points,
+                    "centroid": [round(float(v), 6) for v in cluster.centroid]},
+        "n_models": int(database.active_mask(excluded).sum()),
+        "calibration": calibration.source,
+        "seed": seed,
+        "timings": timings,
+    }
