@@ -332,6 +332,17 @@ class PlanningScene:
         self.q_upper = plant.GetPositionUpperLimits()[self._q_index]
         self._continuous = np.array([n in pr2_model.CONTINUOUS_JOINTS for n in pr2_model.ARM_JOINTS])
 
+        # Arm geometry for the quick reach test: the shoulder lift joint circles the pan axis; the
+        # wrist is at most the straight arm's length from it.
+        ctx = self.set_q("full", np.zeros(7), pr2_model.DEFAULT_OPEN)
+        where = {n: plant.GetFrameByName(n, self.pr2.instance).CalcPoseInWorld(ctx).translation()
+                 for n in ("r_shoulder_pan_link", "r_shoulder_lift_link", "r_wrist_flex_link")}
+        self.p_W_pan = where["r_shoulder_pan_link"]
+        self.lift_radius = float(np.linalg.norm(where["r_shoulder_lift_link"] - self.p_W_pan))
+        self.arm_length = float(np.linalg.norm(where["r_wrist_flex_link"] - where["r_shoulder_lift_link"]))
+        pan = self.pr2.joint(pr2_model.ARM_JOINTS[0])
+        self.pan_range = (pan.position_lower_limits()[0], pan.position_upper_limits()[0])
+
     # -- configuration helpers --
 
     def plant_context(self, mode: str = "full") -> Context:
@@ -381,6 +392,17 @@ class PlanningScene:
         lo = np.where(self._continuous, -np.pi, self.q_lower)
         hi = np.where(self._continuous, np.pi, self.q_upper)
         return rng.uniform(lo, hi, size=(n, 7))
+
+    def reach_excess(self, X_WG: np.ndarray) -> float:
+        """How far (m) the wrist of a grasp lies beyond the arm's reach (<= 0: maybe reachable).
+
+        A necessary condition only: the wrist (0.18 m behind G) must be within the straight arm's
+        length of the shoulder lift joint for some pan angle within the limits.
+        """
+        p_W_wrist = X_WG[:3, 3] - pr2_model.TOOL_OFFSET * X_WG[:3, 0]
+        theta = np.linspace(*self.pan_range, 181)
+        p_lift = self.p_W_pan + self.lift_radius * np.stack([np.cos(theta), np.sin(theta), 0 * theta], axis=1)
+        return float(np.min(np.linalg.norm(p_lift - p_W_wrist, axis=1)) - self.arm_length)
 
     # -- inverse kinematics --
 
@@ -507,7 +529,8 @@ def _plan_one(scene: PlanningScene, X_WG: np.ndarray, width: float, q_start: np.
     X_lift = offset_pose(X_WG, d_W=(0.0, 0.0, p.lift_height))
     X_side = offset_pose(X_lift, d_W=np.asarray(p.side_direction, float) * p.side_distance)
 
-    best = _Failure(REASON_OUT_OF_REACH, 0)
+    best = _Failure(f"{REASON_OUT_OF_REACH}: no arm configuration puts the gripper there "
+                    f"(IK from {len(seeds)} seeds)", 0)
 
     def fail(reason, stage):
         nonlocal best
@@ -632,6 +655,10 @@ def plan_grasp(
     if width > pr2_model.MAX_OPENING:
         return GraspPlan(False, f"{REASON_TOO_WIDE} ({width:.3f} > {pr2_model.MAX_OPENING:.3f} m)",
                          X_WG, width=width, ik_s=time.perf_counter() - start)
+    excess = scene.reach_excess(X_WG)
+    if excess > 0:
+        return GraspPlan(False, f"{REASON_OUT_OF_REACH}: the wrist would be {excess:.2f} m beyond the arm's "
+                         f"{scene.arm_length:.2f} m", X_WG, width=width, ik_s=time.perf_counter() - start)
     rng = np.random.default_rng(seed)
     seeds = np.vstack([NOMINAL_SEEDS, scene.random_seeds(rng, scene.params.num_random_seeds)])
     plans, best = [], None

@@ -57,7 +57,8 @@ def test_side_grasp_at_the_middle_of_a_can_lifts_it(lifted):
     assert r["success"], r
     assert r["reason"] == ""
     assert r["tried"] == 2 and r["executed_index"] == 1
-    assert r["ik_failures"] == [{"index": 0, "reason": "out of reach"}]
+    assert [f["index"] for f in r["ik_failures"]] == [0]
+    assert r["ik_failures"][0]["reason"].startswith("out of reach")
     assert r["held"] and not r["collision"]
     # Lifted by the planned 12 cm (at least 10), carried 25 cm to the side (at least 20), upright.
     assert r["lift_height"] >= 0.10
@@ -164,3 +165,38 @@ def test_parse_and_load_grasps(tmp_path):
     GraspSet(X, w, confidence=[0.1, 0.9], source="test").save(tmp_path / "set.npz")
     X2, w2, c2 = load_grasps(tmp_path / "set.npz")
     np.testing.assert_allclose(c2, [0.1, 0.9])
+
+
+def _database_available() -> bool:
+    try:
+        from drake_grasp.object_models import get_model
+
+        return get_model("can_soup").sdf_path.is_file() and get_model("box_large").sdf_path.is_file()
+    except Exception:
+        return False
+
+
+@pytest.mark.skipif(not _database_available(), reason="object database not generated")
+def test_database_soup_can_is_lifted():
+    from drake_grasp.object_models import get_model
+
+    can = get_model("can_soup")
+    height, width = can.dimensions[2], can.max_horizontal_width
+    sc = Scenario(objects=[ObjectPlacement(model="can_soup", x=X_OBJ, y=Y_OBJ, yaw=0.3)])
+    r = execute_grasps(sc, side_grasp([X_OBJ, Y_OBJ, TABLE_Z + height / 2]), width, seed=1)
+    assert r["object"] == "can_soup"
+    assert r["success"], r
+    assert r["true_pose"]["yaw"] == pytest.approx(0.3, abs=0.01)
+
+
+@pytest.mark.skipif(not _database_available(), reason="object database not generated")
+def test_database_large_box_is_not_grasped():
+    from drake_grasp.object_models import get_model
+
+    box = get_model("box_large")  # 15 x 12 x 10 cm: no way across fits the 9 cm opening
+    sc = Scenario(objects=[ObjectPlacement(model="box_large", x=X_OBJ, y=Y_OBJ)])
+    centre = [X_OBJ, Y_OBJ, TABLE_Z + box.dimensions[2] / 2]
+    X = np.stack([side_grasp(centre), side_grasp(centre, yaw=np.pi / 2), top_grasp([X_OBJ, Y_OBJ, TABLE_Z + 0.08])])
+    r = execute_grasps(sc, X, [box.dimensions[1], box.dimensions[0], box.min_horizontal_width], seed=1)
+    assert not r["success"] and r["reason"] == "no feasible grasp" and r["tried"] == 3
+    assert all(f["reason"].startswith("wider than the gripper opening") for f in r["ik_failures"])

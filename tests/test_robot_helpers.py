@@ -17,7 +17,7 @@ X_OBJ, Y_OBJ, TABLE_Z = 0.65, 0.0, 0.72
 def write_object_sdf(directory: Path, name: str, mesh: trimesh.Trimesh, mass: float) -> Path:
     """A one-link object like the database's: OBJ mesh visual and rigid-hydroelastic collision."""
     directory.mkdir(parents=True, exist_ok=True)
-    mesh.export(directory / f"{name}.obj")
+    mesh.export(directory / f"{name}.obj", include_normals=True)  # VTK rendering needs normals
     inertia = mesh.moment_inertia * (mass / mesh.volume)
     c = mesh.center_mass
     sdf = directory / f"{name}.sdf"

@@ -118,7 +118,7 @@ def test_unreachable_grasp_fails_with_a_reason(can_scene, name):
     assert word in plan.reason
     assert plan.segments == {}
     if word == "reach":
-        assert plan.reason == REASON_OUT_OF_REACH
+        assert plan.reason.startswith(REASON_OUT_OF_REACH)
 
 
 def test_grasp_wider_than_the_opening_is_infeasible(box_scene):
@@ -137,7 +137,8 @@ def test_first_feasible_goes_down_the_ranking(can_scene):
     result = first_feasible(can_scene, X, np.full(3, CAN_WIDTH), confidence=[0.9, 0.5, 0.7])
     assert result.index == 2  # behind (0.9) fails, top (0.7) is next
     assert result.tried == 2
-    assert result.failures == [(0, REASON_OUT_OF_REACH)]
+    assert [i for i, _ in result.failures] == [0]
+    assert result.failures[0][1].startswith(REASON_OUT_OF_REACH)
     assert result.plan.feasible
     none = first_feasible(can_scene, X[:1], [CAN_WIDTH])
     assert none.plan is None and none.index == -1 and none.tried == 1
@@ -158,6 +159,20 @@ def test_same_seed_same_plan_from_random_seeds_only(can_scene, monkeypatch):
     rng = np.random.default_rng
     np.testing.assert_array_equal(can_scene.random_seeds(rng(3), 4), can_scene.random_seeds(rng(3), 4))
     assert not np.allclose(can_scene.random_seeds(rng(3), 4), can_scene.random_seeds(rng(4), 4))
+
+
+def test_reach_test_is_conservative(can_scene):
+    # Far beyond the arm: rejected before any IK, with the distance in the reason.
+    far = UNREACHABLE["beyond_reach"][0]
+    assert can_scene.reach_excess(far) > 0.2
+    assert "beyond the arm" in plan_grasp(can_scene, far, CAN_WIDTH).reason
+    # Every reachable grasp passes it.
+    for X, _ in REACHABLE.values():
+        assert can_scene.reach_excess(X) <= 0
+    # Behind the robot the wrist is within the arm's length but the pan limits keep it away: IK says so.
+    behind = UNREACHABLE["behind_the_robot"][0]
+    assert can_scene.reach_excess(behind) <= 0
+    assert "no arm configuration" in plan_grasp(can_scene, behind, CAN_WIDTH).reason
 
 
 def test_twin_is_a_half_turn_about_the_approach_axis():

@@ -220,3 +220,37 @@ def test_gripper_squeezes_with_the_configured_force(grip_force):
     assert len(squeeze) == 2  # one compliant patch per pad
     for f in squeeze:
         assert f == pytest.approx(grip_force, rel=0.1)
+
+
+def test_home_arm_is_out_of_the_head_cameras_view():
+    from drake_grasp.scenario import Scenario, camera_pose
+
+    scenario = Scenario()
+    builder, plant, scene_graph, pr2 = make_plant(scenario.torso_height)
+    plant.Finalize()
+    ctx = plant.CreateDefaultContext()  # the default configuration is home
+    np.testing.assert_allclose(pr2.arm_configuration(ctx), robot.HOME_Q_ARM)
+    X_CW = np.linalg.inv(camera_pose(scenario))
+    cam = scenario.camera
+    inspector = scene_graph.model_inspector()
+    arm_bodies = {plant.GetBodyByName(n, pr2.instance).index() for n in
+                  ("r_upper_arm_roll_link", "r_elbow_flex_link", "r_forearm_roll_link", "r_wrist_flex_link",
+                   "r_gripper_palm_link", "r_gripper_l_finger_link", "r_gripper_r_finger_link")}
+    checked = 0
+    for gid in inspector.GetAllGeometryIds(Role.kIllustration):
+        body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
+        if body.index() not in arm_bodies:
+            continue
+        shape = inspector.GetShape(gid)
+        half = (np.array([shape.width(), shape.depth(), shape.height()]) / 2 if isinstance(shape, Box)
+                else np.array([shape.radius(), shape.radius(), shape.length() / 2]))
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+        X_WS = plant.EvalBodyPoseInWorld(ctx, body).multiply(inspector.GetPoseInFrame(gid))
+        p_C = (X_CW @ np.vstack([X_WS.multiply(corners.T), np.ones(8)]))[:3].T
+        in_front = p_C[:, 2] > 0
+        u = cam.focal_length_px * p_C[in_front, 0] / p_C[in_front, 2] + cam.width / 2
+        v = cam.focal_length_px * p_C[in_front, 1] / p_C[in_front, 2] + cam.height / 2
+        # No corner projects into the image (conservative enough for these small convex shapes).
+        assert not np.any((u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)), inspector.GetName(gid)
+        checked += 1
+    assert checked >= 7

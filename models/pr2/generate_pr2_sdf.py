@@ -193,10 +193,12 @@ def arm_links() -> list[str]:
     links = []
     # Torso: a column below and behind the shoulders (the shoulders hang on its sides), and a head
     # housing behind the head camera (visual only: the camera sits at its front face).
-    torso = box_from_ranges("torso", (-0.25, 0.0), (-0.1, 0.1), (-0.55, 0.15), WHITE)
+    # The column reaches down into the base at every torso height (the lift telescopes).
+    torso = box_from_ranges("torso", (-0.25, 0.0), (-0.1, 0.1), (-0.8, 0.15), WHITE)
+    neck = box_from_ranges("neck", (-0.06, 0.0), (-0.03, 0.03), (0.15, 0.42), GREY, collide=False)
     head = box_from_ranges("head", (-0.1, 0.1), (-0.15, 0.15), (0.42, 0.57), GREY, collide=False)
-    links.append(link_sdf("torso_lift_link", 20.0, (-0.125, 0, -0.2),
-                          box_inertia(20.0, 0.25, 0.2, 0.7), [torso, head]))
+    links.append(link_sdf("torso_lift_link", 20.0, (-0.125, 0, -0.325),
+                          box_inertia(20.0, 0.25, 0.2, 0.95), [torso, neck, head]))
 
     # Positions of each link frame in the q = 0 pose, accumulated along the chain, so the SDF can
     # state link poses relative to the model frame (= torso_lift_link).
