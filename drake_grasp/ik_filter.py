@@ -46,13 +46,12 @@ from pydrake.geometry import (
     GeometrySet,
     Mesh,
     Role,
-    SceneGraph,
     Sphere,
 )
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.inverse_kinematics import InverseKinematics
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.solvers import SnoptSolver
 from pydrake.systems.framework import Context, DiagramBuilder, LeafSystem
 

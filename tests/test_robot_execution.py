@@ -5,6 +5,7 @@ Each execution simulates about 7-8 s (settle, transit, approach, close, lift, mo
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -65,6 +66,7 @@ def test_side_grasp_at_the_middle_of_a_can_lifts_it(lifted):
     assert r["final_pose"]["y"] - r["true_pose"]["y"] <= -0.20
     assert r["final_opening"] == pytest.approx(CAN_WIDTH, abs=0.004)
     assert r["true_pose"]["z"] == pytest.approx(TABLE_Z, abs=0.002)
+    json.dumps(r)  # JSON-ready as returned
     t = r["timings"]
     assert t["sim_time_s"] >= r["phase_start"]["end"] - 1e-6
     assert r["phase_start"]["end"] - r["phase_start"]["hold"] >= 1.0

@@ -16,7 +16,6 @@ from drake_grasp.ik_filter import (
     REASON_OUT_OF_REACH,
     REASON_TOO_WIDE,
     IkFeasibilityFilter,
-    IkParams,
     PlanningScene,
     first_feasible,
     grasp_arrays,

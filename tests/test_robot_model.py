@@ -8,7 +8,6 @@ import math
 import numpy as np
 import pytest
 from pydrake.geometry import Box, Role
-from pydrake.math import RigidTransform
 from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction, MultibodyPlantConfig
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
