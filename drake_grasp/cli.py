@@ -63,7 +63,8 @@ def cmd_models(args) -> int:
 def _scenario_from_args(args):
     from drake_grasp.scenario import ObjectPlacement, load_scenario
 
-    scenario = load_scenario(args.scenario) if args.scenario else load_scenario()
+    scenario_file = getattr(args, "scenario", None)
+    scenario = load_scenario(scenario_file) if scenario_file else load_scenario()
     if args.object or args.object_mesh:
         if args.object_mesh and not Path(args.object_mesh).is_file():
             raise CliError(f"mesh file not found: {args.object_mesh}")
@@ -155,6 +156,32 @@ def cmd_scene(args) -> int:
          + (f" ({report['reason']})" if report["reason"] else ""))
     _finish_meshcat(meshcat, args.html)
     return 0
+
+
+# --- execute -----------------------------------------------------------------------------------
+
+
+def cmd_execute(args) -> int:
+    from drake_grasp.execution import execute_grasps, load_grasps, parse_grasp
+    from drake_grasp.reports import write_json
+
+    scenario = _scenario_from_args(args)
+    if args.grasps:
+        if not Path(args.grasps).is_file():
+            raise CliError(f"grasp file not found: {args.grasps}")
+        X_WG, widths, confidence = load_grasps(args.grasps)
+    else:
+        X, width = parse_grasp(args.grasp)
+        X_WG, widths, confidence = X[None], [width], None
+    meshcat = _start_meshcat(args.meshcat)
+    report = execute_grasps(scenario, X_WG, widths, confidence=confidence,
+                            seed=0 if args.seed is None else args.seed, meshcat=meshcat)
+    print(write_json(report, args.json))
+    _log(f"{report['object']}: {'success' if report['success'] else 'failure'} ({report['reason']}), "
+         f"tried {report['tried']}, executed index {report['executed_index']}, "
+         f"lift {report['lift_height']:.3f} m")
+    _finish_meshcat(meshcat, args.html)
+    return 0 if report["success"] else 1
 
 
 # --- bench -------------------------------------------------------------------------------------
@@ -250,6 +277,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png", help="write a top/side view of the segmentation")
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
     p.set_defaults(func=cmd_scene)
+
+    p = sub.add_parser("execute", help="execute world-frame grasps with the simulated PR2")
+    _add_object_options(p, required=True)
+    grasps = p.add_mutually_exclusive_group(required=True)
+    grasps.add_argument("--grasps", metavar="FILE.npz", help="a saved GraspSet (or npz with X, width)")
+    grasps.add_argument("--grasp", metavar='"x y z qw qx qy qz width"', help="one grasp frame X_WG")
+    p.add_argument("--seed", type=int, help="IK seed (default 0); the same seed, the same outcome")
+    p.add_argument("--meshcat", action="store_true", help="show the execution and record it")
+    p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save the recording as a page")
+    p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
+    p.set_defaults(func=cmd_execute)
 
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["core", "scene"],

@@ -90,3 +90,27 @@ def test_object_off_the_table(capsys):
 def test_scene_needs_an_object(capsys):
     assert main(["scene"]) == 2
     assert "--object" in capsys.readouterr().err
+
+
+def test_execute_one_side_grasp(tmp_path, capsys):
+    out = tmp_path / "exec.json"
+    # A side grasp at mid-height of the soup can, approaching along +x, fingers closing along y.
+    status = main(["execute", "--object", "can_soup", "--grasp", "0.65 0 0.77 1 0 0 0 0.07",
+                   "--json", str(out)])
+    report = json.loads(out.read_text())
+    assert status == 0, report["reason"]
+    assert report["success"] and report["executed_index"] == 0 and report["tried"] == 1
+    assert report["lift_height"] >= 0.05
+    assert {"ik_s", "execute_s", "sim_time_s"} <= set(report["timings"])
+    assert {"object", "true_pose", "table_height", "ik_failures", "reason"} <= set(report)
+
+
+@pytest.mark.parametrize("grasp", ["1 2 3", "0.65 0 0.77 0 0 0 0 0.07", "0.65 0 nan 1 0 0 0 0.07"])
+def test_execute_rejects_malformed_grasps(grasp, capsys):
+    assert main(["execute", "--object", "can_soup", "--grasp", grasp]) == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def test_execute_missing_grasp_file(tmp_path, capsys):
+    assert main(["execute", "--object", "can_soup", "--grasps", str(tmp_path / "none.npz")]) == 2
+    assert "grasp file not found" in capsys.readouterr().err
