@@ -208,6 +208,15 @@ def cmd_bench(args) -> int:
         if args.json:
             write_json(result, args.json)
         return 0
+    if args.what == "execute":
+        from drake_grasp.bench_execution import print_summary, run_execution_benchmark
+        from drake_grasp.object_models import test_set
+
+        result = run_execution_benchmark(args.objects or test_set(), seed=args.seed)
+        print_summary(result["summary"])
+        if args.json:
+            write_json(result, args.json)
+        return 0
     raise CliError(f"unknown benchmark {args.what!r}")
 
 
@@ -290,10 +299,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_execute)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["core", "scene"],
-                   help="core: regression speed; scene: render and segment the test objects")
+    p.add_argument("what", choices=["core", "scene", "execute"],
+                   help="core: regression speed; scene: render and segment the test objects; "
+                        "execute: a simple grasp of each test object with the PR2 in physics")
     p.add_argument("--poses", type=int, default=3, help="scene: random poses per object (default 3)")
-    p.add_argument("--objects", nargs="+", metavar="NAME", help="scene: models (default: the test set)")
+    p.add_argument("--objects", nargs="+", metavar="NAME", help="scene, execute: models (default: the test set)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.set_defaults(func=cmd_bench)
