@@ -32,7 +32,6 @@ import hashlib
 import json
 import os
 import tempfile
-import zipfile
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
@@ -44,7 +43,7 @@ from scipy.spatial import cKDTree
 from drake_grasp import paths
 
 #: Bump when the way fields are computed or stored changes: old cache files are then ignored.
-FIELD_FORMAT_VERSION = 1
+FIELD_FORMAT_VERSION = 2
 CACHE_SUBDIR = "distance_fields"
 _QMAX = 255  # uint8 quantisation: value q means q / 255 * truncation
 
@@ -175,29 +174,42 @@ def build_distance_field(
     axes = [origin[i] + h * np.arange(shape[i]) for i in range(3)]
 
     points, face_ids = _surface_candidates(mesh, params)
-    # Far field: Euclidean distance transform from the cells holding surface points (error below
-    # one cell diagonal, irrelevant far from the surface where only the pull direction matters).
-    cells = np.clip(np.round((points - origin) / h).astype(int), 0, shape - 1)
+    # Far field: a Euclidean distance transform finds, for every cell, the nearest cell holding a
+    # surface point; the distance is then taken to that cell's point itself (error well below a cell,
+    # and only where the pull towards the surface matters, not the score's fine detail).
+    cells = np.clip(np.round((points - origin) / h).astype(np.intp), 0, shape - 1)
     occupied = np.ones(shape, bool)
     occupied[cells[:, 0], cells[:, 1], cells[:, 2]] = False
-    far = ndimage.distance_transform_edt(occupied, sampling=h)
-    dist = np.minimum(far, trunc).astype(np.float64)
+    owner = np.full(shape, -1, np.int32)  # one surface point per occupied cell
+    owner[cells[:, 0], cells[:, 1], cells[:, 2]] = np.arange(len(points), dtype=np.int32)
+    nearest_cell = ndimage.distance_transform_edt(occupied, return_distances=False, return_indices=True)
+    src = owner[nearest_cell[0], nearest_cell[1], nearest_cell[2]]
+    del nearest_cell
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    dist = np.linalg.norm(centres - points[src], axis=-1)
+    del centres, src
 
-    # Near band: exact distance to the best of the candidate triangles of the nearest samples.
-    band = np.argwhere(far < params.exact_band)
-    p_band = origin + h * band
+    # Near band: exact distance to the best candidate triangle (those of the nearest surface points;
+    # duplicates removed, since neighbouring samples often lie on the same triangle).
+    band = np.flatnonzero(dist.ravel() < params.exact_band)
+    p_band = origin + h * np.column_stack(np.unravel_index(band, shape))
     k = min(params.candidates, len(points))
     _, nearest = cKDTree(points).query(p_band, k=k)
     nearest = nearest.reshape(len(p_band), k)
-    tri_ids = face_ids[nearest]  # (B, k)
-    closest = trimesh.triangles.closest_point(
-        mesh.triangles[tri_ids.ravel()], np.repeat(p_band, k, axis=0)
-    )
-    exact = np.linalg.norm(closest - np.repeat(p_band, k, axis=0), axis=1).reshape(-1, k).min(axis=1)
-    dist[band[:, 0], band[:, 1], band[:, 2]] = np.minimum(exact, trunc)
+    tris = np.sort(face_ids[nearest], axis=1)
+    fresh = np.ones(tris.shape, bool)
+    fresh[:, 1:] = tris[:, 1:] != tris[:, :-1]
+    cell_of = np.nonzero(fresh)[0]
+    tri_of = tris[fresh]
+    closest = trimesh.triangles.closest_point(mesh.triangles[tri_of], p_band[cell_of])
+    pair_d = np.linalg.norm(closest - p_band[cell_of], axis=1)
+    exact = np.full(len(p_band), np.inf)
+    np.minimum.at(exact, cell_of, pair_d)
+    flat = dist.reshape(-1)
+    flat[band] = np.minimum(flat[band], exact)  # a sample can only over-estimate the distance
+    dist = np.minimum(dist, trunc)
 
     grid = np.round(dist / trunc * _QMAX).astype(np.uint8)
-    del axes
     return DistanceField(grid, origin, h, trunc, mesh_sha256, name)
 
 
@@ -213,43 +225,58 @@ def field_cache_dir(cache: Path | None = None) -> Path:
 
 
 def field_cache_path(name: str, mesh_sha256: str, params: DistanceFieldParams, cache: Path | None = None) -> Path:
-    """Where the field of ``name`` with that mesh hash and those parameters is stored."""
-    return field_cache_dir(cache) / f"{name}-{mesh_sha256[:16]}-{params.key()}.npz"
+    """Where the grid of ``name`` with that mesh hash and those parameters is stored (``.npy``).
+
+    Its header (origin, cell size, truncation, hashes) is the ``.json`` file of the same stem.
+    """
+    return field_cache_dir(cache) / f"{name}-{mesh_sha256[:16]}-{params.key()}.npy"
 
 
-def save_field(field: DistanceField, path: Path) -> None:
-    """Write a field atomically (a concurrent reader never sees a partial file)."""
-    path = Path(path)
-    header = json.dumps({
-        "format": FIELD_FORMAT_VERSION, "name": field.name, "mesh_sha256": field.mesh_sha256,
-        "cell_size": field.cell_size, "truncation": field.truncation,
-    })
+def _atomic_write(path: Path, write) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            # Uncompressed: loading every field must be fast, and disk is cheap here.
-            np.savez(f, grid=field.grid, origin=field.origin, header=np.array(header))
+            write(f)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
-def load_field(path: Path) -> DistanceField:
-    """Read a field written by :func:`save_field`."""
-    with np.load(path, allow_pickle=False) as data:
-        header = json.loads(str(data["header"]))
-        if header.get("format") != FIELD_FORMAT_VERSION:
-            raise ValueError(f"{path}: field format {header.get('format')} != {FIELD_FORMAT_VERSION}")
-        return DistanceField(
-            np.ascontiguousarray(data["grid"]), np.asarray(data["origin"], float), float(header["cell_size"]),
-            float(header["truncation"]), str(header["mesh_sha256"]), str(header["name"]),
-        )
+def save_field(field: DistanceField, path: Path) -> None:
+    """Write a field as ``path`` (the grid, ``.npy``) and its ``.json`` header, each atomically.
+
+    The header is written last: a reader that finds it finds a complete grid.
+    """
+    path = Path(path)
+    header = {
+        "format": FIELD_FORMAT_VERSION, "name": field.name, "mesh_sha256": field.mesh_sha256,
+        "cell_size": field.cell_size, "truncation": field.truncation,
+        "origin": [float(v) for v in field.origin], "shape": list(field.shape),
+    }
+    # A plain .npy, uncompressed: it can be memory-mapped, so loading every field is a copy at most.
+    _atomic_write(path, lambda f: np.save(f, np.ascontiguousarray(field.grid, np.uint8)))
+    _atomic_write(path.with_suffix(".json"), lambda f: f.write(json.dumps(header).encode()))
+
+
+def load_field(path: Path, mmap: bool = False) -> DistanceField:
+    """Read a field written by :func:`save_field` (``mmap``: the grid stays on disk, read lazily)."""
+    path = Path(path)
+    header = json.loads(path.with_suffix(".json").read_text())
+    if header.get("format") != FIELD_FORMAT_VERSION:
+        raise ValueError(f"{path}: field format {header.get('format')} != {FIELD_FORMAT_VERSION}")
+    grid = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    if grid.dtype != np.uint8 or list(grid.shape) != list(header["shape"]):
+        raise ValueError(f"{path}: grid {grid.dtype} {grid.shape} does not match its header")
+    return DistanceField(
+        grid, np.asarray(header["origin"], float), float(header["cell_size"]), float(header["truncation"]),
+        str(header["mesh_sha256"]), str(header["name"]),
+    )
 
 
 def load_or_build_field(
     name: str, mesh_path: Path, params: DistanceFieldParams = DistanceFieldParams(), *,
-    cache: Path | None = None, mesh_loader=None,
+    cache: Path | None = None, mesh_loader=None, mmap: bool = False,
 ) -> tuple[DistanceField, bool]:
     """The cached field of a mesh file, built and cached if missing or stale.
 
@@ -260,6 +287,7 @@ def load_or_build_field(
     params : field parameters (their hash keys the cache).
     cache : cache folder (default ``paths.cache_dir() / 'distance_fields'``).
     mesh_loader : callable returning the trimesh (default: ``trimesh.load(mesh_path)``).
+    mmap : return a memory-mapped grid when the field is read from the cache.
 
     Returns
     -------
@@ -267,17 +295,18 @@ def load_or_build_field(
     """
     sha = mesh_file_sha256(mesh_path)
     path = field_cache_path(name, sha, params, cache)
-    if path.is_file():
+    if path.is_file() and path.with_suffix(".json").is_file():
         try:
-            return load_field(path), False
-        except (OSError, ValueError, KeyError, zipfile.BadZipFile):
-            pass  # corrupt or old: rebuild below
+            return load_field(path, mmap), False
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # corrupt or from another version: rebuild below
     mesh = mesh_loader() if mesh_loader is not None else trimesh.load(mesh_path, force="mesh", process=False)
     field = build_distance_field(mesh, params, name=name, mesh_sha256=sha)
     save_field(field, path)
-    # Stale fields of the same model (older meshes or parameters) are removed to keep the cache small.
-    for old in path.parent.glob(f"{name}-*.npz"):
-        if old != path and old.name.count("-") == path.name.count("-"):
+    # Fields of the same model from older meshes or parameters are removed to keep the cache small
+    # (model names have no '-', so "<name>-*" matches this model only).
+    for old in path.parent.glob(f"{name}-*"):
+        if old.stem != path.stem and old.stem.count("-") == path.stem.count("-") and old.suffix in (".npy", ".json", ".npz"):
             old.unlink(missing_ok=True)
     return field, True
 
@@ -478,12 +507,15 @@ def load_bank(
 ) -> tuple[FieldBank, list[str]]:
     """Load (building where needed) the fields of database models and pack them.
 
+    Cached grids are memory-mapped and copied straight into the bank, so the peak memory of loading
+    is the bank itself (one byte per cell), not twice that.
+
     Parameters
     ----------
     models : name -> ObjectModel (anything with ``mesh_path`` and ``load_mesh()``).
     params : field parameters.
     cache : cache folder override.
-    progress : show a tqdm bar (useful when fields have to be built: ~1-3 s per model).
+    progress : show a tqdm bar (useful when fields have to be built: ~0.5-2 s per model).
 
     Returns
     -------
@@ -492,10 +524,14 @@ def load_bank(
     from tqdm import tqdm
 
     names = sorted(models)
+    if not names:
+        raise ValueError("no models to load distance fields for")
     fields, built = [], []
     for name in tqdm(names, desc="distance fields", disable=not progress):
         m = models[name]
-        field, was_built = load_or_build_field(name, m.mesh_path, params, cache=cache, mesh_loader=m.load_mesh)
+        field, was_built = load_or_build_field(
+            name, m.mesh_path, params, cache=cache, mesh_loader=m.load_mesh, mmap=True
+        )
         fields.append(dc.replace(field, name=name))
         if was_built:
             built.append(name)

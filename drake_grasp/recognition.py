@@ -85,8 +85,6 @@ class RecognizerParams:
     search_points : cluster points used by the stage-0 shift search.
     search_range : shifts searched, away from the viewpoint, as fractions of the model's radius.
     search_step : largest spacing of the searched shifts (m).
-    search_separation, search_second_margin : a second local minimum of a hypothesis' shift profile,
-        at least this many steps from the best and scoring within the margin (m), also goes on.
     search_models, search_margin, search_yaws : hypotheses entering stage 1: the best models, any model
         within the margin (m) of the best, and per non-symmetric model its best starting angles.
     max_iterations : iterations per hypothesis, stages 1 and 2 together (the original's 100).
@@ -107,13 +105,11 @@ class RecognizerParams:
     search_points: int = 40
     search_range: tuple[float, float] = (-0.25, 0.7)
     search_step: float = 0.002
-    search_separation: int = 2
-    search_second_margin: float = 0.001
     search_models: int = 30
     search_margin: float = 0.003
     search_yaws: int = 5
     max_iterations: int = 100
-    coarse_iterations: int = 15
+    coarse_iterations: int = 12
     coarse_points: int = 100
     fine_points: int = 300
     refine_models: int = 12
@@ -196,6 +192,7 @@ class RecognitionDatabase:
     object_class : (F,) class names.
     radius : (F,) half the larger horizontal dimension of each model (m): the scale of the stage-0
         shift search.
+    wall : (F,) wall thickness of open containers (m; 0 for closed models or when unknown).
     models : name -> ObjectModel (for meshes, e.g. when drawing detections).
     """
 
@@ -204,6 +201,7 @@ class RecognitionDatabase:
     symmetric: np.ndarray
     object_class: tuple[str, ...]
     radius: np.ndarray
+    wall: np.ndarray
     models: Mapping[str, object]
 
     def __len__(self) -> int:
@@ -261,8 +259,20 @@ def load_recognition_database(
     return RecognitionDatabase(
         bank, names, np.array([bool(models[n].symmetric) for n in names]),
         tuple(str(models[n].object_class) for n in names),
-        np.array([0.5 * max(models[n].dimensions[0], models[n].dimensions[1]) for n in names]), dict(models),
+        np.array([0.5 * max(models[n].dimensions[0], models[n].dimensions[1]) for n in names]),
+        np.array([_wall_thickness(models[n]) for n in names]), dict(models),
     )
+
+
+def _wall_thickness(model) -> float:
+    """Wall thickness of an open container from its meta.json (0 if closed or not recorded)."""
+    if not getattr(model, "open_top", False):
+        return 0.0
+    try:
+        wall = model.meta().get("wall_thickness")
+    except (AttributeError, OSError, ValueError):
+        return 0.0
+    return float(wall) if isinstance(wall, (int, float)) and 0 < wall < 0.05 else 0.0
 
 
 @functools.lru_cache(maxsize=4)
@@ -580,12 +590,13 @@ def _best_per_model(fid: np.ndarray, score: np.ndarray, n_models: int) -> np.nda
 
 
 def _select(fid: np.ndarray, score: np.ndarray, symmetric: np.ndarray, n_models: int, n_keep: int,
-            margin: float, per_symmetric: int, per_other: int) -> np.ndarray:
+            margin: float, per_symmetric: int, per_other: int, group: np.ndarray | None = None) -> np.ndarray:
     """Indices (sorted) of the hypotheses that survive a pruning stage.
 
     The ``n_keep`` best models (by their best hypothesis), plus any model within ``margin`` of the
     best score, survive; of each surviving model, its best ``per_symmetric`` (rotationally symmetric
-    model) or ``per_other`` hypotheses do.
+    model) or ``per_other`` groups of hypotheses do, every hypothesis of a surviving group included.
+    ``group`` (H,) labels the groups (default: every hypothesis its own group).
     """
     best = _best_per_model(fid, score, n_models)
     present = np.flatnonzero(np.isfinite(best))
@@ -593,30 +604,21 @@ def _select(fid: np.ndarray, score: np.ndarray, symmetric: np.ndarray, n_models:
     survivors = np.zeros(n_models, bool)
     survivors[ranked[:n_keep]] = True
     survivors[present[best[present] <= best[ranked[0]] + margin]] = True
-    chosen, taken = [], np.zeros(n_models, int)
-    for h in np.lexsort((score, fid)):  # by model, then by score
-        m = fid[h]
-        if survivors[m] and taken[m] < (per_symmetric if symmetric[h] else per_other):
+    group = np.arange(len(fid)) if group is None else np.asarray(group)
+    group_best: dict[int, float] = {}
+    for g, v in zip(group.tolist(), score.tolist()):
+        group_best[g] = min(v, group_best.get(g, math.inf))
+    # Groups by model, best first; each model takes its quota of groups.
+    group_model = {g: int(m) for g, m in zip(group.tolist(), fid.tolist())}
+    group_sym = {g: bool(sy) for g, sy in zip(group.tolist(), symmetric.tolist())}
+    taken = np.zeros(n_models, int)
+    chosen_groups = set()
+    for g in sorted(group_best, key=lambda g: (group_model[g], group_best[g], g)):
+        m = group_model[g]
+        if survivors[m] and taken[m] < (per_symmetric if group_sym[g] else per_other):
             taken[m] += 1
-            chosen.append(h)
-    return np.array(sorted(chosen), np.intp)
-
-
-def _shift_candidates(grid: np.ndarray, min_separation: int, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """Best shift of each row of a (H, K) score profile, and a second, distinct local minimum.
-
-    Returns (k1 (H,), k2 (H,)) with k2 = -1 where there is no local minimum at least
-    ``min_separation`` steps from k1 scoring within ``margin`` of it.
-    """
-    H, K = grid.shape
-    k1 = np.argmin(grid, axis=1)
-    padded = np.pad(grid, ((0, 0), (1, 1)), constant_values=np.inf)
-    local = (grid <= padded[:, :-2]) & (grid <= padded[:, 2:]) & np.isfinite(grid)
-    far = np.abs(np.arange(K)[None, :] - k1[:, None]) >= min_separation
-    other = np.where(local & far, grid, np.inf)
-    k2 = np.argmin(other, axis=1)
-    ok = other[np.arange(H), k2] <= grid[np.arange(H), k1] + margin
-    return k1, np.where(ok, k2, -1)
+            chosen_groups.add(g)
+    return np.flatnonzero(np.isin(group, list(chosen_groups)))
 
 
 def fit_models(
@@ -632,7 +634,7 @@ def fit_models(
        radius (a partial view's centroid lies between the object's centre and the camera), scored
        with nearest-cell lookups; the best shift is the start. Starting on the camera side of a
        thin-walled model lets the fit match the visible outer wall to the inner wall of the model's
-       near side, a deep local minimum; starting from the best shift avoids it.
+       near side, a deep local minimum: open containers also start one wall thickness further away.
     1. coarse: the ``search_models`` best models' ``search_yaws`` best starts run
        ``coarse_iterations`` Levenberg-Marquardt iterations on ``coarse_points`` points.
     2. fine: the ``refine_models`` best models' ``yaw_keep`` best hypotheses continue on
@@ -646,14 +648,16 @@ def fit_models(
     database : the models and their distance fields.
     exclude : model names left out for this query.
     params : fitter parameters.
-    keep : number of best models whose fit is refined and returned (at least).
+    keep : number of best models returned (at least this many are refined).
 
     Returns
     -------
     dict with ``names`` (K,) best first, ``field_index`` (K,), ``theta`` (K, 3) poses (x, y, yaw) in
     T, ``score`` (K,) mean truncated distances over all points (m), ``iterations`` (K,), ``X_WT``
-    (4, 4), and ``search_score`` (F,) the best stage-0 score of every model (inf if excluded).
+    (4, 4), ``search_score`` (F,) the best stage-0 score of every model (inf if excluded),
+    ``hypotheses`` (counts entering stages 0, 1, 2) and ``stage_s`` (wall time of stages 0-3, s).
     """
+    clock = [time.perf_counter()]
     p_W = _validate_points(points)
     if len(p_W) < params.min_cluster_points:
         raise ClusterTooSmallError(
@@ -694,25 +698,32 @@ def fit_models(
     s0_rows = bank.nearest_xyz(fid[row_h], px, py, pz).mean(axis=1)
     grid = np.full((len(fid), int(n_shift.max())), np.inf)
     grid[row_h, row_k] = s0_rows
-    # A thin-walled open container has a second minimum one wall thickness towards the camera (outer
-    # wall on inner wall, near and far): both minima go on to stage 1, where the fit tells them apart.
-    k1, k2 = _shift_candidates(grid, params.search_separation, params.search_second_margin)
-    two = np.flatnonzero(k2 >= 0)
+    k1 = np.argmin(grid, axis=1)
+    shift = (lo + (hi - lo) * k1 / (n_shift - 1)) * radius
+    # A thin-walled open container has a second minimum one wall thickness towards the camera (the
+    # visible outer wall on the model's inner wall, near and far side alike), often the deeper one at
+    # this coarse resolution: the start one wall further away goes on to stage 1 too, where the fit
+    # tells the two apart.
+    wall = database.wall[fid]
+    two = np.flatnonzero(wall > 0)
     hyp = np.concatenate([np.arange(len(fid)), two])
-    k_best = np.concatenate([k1, k2[two]])
-    s0 = grid[hyp, k_best]
-    shift = (lo + (hi - lo) * k_best / (n_shift[hyp] - 1)) * radius[hyp]
+    shift = np.concatenate([shift, shift[two] + wall[two]])
+    s0 = np.concatenate([grid[np.arange(len(fid)), k1], grid[two, k1[two]]])
     theta0 = np.column_stack([centroid[0] + shift * away[0], centroid[1] + shift * away[1], yaw0[hyp]])
-    fid, sym = fid[hyp], sym[hyp]
+    fid, sym, start = fid[hyp], sym[hyp], hyp  # start: which (model, starting yaw) a hypothesis came from
     search_score = _best_per_model(fid, s0, F)
+    clock.append(time.perf_counter())
 
     # Stage 1: coarse fit of the promising hypotheses.
     n_keep = max(params.refine_models, keep)
-    h1 = _select(fid, s0, sym, F, max(params.search_models, n_keep), params.search_margin, 2, params.search_yaws)
+    # Per model its best starting yaws, each with its shift candidates.
+    h1 = _select(fid, s0, sym, F, max(params.search_models, n_keep), params.search_margin, 1, params.search_yaws,
+                 group=start)
     coarse_iters = min(params.coarse_iterations, params.max_iterations)
     theta1, it1 = _levenberg_marquardt(bank, fid[h1], sym[h1], q_coarse, theta0[h1], coarse_iters, params)
     d1, _ = _evaluate(bank, fid[h1], q_coarse, theta1, False)
     s1 = d1.mean(axis=1)
+    clock.append(time.perf_counter())
 
     # Stage 2: fine fit of the best.
     k2 = _select(fid[h1], s1, sym[h1], F, n_keep, params.refine_margin, 1, params.yaw_keep)
@@ -721,6 +732,7 @@ def fit_models(
         bank, fid[h2], sym[h2], q_fine, theta1[k2], params.max_iterations - coarse_iters, params
     )
     iters = it1[k2] + it2
+    clock.append(time.perf_counter())
 
     # Stage 3: the raw score on every point, then the best hypothesis per model.
     d2, _ = _evaluate(bank, fid[h2], q_all, theta2, False)
@@ -728,7 +740,8 @@ def fit_models(
     best_h: dict[int, int] = {}
     for j in np.argsort(s2, kind="stable"):
         best_h.setdefault(int(fid[h2][j]), int(j))
-    js = np.array(sorted(best_h.values(), key=lambda j: (s2[j], database.names[fid[h2][j]])), np.intp)
+    js = np.array(sorted(best_h.values(), key=lambda j: (s2[j], database.names[fid[h2][j]]))[:keep], np.intp)
+    clock.append(time.perf_counter())
     return {
         "names": [database.names[i] for i in fid[h2][js]],
         "field_index": fid[h2][js],
@@ -737,6 +750,8 @@ def fit_models(
         "iterations": iters[js],
         "X_WT": X_WT,
         "search_score": search_score,
+        "hypotheses": (len(fid), len(h1), len(h2)),
+        "stage_s": tuple(np.diff(clock)),
     }
 
 

@@ -1,0 +1,833 @@
+"""Calibrating recognition scores (paper Fig. 3) and evaluating the recognizer.
+
+**Calibration** (:func:`run_recognition_calibration`): render many clouds of the training models
+(``object_models.train_set()``, never the 25 test models) at random poses with the real scene (head
+camera, stereo noise, segmenter), recognise each cluster twice, and fit the probability that the top
+detection names the right model as a function of its raw score.
+
+* *Database condition*: the full database. The top detection is **correct** when its model is the
+  true model (the paper: "object model correctly identified"; its pose is then approximately right
+  for this detector). These results, and only these, enter the fit: the curve is P(top detection is
+  correct | score, the object is in the database), which is what the combiner's Eq. 5-6 need.
+* *Novel condition*: the true model is excluded, so no detection can be correct by that definition.
+  These top scores are recorded (as incorrect hypotheses, with whether the detection is a same-class
+  sibling) and drawn, but kept out of the fit: mixing them in would bake one arbitrary proportion of
+  novel objects into the prior. The JSON reports how much probability the curve gives them.
+
+Raw scores are binned into 25 equal-width intervals, the fraction correct and its 95% Clopper-Pearson
+interval are computed per bin, and two analytic models are fitted by maximum likelihood on the
+individual outcomes (scipy.optimize): a capped logistic P = k / (1 + exp((s - s0) / w)), and the
+original's two Gaussians P = k p_c / (p_c + p_i). The one with the lower held-out log loss is written
+to ``models/calibration/recognition.json`` (with both parameter sets, the binned data, the per-cloud
+results and how they were made) and plotted to ``recognition.png``. A quarter of the *objects* (all
+their clouds) is held out of the fit; the expected calibration error is reported on them.
+
+Rendering is the slow part (~0.5-1 s per cloud): results are appended to a JSON-lines file in the
+cache as they arrive, so an interrupted run resumes where it stopped; work can be spread over
+``dask.distributed`` workers (a local cluster by default, or a scheduler address).
+
+**Evaluation** (:func:`evaluate_recognition`): top-1 / top-5 accuracy on the test models at random
+poses, the novel-condition sibling rate, recognition time, field memory and the calibration error of
+the committed curve on those clouds.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import datetime
+import hashlib
+import json
+import math
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+from scipy import optimize, stats
+
+from drake_grasp import paths
+
+#: Default number of score intervals (the paper's 25).
+N_BINS = 25
+#: Version of the per-cloud result rows; bump when their meaning changes (old rows are then ignored).
+ROW_VERSION = 1
+
+
+# ---------------------------------------------------------------------------------------------------
+# Clouds
+
+
+def synthetic_view_cluster(
+    mesh, x: float, y: float, yaw: float, *, table_height: float = 0.72,
+    viewpoint: Sequence[float] = (0.07, 0.0, 1.54), noise: float = 0.001, seed: int = 0,
+    voxel_size: float = 0.003, above_table: float = 0.012, width_px: int = 640, height_px: int = 480,
+    fov_deg: float = 45.0,
+) -> np.ndarray:
+    """A clean partial view of a model standing on the table, without the scene or the segmenter.
+
+    Rays from ``viewpoint`` through a pinhole image centred on the object are cast against the mesh
+    (open3d ray casting, so only the visible surface is hit, self-occlusion included), the hits get
+    Gaussian noise along their rays, are voxel-downsampled like the segmenter does, and points within
+    ``above_table`` of the table are dropped (the segmenter's table margin).
+
+    Parameters
+    ----------
+    mesh : trimesh in the object frame O.
+    x, y, yaw : pose of O on the table (world frame).
+    table_height : world z of the table top.
+    viewpoint : camera position (world).
+    noise : standard deviation of the depth noise (m).
+    seed : noise seed.
+    voxel_size, above_table : as the segmenter's.
+    width_px, height_px, fov_deg : the pinhole image.
+
+    Returns
+    -------
+    (N, 3) world points sorted lexicographically.
+    """
+    import open3d as o3d
+
+    c, s = math.cos(yaw), math.sin(yaw)
+    X_WO = np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, table_height], [0, 0, 0, 1.0]])
+    vertices = np.asarray(mesh.vertices) @ X_WO[:3, :3].T + X_WO[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(vertices.astype(np.float32), np.asarray(mesh.faces, np.uint32))
+    centre = [x, y, table_height + 0.5 * float(np.ptp(vertices[:, 2]))]
+    rays = scene.create_rays_pinhole(
+        fov_deg=fov_deg, center=centre, eye=list(map(float, viewpoint)), up=[0.0, 0.0, 1.0],
+        width_px=width_px, height_px=height_px,
+    )
+    hit = scene.cast_rays(rays)["t_hit"].numpy().ravel()
+    rays = rays.numpy().reshape(-1, 6)
+    ok = np.isfinite(hit)
+    direction = rays[ok, 3:].astype(float)
+    length = hit[ok] * np.linalg.norm(direction, axis=1)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    points = rays[ok, :3] + direction * (length + rng.normal(0.0, noise, len(length)))[:, None]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel_size)
+    points = np.asarray(pcd.points)
+    points = points[np.lexsort(points.T[::-1])]
+    return points[points[:, 2] > table_height + above_table]
+
+
+def render_cluster(name: str, x: float, y: float, yaw: float, seed: int) -> dict:
+    """Render one database model at a pose with the real scene and segment it.
+
+    Returns
+    -------
+    dict with ``points`` (N, 3) of the cluster nearest to the object (None if segmentation found no
+    cluster), ``table_normal`` (3,), ``table_offset``, ``true_pose`` (x, y, yaw after settling),
+    ``n_clusters``, ``reason`` and ``render_s``.
+    """
+    from drake_grasp.scenario import ObjectPlacement, load_scenario
+    from drake_grasp.scene import build_scene, observe
+
+    start = time.perf_counter()
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model=name, x=float(x), y=float(y), yaw=float(yaw))]
+    scenario.seed = int(seed)
+    obs, _ = observe(build_scene(scenario))
+    seg = obs.segmentation
+    X = obs.true_poses[0]
+    R, p = X.rotation().matrix(), X.translation()
+    out = {
+        "points": None, "table_normal": None, "table_offset": None,
+        "true_pose": (float(p[0]), float(p[1]), float(math.atan2(R[1, 0], R[0, 0]))),
+        "n_clusters": len(seg.clusters), "reason": seg.reason, "render_s": time.perf_counter() - start,
+    }
+    if seg.clusters:
+        offsets = [np.hypot(*(c.X_WB[:2, 3] - p[:2])) for c in seg.clusters]
+        cluster = seg.clusters[int(np.argmin(offsets))]
+        out.update(points=cluster.points, table_normal=np.asarray(seg.table.normal, float),
+                   table_offset=float(seg.table.offset))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Jobs: one rendered cloud, recognised in both conditions
+
+
+@dc.dataclass(frozen=True)
+class CloudJob:
+    """One cloud to render: a model at a pose with a noise seed; ``key`` names it in result files."""
+
+    name: str
+    index: int
+    x: float
+    y: float
+    yaw: float
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.name}/{self.index}/{self.seed}"
+
+
+def make_jobs(names: Sequence[str], clouds_per_object: int, seed: int = 0) -> list[CloudJob]:
+    """Random poses (``bench_scene.random_poses``) per model, each with its own noise seed.
+
+    The same (names, clouds_per_object, seed) give the same jobs; a model's jobs do not depend on
+    the other names (each has its own generator), so a run over more models extends a smaller one.
+    """
+    from drake_grasp.bench_scene import random_poses
+
+    jobs = []
+    for name in names:
+        # A per-name generator: stable under adding or removing other models.
+        digest = int.from_bytes(hashlib.sha256(f"{name}:{seed}".encode()).digest()[:8], "little")
+        rng = np.random.default_rng([seed, digest])
+        poses = random_poses(clouds_per_object, rng)
+        noise_seeds = rng.integers(0, 2**31 - 1, clouds_per_object)
+        for i, ((x, y, yaw), s) in enumerate(zip(poses, noise_seeds)):
+            jobs.append(CloudJob(name, i, float(x), float(y), float(yaw), int(s)))
+    return jobs
+
+
+def _detections_summary(dets, keep: int) -> list[list]:
+    return [[d.model, round(d.score, 7), round(d.x, 5), round(d.y, 5), round(d.yaw, 4)] for d in dets[:keep]]
+
+
+def process_job(job: CloudJob, *, top: int = 10, params=None, cloud_dir: str | None = None,
+                store_top: int = 5) -> dict:
+    """Render, segment and recognise one cloud in both conditions; a JSON-ready result row.
+
+    The database condition uses the whole database, the novel condition leaves the true model out.
+    Recognition times are CPU times (``time.process_time``) of :func:`recognize_cluster` alone.
+    With ``cloud_dir`` the cluster is saved there (``.npz``) so recognition can be redone without
+    rendering (:func:`rerecognize_rows`).
+    """
+    from drake_grasp.recognition import RecognizerParams, default_database
+
+    params = params if params is not None else RecognizerParams()
+    database = default_database(params.field)
+    r = render_cluster(job.name, job.x, job.y, job.yaw, job.seed)
+    row = {
+        "v": ROW_VERSION, "key": job.key, "object": job.name, "index": job.index, "x": job.x, "y": job.y,
+        "yaw": job.yaw, "seed": job.seed, "true_pose": [round(v, 6) for v in r["true_pose"]],
+        "n_clusters": r["n_clusters"], "reason": r["reason"], "render_s": round(r["render_s"], 3),
+        "n_points": 0 if r["points"] is None else int(len(r["points"])),
+    }
+    if r["points"] is None:
+        return row
+    if cloud_dir is not None:
+        path = Path(cloud_dir) / f"{job.name}-{job.index}-{job.seed}.npz"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, points=r["points"], table_normal=r["table_normal"],
+                            table_offset=r["table_offset"], true_pose=np.array(r["true_pose"]))
+    row.update(_recognise_both(job.name, r["points"], r["table_normal"], r["table_offset"], database,
+                               params, top, store_top))
+    return row
+
+
+def _recognise_both(name, points, normal, offset, database, params, top, store_top) -> dict:
+    from drake_grasp.recognition import FALLBACK_CALIBRATION, recognize_cluster
+    from drake_grasp.segmentation import TablePlane
+
+    table = TablePlane(np.asarray(normal, float), float(offset), np.zeros((0, 2)), 0)
+    out = {}
+    for condition, exclude in (("database", ()), ("novel", (name,))):
+        start = time.process_time()
+        # The raw scores are what is calibrated: any curve will do here (and none is needed yet).
+        dets = recognize_cluster(points, table, database, exclude=exclude, top=top, params=params,
+                                 calibration=FALLBACK_CALIBRATION)
+        out[f"{condition}_cpu_s"] = round(time.process_time() - start, 5)
+        out[condition] = _detections_summary(dets, store_top)
+    return out
+
+
+def rerecognize_rows(rows: list[dict], cloud_dir: Path, *, top: int = 10, params=None, store_top: int = 5,
+                     progress: bool = True) -> list[dict]:
+    """Redo recognition on saved clusters (after a recognizer change) without rendering again."""
+    from tqdm import tqdm
+
+    from drake_grasp.recognition import RecognizerParams, default_database
+
+    params = params if params is not None else RecognizerParams()
+    database = default_database(params.field)
+    out = []
+    for row in tqdm(rows, desc="recognise", disable=not progress):
+        row = dict(row)
+        path = Path(cloud_dir) / f"{row['object']}-{row['index']}-{row['seed']}.npz"
+        if row.get("n_points", 0) and path.is_file():
+            with np.load(path) as data:
+                row.update(_recognise_both(row["object"], data["points"], data["table_normal"],
+                                           float(data["table_offset"]), database, params, top, store_top))
+        out.append(row)
+    return out
+
+
+def _read_rows(path: Path) -> dict[str, dict]:
+    rows = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut short by an interrupted run
+            if row.get("v") == ROW_VERSION:
+                rows[row["key"]] = row
+    return rows
+
+
+def run_jobs(jobs: Sequence[CloudJob], results_path: Path, *, workers: int = 1, scheduler: str | None = None,
+             progress: bool = True, top: int = 10, cloud_dir: Path | None = None) -> list[dict]:
+    """Process jobs not yet in ``results_path`` (JSON lines, appended as results arrive).
+
+    Parameters
+    ----------
+    jobs : clouds to process.
+    results_path : result rows, one JSON object per line; rows already there are reused (resume).
+    workers : local processes (1: run here, no dask); ignored with ``scheduler``.
+    scheduler : address of a running dask.distributed scheduler to use instead of a local cluster.
+    progress : tqdm bar.
+    top : detections computed per recognition.
+    cloud_dir : where clusters are saved for :func:`rerecognize_rows` (None: not saved).
+
+    Returns
+    -------
+    rows of every job, in job order.
+    """
+    from tqdm import tqdm
+
+    results_path = Path(results_path)
+    results_path.parent.mkdir(parents=True, exist_ok=True)
+    done = _read_rows(results_path)
+    todo = [j for j in jobs if j.key not in done]
+    cdir = None if cloud_dir is None else str(cloud_dir)
+    with open(results_path, "a") as out, tqdm(total=len(jobs), initial=len(jobs) - len(todo),
+                                              desc="clouds", disable=not progress) as bar:
+        def record(row):
+            done[row["key"]] = row
+            out.write(json.dumps(row) + "\n")
+            out.flush()  # resumable: every finished cloud is on disk
+            bar.update(1)
+
+        if todo and (workers > 1 or scheduler):
+            from dask.distributed import Client, LocalCluster, as_completed
+
+            cluster = None if scheduler else LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
+            )
+            client = Client(scheduler or cluster)
+            try:
+                futures = [client.submit(process_job, j, top=top, cloud_dir=cdir, pure=False) for j in todo]
+                for future in as_completed(futures):
+                    record(future.result())
+            finally:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+        else:
+            for job in todo:
+                record(process_job(job, top=top, cloud_dir=cdir))
+    return [done[j.key] for j in jobs if j.key in done]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Calibration analysis (pure functions)
+
+
+def outcomes(rows: Iterable[dict], condition: str = "database") -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Top-1 scores (m) and correctness of the rows that have a detection in ``condition``.
+
+    Returns (scores (n,), correct (n,) bool, the rows used).
+    """
+    s, c, used = [], [], []
+    for row in rows:
+        dets = row.get(condition)
+        if dets:
+            s.append(float(dets[0][1]))
+            c.append(dets[0][0] == row["object"])
+            used.append(row)
+    return np.array(s), np.array(c, bool), used
+
+
+def bin_outcomes(scores: np.ndarray, correct: np.ndarray, edges: np.ndarray) -> dict:
+    """Per-bin counts, fraction correct and 95% Clopper-Pearson intervals.
+
+    Scores beyond the last edge fall into the last bin, below the first into the first.
+    """
+    n_bins = len(edges) - 1
+    idx = np.clip(np.searchsorted(edges, scores, side="right") - 1, 0, n_bins - 1)
+    n = np.bincount(idx, minlength=n_bins)
+    k = np.bincount(idx, weights=correct.astype(float), minlength=n_bins).astype(int)
+    frac = np.where(n > 0, k / np.maximum(n, 1), np.nan)
+    lo = np.where(n > 0, stats.beta.ppf(0.025, k, n - k + 1), np.nan)
+    hi = np.where(n > 0, stats.beta.ppf(0.975, k + 1, n - k), np.nan)
+    lo = np.where(k == 0, 0.0, lo)
+    hi = np.where(k == n, 1.0, hi)
+    return {"edges": edges, "n": n, "n_correct": k, "fraction": frac, "ci95_low": lo, "ci95_high": hi,
+            "centres": 0.5 * (edges[:-1] + edges[1:])}
+
+
+def _nll(p: np.ndarray, correct: np.ndarray) -> float:
+    p = np.clip(p, 1e-9, 1 - 1e-9)
+    return float(-np.mean(np.where(correct, np.log(p), np.log1p(-p))))
+
+
+def fit_logistic(scores: np.ndarray, correct: np.ndarray) -> dict:
+    """Maximum-likelihood capped logistic P = k / (1 + exp((s - s0) / w)) (scores in m)."""
+    from drake_grasp.recognition import RecognitionCalibration
+
+    def loss(theta):
+        k, s0, logw = theta
+        cal = RecognitionCalibration("logistic", {"k": k, "s0": s0, "w": math.exp(logw)})
+        return _nll(cal.probability(scores), correct)
+
+    s_mid = float(np.median(scores))
+    best = None
+    for s0 in (np.percentile(scores, 50), np.percentile(scores, 80), np.percentile(scores, 95)):
+        res = optimize.minimize(loss, [max(correct.mean(), 0.5), s0, math.log(0.0005)], method="L-BFGS-B",
+                                bounds=[(0.01, 1.0), (0.0, 0.05), (math.log(1e-5), math.log(0.02))])
+        if best is None or res.fun < best.fun:
+            best = res
+    k, s0, logw = best.x
+    del s_mid
+    return {"k": float(k), "s0": float(s0), "w": float(math.exp(logw))}
+
+
+def fit_two_gaussians(scores: np.ndarray, correct: np.ndarray) -> dict:
+    """The original's model: normal fits of correct and incorrect scores, then the ML cap k."""
+    from drake_grasp.recognition import RecognitionCalibration
+
+    if min(correct.sum(), (~correct).sum()) < 3:
+        raise ValueError("a two-Gaussian fit needs at least 3 correct and 3 incorrect results")
+    mc, sc = stats.norm.fit(scores[correct])
+    mi, si = stats.norm.fit(scores[~correct])
+    sc, si = max(sc, 1e-5), max(si, 1e-5)  # identical scores would give a zero width
+    params = {"correct_mean": float(mc), "correct_sd": float(sc), "incorrect_mean": float(mi), "incorrect_sd": float(si)}
+
+    def loss(k):
+        return _nll(RecognitionCalibration("two_gaussians", {**params, "k": float(k)}).probability(scores), correct)
+
+    res = optimize.minimize_scalar(loss, bounds=(0.01, 1.0), method="bounded")
+    return {"k": float(res.x), **params}
+
+
+def expected_calibration_error(p: np.ndarray, correct: np.ndarray, n_bins: int = 10) -> float:
+    """ECE: sum over equal-width probability bins of (bin share) * |mean predicted - fraction correct|."""
+    p = np.asarray(p, float)
+    if len(p) == 0:
+        return float("nan")
+    idx = np.clip((p * n_bins).astype(int), 0, n_bins - 1)
+    ece = 0.0
+    for b in range(n_bins):
+        m = idx == b
+        if m.any():
+            ece += m.mean() * abs(p[m].mean() - correct[m].mean())
+    return float(ece)
+
+
+def split_objects(names: Sequence[str], holdout_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Deterministic split of object names into (fit, held out)."""
+    names = sorted(set(names))
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(len(names))
+    n_hold = int(round(holdout_fraction * len(names)))
+    hold = sorted(names[i] for i in order[:n_hold])
+    return [n for n in names if n not in hold], hold
+
+
+def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float = 0.25, seed: int = 0) -> dict:
+    """Fit and evaluate the calibration from result rows (see the module docstring).
+
+    Returns
+    -------
+    dict with ``kind``, ``parameters`` (the chosen model), ``models`` (both fits with their held-out
+    log loss and ECE), ``bins`` (all database-condition data), ``holdout`` (ECE, counts),
+    ``novel`` (novel-condition summary) and ``split`` (object names).
+    """
+    from drake_grasp.recognition import RecognitionCalibration
+
+    s_all, c_all, used = outcomes(rows, "database")
+    if len(s_all) < 10:
+        raise ValueError(f"only {len(s_all)} recognised clouds: not enough to calibrate")
+    fit_names, hold_names = split_objects([r["object"] for r in used], holdout_fraction, seed)
+    in_fit = np.array([r["object"] in set(fit_names) for r in used])
+    s_fit, c_fit, s_hold, c_hold = s_all[in_fit], c_all[in_fit], s_all[~in_fit], c_all[~in_fit]
+
+    candidates = {"logistic": fit_logistic(s_fit, c_fit)}
+    try:
+        candidates["two_gaussians"] = fit_two_gaussians(s_fit, c_fit)
+    except ValueError:
+        pass
+    models = {}
+    for kind, params in candidates.items():
+        cal = RecognitionCalibration(kind, params)
+        p_fit, p_hold = cal.probability(s_fit), cal.probability(s_hold)
+        models[kind] = {
+            "parameters": params,
+            "fit_log_loss": _nll(p_fit, c_fit), "holdout_log_loss": _nll(p_hold, c_hold) if len(s_hold) else None,
+            "fit_ece": expected_calibration_error(p_fit, c_fit),
+            "holdout_ece": expected_calibration_error(p_hold, c_hold) if len(s_hold) else None,
+        }
+    key = "holdout_log_loss" if len(s_hold) else "fit_log_loss"
+    kind = min(models, key=lambda k: models[k][key])
+    chosen = RecognitionCalibration(kind, models[kind]["parameters"])
+
+    hi = float(np.percentile(s_all, 99))
+    edges = np.linspace(0.0, hi, n_bins + 1)
+    bins = bin_outcomes(s_all, c_all, edges)
+    bins_hold = bin_outcomes(s_hold, c_hold, edges) if len(s_hold) else None
+
+    s_nov, _, used_nov = outcomes(rows, "novel")
+    from drake_grasp.object_models import load_database
+
+    db = load_database()
+    sibling = np.array([db[r["novel"][0][0]].object_class == db[r["object"]].object_class for r in used_nov], bool)
+    p_nov = chosen.probability(s_nov) if len(s_nov) else np.zeros(0)
+    return {
+        "kind": kind,
+        "parameters": models[kind]["parameters"],
+        "models": models,
+        "bins": bins,
+        "bins_holdout": bins_hold,
+        "holdout": {
+            "ece": models[kind]["holdout_ece"], "n_clouds": int(len(s_hold)), "n_correct": int(c_hold.sum()),
+            "objects": hold_names, "ece_bins": 10,
+        },
+        "fit": {"n_clouds": int(len(s_fit)), "n_correct": int(c_fit.sum()), "objects": fit_names,
+                "ece": models[kind]["fit_ece"]},
+        "database": {"n_clouds": int(len(s_all)), "top1_accuracy": float(c_all.mean())},
+        "novel": {
+            "n_clouds": int(len(s_nov)), "sibling_rate": float(sibling.mean()) if len(s_nov) else None,
+            "mean_probability": float(p_nov.mean()) if len(s_nov) else None,
+            "fraction_probability_above_0.5": float((p_nov > 0.5).mean()) if len(s_nov) else None,
+            "scores": s_nov, "sibling": sibling,
+        },
+        "scores": s_all, "correct": c_all,
+    }
+
+
+def plot_calibration(result: dict, path: Path) -> None:
+    """Fig. 3: binned fraction correct with 95% intervals, the fitted curve, and the score histograms."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from drake_grasp.recognition import FALLBACK_CALIBRATION, RecognitionCalibration
+
+    bins = result["bins"]
+    mm = 1000.0
+    fig, (ax, hx) = plt.subplots(2, 1, figsize=(8, 7.5), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+    has = bins["n"] > 0
+    c = bins["centres"][has] * mm
+    f = bins["fraction"][has]
+    ax.errorbar(c, f, yerr=[f - bins["ci95_low"][has], bins["ci95_high"][has] - f], fmt="o", color="tab:blue",
+                ms=4, capsize=2, lw=1, label="fraction correct per bin (database condition, 95% CI)")
+    if result.get("bins_holdout") is not None:
+        bh = result["bins_holdout"]
+        m = bh["n"] > 0
+        ax.plot(bh["centres"][m] * mm, bh["fraction"][m], "x", color="tab:orange", ms=5,
+                label="held-out objects only")
+    s = np.linspace(0.0, bins["edges"][-1] * 1.05, 400)
+    cal = RecognitionCalibration(result["kind"], result["parameters"])
+    ax.plot(s * mm, cal.probability(s), "k-", lw=2, label=f"fit: {result['kind'].replace('_', ' ')}")
+    ax.plot(s * mm, FALLBACK_CALIBRATION.probability(s), "k:", lw=1, label="original (Brook et al. 2011)")
+    ece = result["holdout"]["ece"]
+    ax.set_ylabel("P(top detection is the right model)")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_title(
+        f"Recognition score calibration: {result['database']['n_clouds']} clouds of "
+        f"{len(result['fit']['objects']) + len(result['holdout']['objects'])} training objects\n"
+        f"held-out ECE {ece:.3f} ({result['holdout']['n_clouds']} clouds of "
+        f"{len(result['holdout']['objects'])} objects)" if ece is not None else "Recognition score calibration"
+    )
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    edges = bins["edges"] * mm
+    sc, cc = result["scores"] * mm, result["correct"]
+    hx.hist([np.clip(sc[cc], 0, edges[-1]), np.clip(sc[~cc], 0, edges[-1])], bins=edges, stacked=True,
+            color=["tab:green", "tab:red"], label=["database: correct", "database: wrong model"])
+    nov = result["novel"]["scores"] * mm
+    if len(nov):
+        hx.hist(np.clip(nov, 0, edges[-1]), bins=edges, histtype="step", color="k", lw=1.2,
+                label="novel condition (true model excluded)")
+    hx.set_xlabel("raw score: mean truncated distance to the model (mm); last bin includes higher")
+    hx.set_ylabel("clouds")
+    hx.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
+                             text=True, timeout=10)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        v = float(value)
+        return None if not math.isfinite(v) else round(v, 9)
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
+    """The JSON written to ``models/calibration/recognition.json``."""
+    keep = ("object", "index", "seed", "x", "y", "yaw", "true_pose", "n_points", "n_clusters", "database", "novel")
+    fit_objects = set(result["fit"]["objects"])
+    data = []
+    for r in rows:
+        d = {k: r.get(k) for k in keep}
+        d["split"] = "fit" if r["object"] in fit_objects else "holdout"
+        data.append(d)
+    bins = {k: result["bins"][k] for k in ("edges", "n", "n_correct", "fraction", "ci95_low", "ci95_high")}
+    return _jsonable({
+        "format": 1,
+        "description": (
+            "Recognition raw score (mean truncated distance from the cluster points to the fitted model "
+            "surface, metres) -> probability that the top detection is the right model (paper Fig. 3). "
+            "Fitted on the database condition only; novel-condition results (true model excluded) are "
+            "recorded in 'data' and summarised in 'novel' but not fitted."
+        ),
+        "kind": result["kind"],
+        "parameters": result["parameters"],
+        "formula": {
+            "logistic": "P(s) = k / (1 + exp((s - s0) / w))",
+            "two_gaussians": "P(s) = k N(s; correct_mean, correct_sd) / (N(s; correct_mean, correct_sd) + "
+                             "N(s; incorrect_mean, incorrect_sd)), s held where the ratio stops decreasing",
+        }[result["kind"]],
+        "score_unit": "m",
+        "models": result["models"],
+        "holdout": result["holdout"],
+        "fit": result["fit"],
+        "database_condition": result["database"],
+        "novel": {k: v for k, v in result["novel"].items() if k not in ("scores", "sibling")},
+        "bins": bins,
+        "made_by": made,
+        "data_fields": {
+            "database / novel": "top detections [model, score (m), x, y, yaw] in that condition",
+            "true_pose": "x, y, yaw of the object after settling", "split": "fit or holdout (by object)",
+        },
+        "data": data,
+    })
+
+
+def default_work_dir() -> Path:
+    return paths.cache_dir() / "recognition_calibration"
+
+
+def run_recognition_calibration(
+    *, clouds_per_object: int = 13, names: Sequence[str] | None = None, seed: int = 0, workers: int = 1,
+    scheduler: str | None = None, out_dir: Path | None = None, work_dir: Path | None = None,
+    n_bins: int = N_BINS, holdout_fraction: float = 0.25, progress: bool = True, save_clouds: bool = True,
+    rerecognize: bool = False,
+) -> dict:
+    """Render, recognise, fit and write the recognition calibration (Fig. 3).
+
+    Parameters
+    ----------
+    clouds_per_object : clouds per training model (13 x 62 models = 806 clouds by default).
+    names : models to render (default ``object_models.train_set()``; test-set models are refused).
+    seed : seeds the poses, the stereo noise and the held-out split.
+    workers : local worker processes (dask.distributed when > 1).
+    scheduler : address of a dask scheduler to use instead.
+    out_dir : where ``recognition.json`` and ``recognition.png`` go (default
+        ``models/calibration``).
+    work_dir : resumable intermediate results (default ``paths.cache_dir() /
+        'recognition_calibration'``); delete it (or change ``seed``) to start afresh.
+    n_bins, holdout_fraction : analysis settings.
+    progress : tqdm progress.
+    save_clouds : keep each cluster in ``work_dir`` so ``rerecognize`` can redo recognition without
+        rendering.
+    rerecognize : recompute recognition on the saved clusters (after a recognizer change).
+
+    Returns
+    -------
+    dict: ``json`` and ``png`` paths and a ``summary`` (counts, chosen model, parameters, held-out
+    ECE, novel-condition summary, median recognition CPU time).
+    """
+    from drake_grasp import object_models
+    from drake_grasp.recognition import RecognizerParams, calibration_path, default_database
+
+    names = sorted(names) if names is not None else object_models.train_set()
+    test = set(object_models.test_set())
+    if test & set(names):
+        raise ValueError(f"test-set models must not be used for calibration: {sorted(test & set(names))}")
+    if clouds_per_object < 1:
+        raise ValueError("clouds_per_object must be at least 1")
+    work = Path(work_dir) if work_dir is not None else default_work_dir()
+    # Results depend on the recognizer: key them by its parameters and the database's meshes.
+    database = default_database()
+    params = RecognizerParams()
+    recognizer_key = hashlib.sha256(json.dumps(
+        [dc.asdict(params), _field_key(database)], sort_keys=True, default=str
+    ).encode()).hexdigest()[:12]
+    results_path = work / f"rows-seed{seed}-{recognizer_key}.jsonl"
+    cloud_dir = work / f"clouds-seed{seed}" if save_clouds else None
+    jobs = make_jobs(names, clouds_per_object, seed)
+    start = time.perf_counter()
+    if rerecognize:
+        previous = {}
+        for other in sorted(work.glob(f"rows-seed{seed}-*.jsonl")):
+            previous.update(_read_rows(other))
+        rows = [previous[j.key] for j in jobs if j.key in previous]
+        rows = rerecognize_rows(rows, cloud_dir or work / f"clouds-seed{seed}", progress=progress)
+        results_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    rows = run_jobs(jobs, results_path, workers=workers, scheduler=scheduler, progress=progress,
+                    cloud_dir=cloud_dir)
+    elapsed = time.perf_counter() - start
+    result = analyse(rows, n_bins=n_bins, holdout_fraction=holdout_fraction, seed=seed)
+    out = Path(out_dir) if out_dir is not None else calibration_path().parent
+    out.mkdir(parents=True, exist_ok=True)
+    cpu = [r["database_cpu_s"] for r in rows if "database_cpu_s" in r]
+    made = {
+        "function": "drake_grasp.recognition_calibration.run_recognition_calibration",
+        "command": "drake-grasp calibrate recognition",
+        "arguments": {"clouds_per_object": clouds_per_object, "seed": seed, "n_bins": n_bins,
+                      "holdout_fraction": holdout_fraction, "objects": names},
+        "n_jobs": len(jobs), "n_rows": len(rows),
+        "clouds_without_cluster": sum(1 for r in rows if not r.get("n_points")),
+        "recognizer_parameters": dc.asdict(params),
+        "recognizer_key": recognizer_key,
+        "scene": "drake_grasp.scene default scenario (PR2 head stereo camera, stereo noise, segmenter)",
+        "git_commit": _git_commit(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "wall_time_s_this_run": round(elapsed, 1),
+        "median_recognition_cpu_s": float(np.median(cpu)) if cpu else None,
+    }
+    doc = calibration_document(result, rows, made)
+    json_path = out / "recognition.json"
+    tmp = json_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, json_path)
+    png_path = out / "recognition.png"
+    plot_calibration(result, png_path)
+    summary = {
+        "clouds": len(rows), "objects": len(names), "recognised": result["database"]["n_clouds"],
+        "top1_accuracy_database": result["database"]["top1_accuracy"],
+        "kind": result["kind"], "parameters": result["parameters"],
+        "holdout_ece": result["holdout"]["ece"], "holdout_clouds": result["holdout"]["n_clouds"],
+        "models": {k: {kk: v[kk] for kk in ("holdout_log_loss", "holdout_ece")} for k, v in result["models"].items()},
+        "novel": doc["novel"], "median_recognition_cpu_s": made["median_recognition_cpu_s"],
+    }
+    return {"json": str(json_path), "png": str(png_path), "summary": _jsonable(summary)}
+
+
+def _field_key(database) -> list:
+    """Identity of a recognition database's fields: names and grid sizes (changes with the meshes)."""
+    return [list(database.names), database.bank.shapes.tolist(), database.bank.origins.round(6).tolist()]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Evaluation on the test set
+
+
+def evaluate_recognition(
+    *, names: Sequence[str] | None = None, poses_per_object: int = 4, seed: int = 0, workers: int = 1,
+    scheduler: str | None = None, work_dir: Path | None = None, progress: bool = True, json_path: Path | None = None,
+) -> dict:
+    """Recognition accuracy, speed and memory on the test models, rendered with the real scene.
+
+    Parameters
+    ----------
+    names : models (default the 25 ``object_models.test_set()`` models).
+    poses_per_object : random poses per model.
+    seed : poses and stereo noise.
+    workers, scheduler, work_dir, progress : as :func:`run_recognition_calibration` (results are
+        resumable under ``work_dir``).
+    json_path : also write the report there.
+
+    Returns
+    -------
+    dict ``summary`` with top-1 and top-5 accuracy (database condition), the novel-condition rate of a
+    same-class sibling ranked first, the median recognition CPU time per cluster (all models), the
+    memory of the loaded distance fields (bank bytes and the tracemalloc peak while loading them in
+    this process), the ECE and mean probability of the committed calibration on these clouds; and the
+    per-cloud ``rows``.
+    """
+    import tracemalloc
+
+    from drake_grasp import object_models
+    from drake_grasp.recognition import (
+        RecognizerParams, load_calibration, load_recognition_database,
+    )
+
+    names = sorted(names) if names is not None else object_models.test_set()
+    tracemalloc.start()
+    database = load_recognition_database()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    params = RecognizerParams()
+    key = hashlib.sha256(json.dumps([dc.asdict(params), _field_key(database)], sort_keys=True,
+                                    default=str).encode()).hexdigest()[:12]
+    work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "recognition_evaluation"
+    jobs = make_jobs(names, poses_per_object, seed)
+    rows = run_jobs(jobs, work / f"rows-seed{seed}-{key}.jsonl", workers=workers, scheduler=scheduler,
+                    progress=progress)
+    db = object_models.load_database()
+    rec = [r for r in rows if r.get("database")]
+    top1 = [r["database"][0][0] == r["object"] for r in rec]
+    top5 = [r["object"] in [d[0] for d in r["database"][:5]] for r in rec]
+    sib = [db[r["novel"][0][0]].object_class == db[r["object"]].object_class for r in rec if r.get("novel")]
+    pos_err, yaw_err = [], []
+    for r in rec:
+        for d in r["database"]:
+            if d[0] == r["object"]:
+                tx, ty, tyaw = r["true_pose"]
+                pos_err.append(math.hypot(d[2] - tx, d[3] - ty))
+                m = db[r["object"]]
+                if not m.symmetric:
+                    period = math.pi if m.object_class == "box" else 2 * math.pi  # a box looks the same turned
+                    yaw_err.append(abs((d[4] - tyaw + period / 2) % period - period / 2))
+    cal = load_calibration()
+    s, c, _ = outcomes(rec, "database")
+    p = cal.probability(s)
+    cpu = [r["database_cpu_s"] for r in rec] + [r["novel_cpu_s"] for r in rec]
+    failures = [
+        {"object": r["object"], "index": r["index"], "top": r["database"][0][0] if r.get("database") else None,
+         "true_rank": ([d[0] for d in r["database"]].index(r["object"]) + 1
+                       if r.get("database") and r["object"] in [d[0] for d in r["database"]] else None),
+         "reason": r.get("reason", "")}
+        for r in rows if not r.get("database") or r["database"][0][0] != r["object"]
+    ]
+    summary = {
+        "objects": len(names), "clouds": len(rows), "recognised": len(rec),
+        "top1_accuracy": float(np.mean(top1)) if rec else None,
+        "top5_accuracy": float(np.mean(top5)) if rec else None,
+        "top1_correct": int(np.sum(top1)), "top5_correct": int(np.sum(top5)),
+        "novel_sibling_first_rate": float(np.mean(sib)) if sib else None,
+        "novel_sibling_first": int(np.sum(sib)),
+        "position_error_median_m": float(np.median(pos_err)) if pos_err else None,
+        "position_error_p90_m": float(np.percentile(pos_err, 90)) if pos_err else None,
+        "yaw_error_median_deg": float(np.degrees(np.median(yaw_err))) if yaw_err else None,
+        "yaw_error_p90_deg": float(np.degrees(np.percentile(yaw_err, 90))) if yaw_err else None,
+        "median_recognition_cpu_s": float(np.median(cpu)) if cpu else None,
+        "p90_recognition_cpu_s": float(np.percentile(cpu, 90)) if cpu else None,
+        "n_models": len(database),
+        "distance_field_bytes": database.bank.nbytes,
+        "distance_field_load_peak_bytes": int(peak),
+        "calibration": cal.source,
+        "calibration_ece": expected_calibration_error(p, c) if len(s) else None,
+        "mean_probability": float(p.mean()) if len(s) else None,
+        "failures": failures,
+    }
+    report = {"summary": _jsonable(summary), "rows": rows,
+              "made_by": {"function": "drake_grasp.recognition_calibration.evaluate_recognition",
+                          "poses_per_object": poses_per_object, "seed": seed, "git_commit": _git_commit()}}
+    if json_path is not None:
+        Path(json_path).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
+    return report
