@@ -43,7 +43,7 @@ import platform
 import subprocess
 import time
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 from scipy import optimize, stats
@@ -432,8 +432,12 @@ def split_objects(names: Sequence[str], holdout_fraction: float, seed: int) -> t
     return [n for n in names if n not in hold], hold
 
 
-def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float = 0.25, seed: int = 0) -> dict:
+def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float = 0.25, seed: int = 0,
+            classes: Mapping[str, str] | None = None) -> dict:
     """Fit and evaluate the calibration from result rows (see the module docstring).
+
+    ``classes`` maps model names to classes (default: the object database), to tell whether a
+    novel-condition detection is a same-class sibling.
 
     Returns
     -------
@@ -475,10 +479,11 @@ def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float =
     bins_hold = bin_outcomes(s_hold, c_hold, edges) if len(s_hold) else None
 
     s_nov, _, used_nov = outcomes(rows, "novel")
-    from drake_grasp.object_models import load_database
+    if classes is None:
+        from drake_grasp.object_models import load_database
 
-    db = load_database()
-    sibling = np.array([db[r["novel"][0][0]].object_class == db[r["object"]].object_class for r in used_nov], bool)
+        classes = {n: m.object_class for n, m in load_database().items()}
+    sibling = np.array([classes.get(r["novel"][0][0]) == classes.get(r["object"]) for r in used_nov], bool)
     p_nov = chosen.probability(s_nov) if len(s_nov) else np.zeros(0)
     return {
         "kind": kind,
@@ -576,7 +581,7 @@ def _jsonable(value):
         return _jsonable(value.tolist())
     if isinstance(value, (np.floating, float)):
         v = float(value)
-        return None if not math.isfinite(v) else round(v, 9)
+        return None if not math.isfinite(v) else float(f"{v:.10g}")  # 10 significant digits
     if isinstance(value, (np.integer,)):
         return int(value)
     if isinstance(value, np.bool_):
