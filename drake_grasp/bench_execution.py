@@ -1,7 +1,8 @@
 """Physics check of the robot: each test object at one pose, grasped with its simple grasp.
 
 ``drake-grasp bench execute [--objects ...] [--json FILE]`` executes, for every test object, the
-grasp of :func:`drake_grasp.simple_grasps.simple_grasp` with the PR2 in hydroelastic physics and
+ranked grasps of :func:`drake_grasp.simple_grasps.simple_grasps` (the first IK-feasible one runs)
+with the PR2 in hydroelastic physics and
 reports how many are lifted and moved, why the others failed, and the real-time factor.
 """
 
@@ -11,7 +12,7 @@ from tqdm import tqdm
 
 from drake_grasp.object_models import get_model
 from drake_grasp.scenario import ObjectPlacement, load_scenario
-from drake_grasp.simple_grasps import simple_grasp
+from drake_grasp.simple_grasps import simple_grasps
 
 #: One fixed pose per object: in front of the right arm, with a little yaw.
 DEFAULT_POSE = (0.64, -0.05, 0.4)
@@ -29,11 +30,14 @@ def run_execution_benchmark(names: list[str], pose=DEFAULT_POSE, seed: int = 0,
         scenario.objects = [ObjectPlacement(model=name, x=x, y=y, yaw=yaw)]
         scenario.seed = seed
         X_WO = RigidTransform(RollPitchYaw(0, 0, yaw), [x, y, scenario.table.height]).GetAsMatrix4()
-        grasp = simple_grasp(model, X_WO)
-        report = execute_grasps(scenario, grasp.X_WG[None], [grasp.width], seed=seed)
+        candidates = simple_grasps(model, X_WO)  # ranked; the robot skips infeasible ones
+        report = execute_grasps(scenario, np.array([g.X_WG for g in candidates]),
+                                [g.width for g in candidates], seed=seed)
+        ran = candidates[report["executed_index"]] if report["executed_index"] >= 0 else candidates[0]
         rows.append({
-            "object": name, "class": model.object_class, "grasp": grasp.kind,
-            "section_width": round(grasp.section_width, 4),
+            "object": name, "class": model.object_class, "grasp": ran.kind,
+            "candidates": len(candidates), "tried": report["tried"],
+            "section_width": round(ran.section_width, 4),
             "success": bool(report["success"]), "reason": report["reason"],
             "ik_failures": report["ik_failures"], "lift_height": report["lift_height"],
             "realtime_factor": report["timings"].get("realtime_factor"),
@@ -44,7 +48,7 @@ def run_execution_benchmark(names: list[str], pose=DEFAULT_POSE, seed: int = 0,
         "objects": len(rows),
         "lifted_and_moved": sum(r["success"] for r in rows),
         "median_realtime_factor": float(np.median([r["realtime_factor"] for r in executed])) if executed else None,
-        "failures": [{k: r[k] for k in ("object", "grasp", "section_width", "reason", "ik_failures")}
+        "failures": [{k: r[k] for k in ("object", "grasp", "section_width", "reason", "tried")}
                      for r in rows if not r["success"]],
     }
     return {"summary": summary, "rows": rows}
@@ -54,4 +58,4 @@ def print_summary(summary: dict) -> None:
     print(f"lifted and moved: {summary['lifted_and_moved']} of {summary['objects']}")
     print(f"median real-time factor of executed grasps: {summary['median_realtime_factor']}")
     for f in summary["failures"]:
-        print(f"  failed: {f['object']} ({f['grasp']}, width {f['section_width']}): {f['reason']} {f['ik_failures']}")
+        print(f"  failed: {f['object']} ({f['grasp']}, width {f['section_width']}, tried {f['tried']}): {f['reason']}")
