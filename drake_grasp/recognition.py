@@ -972,7 +972,8 @@ def recognize_report(
     true_model : the true model's name for a cloud (a scenario knows its own).
     meshcat : if given, the scene (for a scenario), the segmented cloud and the best ``draw_top``
         detections (as ghosts) are shown in it.
-    database, params : recognizer database and parameters (defaults: the whole database).
+    database, params : recognizer database and parameters (defaults: the whole database); for a
+        scenario the viewpoint is its head camera's position.
 
     Returns
     -------
@@ -1001,11 +1002,14 @@ def recognize_report(
     if isinstance(scenario_or_points, Scenario):
         from drake_grasp.scene import build_scene, observe
 
+        from drake_grasp.scenario import camera_pose
+
         scenario = dc.replace(scenario_or_points)
         if seed is not None:
             scenario.seed = int(seed)
         else:
             seed = int(scenario.seed)
+        params = dc.replace(params, viewpoint=tuple(float(v) for v in camera_pose(scenario)[:3, 3]))
         scene = build_scene(scenario, meshcat=meshcat)
         obs, simulator = observe(scene)
         if meshcat is not None:

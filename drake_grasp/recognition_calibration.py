@@ -7,20 +7,32 @@ detection names the right model as a function of its raw score.
 
 * *Database condition*: the full database. The top detection is **correct** when its model is the
   true model (the paper: "object model correctly identified"; its pose is then approximately right
-  for this detector). These results, and only these, enter the fit: the curve is P(top detection is
-  correct | score, the object is in the database), which is what the combiner's Eq. 5-6 need.
-* *Novel condition*: the true model is excluded, so no detection can be correct by that definition.
-  These top scores are recorded (as incorrect hypotheses, with whether the detection is a same-class
-  sibling) and drawn, but kept out of the fit: mixing them in would bake one arbitrary proportion of
-  novel objects into the prior. The JSON reports how much probability the curve gives them.
+  for this detector).
+* *Novel condition*: the true model is excluded, so by that definition no detection can be correct:
+  the top detection is recorded as an **incorrect** hypothesis (and whether it is a same-class
+  sibling is recorded too).
+
+Each cloud thus contributes two results, one per condition, and both enter the fit: the curve is
+P(the top detection names the right model | score) for a robot that meets database and novel
+objects equally often, which is the paper's experimental protocol (Table I: every object in both
+conditions). This choice matters. In the database condition alone the wrong top detections are
+mostly near-identical siblings or small objects that fit *inside* a larger model, which score as
+well as the right ones, so P would be a flat ~0.93 whatever the score: the combiner (Eq. 5-6)
+would trust a novel object's best stand-in as much as the object itself. What the score does
+measure is whether the object is in the database at all (novel objects fit worse), and pooling
+the conditions puts exactly that into the curve. The database-only fit is recorded as well
+(``database_only``), and ``include_novel=False`` commits it instead.
 
 Raw scores are binned into 25 equal-width intervals, the fraction correct and its 95% Clopper-Pearson
 interval are computed per bin, and two analytic models are fitted by maximum likelihood on the
 individual outcomes (scipy.optimize): a capped logistic P = k / (1 + exp((s - s0) / w)), and the
-original's two Gaussians P = k p_c / (p_c + p_i). The one with the lower held-out log loss is written
-to ``models/calibration/recognition.json`` (with both parameter sets, the binned data, the per-cloud
-results and how they were made) and plotted to ``recognition.png``. A quarter of the *objects* (all
-their clouds) is held out of the fit; the expected calibration error is reported on them.
+original's two Gaussians P = k p_c / (p_c + p_i). A random quarter of the clouds (both results of
+each) is held out of the fit; the form with the lower 5-fold cross-validated log loss on the other clouds is
+fitted to them and written to
+``models/calibration/recognition.json`` (with both parameter sets, the binned data, the per-cloud
+results and how they were made) and plotted to ``recognition.png``, with its expected calibration
+error (10 probability bins) on the held-out clouds. As a harder check the same fit is repeated with a
+quarter of the *objects* held out instead (``holdout_by_object``).
 
 Rendering is the slow part (~0.5-1 s per cloud): results are appended to a JSON-lines file in the
 cache as they arrive, so an interrupted run resumes where it stopped; work can be spread over
@@ -432,27 +444,39 @@ def split_objects(names: Sequence[str], holdout_fraction: float, seed: int) -> t
     return [n for n in names if n not in hold], hold
 
 
-def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float = 0.25, seed: int = 0,
-            classes: Mapping[str, str] | None = None) -> dict:
-    """Fit and evaluate the calibration from result rows (see the module docstring).
+def split_clouds(keys: Sequence[str], holdout_fraction: float, seed: int) -> set[str]:
+    """Deterministic set of held-out cloud keys (a cloud's two results stay together)."""
+    keys = sorted(set(keys))
+    rng = np.random.default_rng([seed, 1])
+    order = rng.permutation(len(keys))
+    return {keys[i] for i in order[:int(round(holdout_fraction * len(keys)))]}
 
-    ``classes`` maps model names to classes (default: the object database), to tell whether a
-    novel-condition detection is a same-class sibling.
 
-    Returns
-    -------
-    dict with ``kind``, ``parameters`` (the chosen model), ``models`` (both fits with their held-out
-    log loss and ECE), ``bins`` (all database-condition data), ``holdout`` (ECE, counts),
-    ``novel`` (novel-condition summary) and ``split`` (object names).
+def pooled_outcomes(rows: Iterable[dict], include_novel: bool = True) -> dict:
+    """Top-1 results of both conditions as one sample (see the module docstring).
+
+    Returns dict of arrays: ``score`` (m), ``correct`` (bool), ``object`` (true model), ``novel``
+    (bool: from the novel condition, hence incorrect), ``top`` (the detected model) and ``key`` (the
+    cloud).
     """
-    from drake_grasp.recognition import RecognitionCalibration
+    score, correct, obj, novel, top, key = [], [], [], [], [], []
+    conditions = ("database", "novel") if include_novel else ("database",)
+    for row in rows:
+        for condition in conditions:
+            dets = row.get(condition)
+            if dets:
+                score.append(float(dets[0][1]))
+                correct.append(condition == "database" and dets[0][0] == row["object"])
+                obj.append(row["object"])
+                novel.append(condition == "novel")
+                top.append(dets[0][0])
+                key.append(row.get("key", f"{row['object']}/{row.get('index')}/{row.get('seed')}"))
+    return {"score": np.array(score), "correct": np.array(correct, bool), "object": np.array(obj),
+            "novel": np.array(novel, bool), "top": np.array(top), "key": np.array(key)}
 
-    s_all, c_all, used = outcomes(rows, "database")
-    if len(s_all) < 10:
-        raise ValueError(f"only {len(s_all)} recognised clouds: not enough to calibrate")
-    fit_names, hold_names = split_objects([r["object"] for r in used], holdout_fraction, seed)
-    in_fit = np.array([r["object"] in set(fit_names) for r in used])
-    s_fit, c_fit, s_hold, c_hold = s_all[in_fit], c_all[in_fit], s_all[~in_fit], c_all[~in_fit]
+
+def _fit_and_score(s_fit, c_fit, s_hold, c_hold) -> dict:
+    from drake_grasp.recognition import RecognitionCalibration
 
     candidates = {"logistic": fit_logistic(s_fit, c_fit)}
     try:
@@ -469,42 +493,136 @@ def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float =
             "fit_ece": expected_calibration_error(p_fit, c_fit),
             "holdout_ece": expected_calibration_error(p_hold, c_hold) if len(s_hold) else None,
         }
-    key = "holdout_log_loss" if len(s_hold) else "fit_log_loss"
-    kind = min(models, key=lambda k: models[k][key])
+    return models
+
+
+def cross_validated_log_loss(keys: np.ndarray, scores: np.ndarray, correct: np.ndarray, folds: int = 5,
+                             seed: int = 0) -> dict[str, float]:
+    """Mean held-out log loss of each analytic form over ``folds`` folds of clouds."""
+    from drake_grasp.recognition import RecognitionCalibration
+
+    unique = sorted(set(keys.tolist()))
+    rng = np.random.default_rng([seed, 2])
+    fold_of = dict(zip(unique, rng.permutation(len(unique)) % folds))
+    fold = np.array([fold_of[k] for k in keys.tolist()])
+    losses: dict[str, list[float]] = {"logistic": [], "two_gaussians": []}
+    for f in range(folds):
+        train, test = fold != f, fold == f
+        if not test.any() or not train.any():
+            continue
+        fits = {"logistic": fit_logistic(scores[train], correct[train])}
+        try:
+            fits["two_gaussians"] = fit_two_gaussians(scores[train], correct[train])
+        except ValueError:
+            losses["two_gaussians"] = []  # not fittable on every fold: not a candidate
+        for kind, params in fits.items():
+            losses[kind].append(_nll(RecognitionCalibration(kind, params).probability(scores[test]), correct[test]))
+    return {k: float(np.mean(v)) for k, v in losses.items() if len(v) == folds}
+
+
+def score_bin_edges(scores: np.ndarray, n_bins: int = N_BINS, upper_percentile: float = 95.0) -> np.ndarray:
+    """Equal-width score intervals from the lowest score to a high percentile (the rest: last bin).
+
+    The percentile keeps a few very poor fits (a novel object matched to an unrelated model, tens of
+    millimetres) from stretching the intervals over the range where the fraction correct changes.
+    """
+    lo = float(np.min(scores))
+    hi = float(np.percentile(scores, upper_percentile))
+    return np.linspace(lo, max(hi, lo + 1e-6), n_bins + 1)
+
+
+def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float = 0.25, seed: int = 0,
+            include_novel: bool = True, classes: Mapping[str, str] | None = None) -> dict:
+    """Fit and evaluate the calibration from result rows (see the module docstring).
+
+    Parameters
+    ----------
+    rows : per-cloud results (:func:`process_job`).
+    n_bins : score intervals of the binned data.
+    holdout_fraction : share of the objects (all their clouds) kept out of the fit.
+    seed : seeds the held-out split.
+    include_novel : pool the novel-condition top detections as incorrect results (the default, see the
+        module docstring); False fits the database condition alone (recorded for comparison anyway).
+    classes : model name -> class (default: the object database), to tell whether a novel-condition
+        detection is a same-class sibling.
+
+    Returns
+    -------
+    dict with ``kind`` and ``parameters`` (the chosen model), ``models`` (both fits, their log loss
+    and ECE on the fit and held-out objects), ``database_only`` (the same for the database condition
+    alone), ``bins`` / ``bins_holdout`` (binned data), ``holdout`` / ``fit`` (counts, objects, ECE),
+    ``database`` and ``novel`` summaries and the pooled ``sample``.
+    """
+    from drake_grasp.recognition import RecognitionCalibration
+
+    sample = pooled_outcomes(rows, include_novel)
+    if len(sample["score"]) < 10:
+        raise ValueError(f"only {len(sample['score'])} recognition results: not enough to calibrate")
+    s, c = sample["score"], sample["correct"]
+    # Held out: a random quarter of the clouds (the curve is committed as fitted without them) ...
+    held = split_clouds(sample["key"].tolist(), holdout_fraction, seed)
+    in_fit = ~np.isin(sample["key"], list(held))
+    models = _fit_and_score(s[in_fit], c[in_fit], s[~in_fit], c[~in_fit])
+    # The analytic form is chosen by 5-fold cross-validated log loss within the fit clouds, so the
+    # held-out clouds only report on the choice, never make it.
+    cv = cross_validated_log_loss(sample["key"][in_fit], s[in_fit], c[in_fit], seed=seed)
+    for k in models:
+        models[k]["cv_log_loss"] = cv.get(k)
+    kind = min((k for k in models if cv.get(k) is not None), key=lambda k: cv[k])
     chosen = RecognitionCalibration(kind, models[kind]["parameters"])
+    # ... and, more demanding, a quarter of the objects: how well the curve carries over to objects it
+    # has never seen (the test objects are such objects).
+    fit_names, hold_names = split_objects(sample["object"].tolist(), holdout_fraction, seed)
+    obj_fit = np.isin(sample["object"], fit_names)
+    by_object = _fit_and_score(s[obj_fit], c[obj_fit], s[~obj_fit], c[~obj_fit])[kind]
 
-    hi = float(np.percentile(s_all, 99))
-    edges = np.linspace(0.0, hi, n_bins + 1)
-    bins = bin_outcomes(s_all, c_all, edges)
-    bins_hold = bin_outcomes(s_hold, c_hold, edges) if len(s_hold) else None
+    db = ~sample["novel"]
+    db_models = _fit_and_score(s[in_fit & db], c[in_fit & db], s[~in_fit & db], c[~in_fit & db])
+    edges = score_bin_edges(s, n_bins)
+    bins = bin_outcomes(s, c, edges)
+    bins_hold = bin_outcomes(s[~in_fit], c[~in_fit], edges) if (~in_fit).any() else None
+    p_all = chosen.probability(s)
+    hold_db = ~in_fit & db
 
-    s_nov, _, used_nov = outcomes(rows, "novel")
     if classes is None:
         from drake_grasp.object_models import load_database
 
         classes = {n: m.object_class for n, m in load_database().items()}
+    s_nov, _, used_nov = outcomes(rows, "novel")
     sibling = np.array([classes.get(r["novel"][0][0]) == classes.get(r["object"]) for r in used_nov], bool)
-    p_nov = chosen.probability(s_nov) if len(s_nov) else np.zeros(0)
+    p_nov = chosen.probability(s_nov)
+    s_db, c_db, _ = outcomes(rows, "database")
+    p_db = chosen.probability(s_db)
     return {
         "kind": kind,
         "parameters": models[kind]["parameters"],
+        "include_novel": include_novel,
         "models": models,
+        "database_only": db_models,
         "bins": bins,
         "bins_holdout": bins_hold,
         "holdout": {
-            "ece": models[kind]["holdout_ece"], "n_clouds": int(len(s_hold)), "n_correct": int(c_hold.sum()),
-            "objects": hold_names, "ece_bins": 10,
+            "split": "random clouds", "ece": models[kind]["holdout_ece"], "n_clouds": len(held),
+            "n_results": int((~in_fit).sum()), "n_correct": int(c[~in_fit].sum()), "ece_bins": 10,
+            "ece_database_condition_only": expected_calibration_error(p_all[hold_db], c[hold_db])
+            if hold_db.any() else None,
         },
-        "fit": {"n_clouds": int(len(s_fit)), "n_correct": int(c_fit.sum()), "objects": fit_names,
-                "ece": models[kind]["fit_ece"]},
-        "database": {"n_clouds": int(len(s_all)), "top1_accuracy": float(c_all.mean())},
+        "holdout_by_object": {
+            "objects": hold_names, "n_results": int((~obj_fit).sum()), "ece": by_object["holdout_ece"],
+            "log_loss": by_object["holdout_log_loss"], "parameters": by_object["parameters"],
+        },
+        "fit": {"n_results": int(in_fit.sum()), "n_correct": int(c[in_fit].sum()),
+                "n_objects": int(len(set(sample["object"].tolist()))), "ece": models[kind]["fit_ece"]},
+        "database": {"n_clouds": int(len(s_db)), "top1_accuracy": float(c_db.mean()) if len(s_db) else None,
+                     "mean_probability": float(p_db.mean()) if len(s_db) else None},
         "novel": {
             "n_clouds": int(len(s_nov)), "sibling_rate": float(sibling.mean()) if len(s_nov) else None,
             "mean_probability": float(p_nov.mean()) if len(s_nov) else None,
             "fraction_probability_above_0.5": float((p_nov > 0.5).mean()) if len(s_nov) else None,
             "scores": s_nov, "sibling": sibling,
         },
-        "scores": s_all, "correct": c_all,
+        "sample": sample,
+        "held_out_clouds": sorted(held),
     }
 
 
@@ -519,43 +637,45 @@ def plot_calibration(result: dict, path: Path) -> None:
 
     bins = result["bins"]
     mm = 1000.0
-    fig, (ax, hx) = plt.subplots(2, 1, figsize=(8, 7.5), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+    fig, (ax, hx) = plt.subplots(2, 1, figsize=(8.5, 8), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]})
     has = bins["n"] > 0
     c = bins["centres"][has] * mm
     f = bins["fraction"][has]
+    pooled = "both conditions" if result["include_novel"] else "database condition"
     ax.errorbar(c, f, yerr=[f - bins["ci95_low"][has], bins["ci95_high"][has] - f], fmt="o", color="tab:blue",
-                ms=4, capsize=2, lw=1, label="fraction correct per bin (database condition, 95% CI)")
+                ms=4, capsize=2, lw=1, label=f"fraction correct per interval ({pooled}, 95% Clopper-Pearson)")
     if result.get("bins_holdout") is not None:
         bh = result["bins_holdout"]
-        m = bh["n"] > 0
-        ax.plot(bh["centres"][m] * mm, bh["fraction"][m], "x", color="tab:orange", ms=5,
-                label="held-out objects only")
-    s = np.linspace(0.0, bins["edges"][-1] * 1.05, 400)
+        m = bh["n"] >= 5
+        ax.plot(bh["centres"][m] * mm, bh["fraction"][m], "x", color="tab:orange", ms=6,
+                label="held-out clouds only (intervals with >= 5 results)")
+    s = np.linspace(0.0, bins["edges"][-1] * 1.1, 400)
     cal = RecognitionCalibration(result["kind"], result["parameters"])
     ax.plot(s * mm, cal.probability(s), "k-", lw=2, label=f"fit: {result['kind'].replace('_', ' ')}")
-    ax.plot(s * mm, FALLBACK_CALIBRATION.probability(s), "k:", lw=1, label="original (Brook et al. 2011)")
+    ax.plot(s * mm, FALLBACK_CALIBRATION.probability(s), "k:", lw=1, label="original curve (Brook et al. 2011)")
     ece = result["holdout"]["ece"]
+    n_obj = result["fit"]["n_objects"]
+    title = f"Recognition score calibration: {result['database']['n_clouds']} clouds of {n_obj} training objects"
+    if ece is not None:
+        title += (f"\nECE on {result['holdout']['n_clouds']} held-out clouds: {ece:.3f};  on "
+                  f"{len(result['holdout_by_object']['objects'])} held-out objects: "
+                  f"{result['holdout_by_object']['ece']:.3f}")
+    ax.set_title(title, fontsize=10)
     ax.set_ylabel("P(top detection is the right model)")
     ax.set_ylim(-0.03, 1.03)
-    ax.set_title(
-        f"Recognition score calibration: {result['database']['n_clouds']} clouds of "
-        f"{len(result['fit']['objects']) + len(result['holdout']['objects'])} training objects\n"
-        f"held-out ECE {ece:.3f} ({result['holdout']['n_clouds']} clouds of "
-        f"{len(result['holdout']['objects'])} objects)" if ece is not None else "Recognition score calibration"
-    )
-    ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlim(0.0, bins["edges"][-1] * mm * 1.1)
+    ax.legend(loc="upper right", fontsize=7.5)
     ax.grid(alpha=0.3)
     edges = bins["edges"] * mm
-    sc, cc = result["scores"] * mm, result["correct"]
-    hx.hist([np.clip(sc[cc], 0, edges[-1]), np.clip(sc[~cc], 0, edges[-1])], bins=edges, stacked=True,
-            color=["tab:green", "tab:red"], label=["database: correct", "database: wrong model"])
-    nov = result["novel"]["scores"] * mm
-    if len(nov):
-        hx.hist(np.clip(nov, 0, edges[-1]), bins=edges, histtype="step", color="k", lw=1.2,
-                label="novel condition (true model excluded)")
-    hx.set_xlabel("raw score: mean truncated distance to the model (mm); last bin includes higher")
-    hx.set_ylabel("clouds")
-    hx.legend(fontsize=8)
+    smp = result["sample"]
+    sc = np.clip(smp["score"] * mm, edges[0], edges[-1] - 1e-9)
+    groups = [sc[smp["correct"]], sc[~smp["correct"] & ~smp["novel"]], sc[smp["novel"]]]
+    hx.hist(groups, bins=edges, stacked=True, color=["tab:green", "tab:red", "0.65"],
+            label=["database condition: right model", "database condition: wrong model",
+                   "novel condition (true model excluded)"])
+    hx.set_xlabel("raw score: mean truncated distance to the fitted model (mm); the last interval includes higher")
+    hx.set_ylabel("results")
+    hx.legend(fontsize=7.5)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -592,11 +712,11 @@ def _jsonable(value):
 def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
     """The JSON written to ``models/calibration/recognition.json``."""
     keep = ("object", "index", "seed", "x", "y", "yaw", "true_pose", "n_points", "n_clusters", "database", "novel")
-    fit_objects = set(result["fit"]["objects"])
+    held = set(result["held_out_clouds"])
     data = []
     for r in rows:
         d = {k: r.get(k) for k in keep}
-        d["split"] = "fit" if r["object"] in fit_objects else "holdout"
+        d["split"] = "holdout" if r.get("key") in held else "fit"
         data.append(d)
     bins = {k: result["bins"][k] for k in ("edges", "n", "n_correct", "fraction", "ci95_low", "ci95_high")}
     return _jsonable({
@@ -604,9 +724,14 @@ def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
         "description": (
             "Recognition raw score (mean truncated distance from the cluster points to the fitted model "
             "surface, metres) -> probability that the top detection is the right model (paper Fig. 3). "
-            "Fitted on the database condition only; novel-condition results (true model excluded) are "
-            "recorded in 'data' and summarised in 'novel' but not fitted."
+            + ("Each cloud was recognised with the full database (correct if the top model is the true "
+               "model) and without its own model (novel condition: always incorrect); both results were "
+               "fitted, i.e. database and novel objects equally likely, as in the paper's experiments. "
+               if result["include_novel"] else
+               "Fitted on the database condition only; novel-condition results are recorded but not fitted. ")
+            + "See drake_grasp/recognition_calibration.py for why."
         ),
+        "include_novel": result["include_novel"],
         "kind": result["kind"],
         "parameters": result["parameters"],
         "formula": {
@@ -616,7 +741,9 @@ def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
         }[result["kind"]],
         "score_unit": "m",
         "models": result["models"],
+        "database_only": result["database_only"],
         "holdout": result["holdout"],
+        "holdout_by_object": result["holdout_by_object"],
         "fit": result["fit"],
         "database_condition": result["database"],
         "novel": {k: v for k, v in result["novel"].items() if k not in ("scores", "sibling")},
@@ -624,7 +751,8 @@ def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
         "made_by": made,
         "data_fields": {
             "database / novel": "top detections [model, score (m), x, y, yaw] in that condition",
-            "true_pose": "x, y, yaw of the object after settling", "split": "fit or holdout (by object)",
+            "true_pose": "x, y, yaw of the object after settling",
+            "split": "fit or holdout (random clouds; both results of a cloud together)",
         },
         "data": data,
     })
@@ -637,8 +765,8 @@ def default_work_dir() -> Path:
 def run_recognition_calibration(
     *, clouds_per_object: int = 13, names: Sequence[str] | None = None, seed: int = 0, workers: int = 1,
     scheduler: str | None = None, out_dir: Path | None = None, work_dir: Path | None = None,
-    n_bins: int = N_BINS, holdout_fraction: float = 0.25, progress: bool = True, save_clouds: bool = True,
-    rerecognize: bool = False,
+    n_bins: int = N_BINS, holdout_fraction: float = 0.25, include_novel: bool = True, progress: bool = True,
+    save_clouds: bool = True, rerecognize: bool = False,
 ) -> dict:
     """Render, recognise, fit and write the recognition calibration (Fig. 3).
 
@@ -653,7 +781,7 @@ def run_recognition_calibration(
         ``models/calibration``).
     work_dir : resumable intermediate results (default ``paths.cache_dir() /
         'recognition_calibration'``); delete it (or change ``seed``) to start afresh.
-    n_bins, holdout_fraction : analysis settings.
+    n_bins, holdout_fraction, include_novel : analysis settings (:func:`analyse`).
     progress : tqdm progress.
     save_clouds : keep each cluster in ``work_dir`` so ``rerecognize`` can redo recognition without
         rendering.
@@ -694,7 +822,7 @@ def run_recognition_calibration(
     rows = run_jobs(jobs, results_path, workers=workers, scheduler=scheduler, progress=progress,
                     cloud_dir=cloud_dir)
     elapsed = time.perf_counter() - start
-    result = analyse(rows, n_bins=n_bins, holdout_fraction=holdout_fraction, seed=seed)
+    result = analyse(rows, n_bins=n_bins, holdout_fraction=holdout_fraction, seed=seed, include_novel=include_novel)
     out = Path(out_dir) if out_dir is not None else calibration_path().parent
     out.mkdir(parents=True, exist_ok=True)
     cpu = [r["database_cpu_s"] for r in rows if "database_cpu_s" in r]
@@ -702,7 +830,7 @@ def run_recognition_calibration(
         "function": "drake_grasp.recognition_calibration.run_recognition_calibration",
         "command": "drake-grasp calibrate recognition",
         "arguments": {"clouds_per_object": clouds_per_object, "seed": seed, "n_bins": n_bins,
-                      "holdout_fraction": holdout_fraction, "objects": names},
+                      "holdout_fraction": holdout_fraction, "include_novel": include_novel, "objects": names},
         "n_jobs": len(jobs), "n_rows": len(rows),
         "clouds_without_cluster": sum(1 for r in rows if not r.get("n_points")),
         "recognizer_parameters": dc.asdict(params),
@@ -724,10 +852,16 @@ def run_recognition_calibration(
     summary = {
         "clouds": len(rows), "objects": len(names), "recognised": result["database"]["n_clouds"],
         "top1_accuracy_database": result["database"]["top1_accuracy"],
-        "kind": result["kind"], "parameters": result["parameters"],
+        "kind": result["kind"], "parameters": result["parameters"], "include_novel": include_novel,
         "holdout_ece": result["holdout"]["ece"], "holdout_clouds": result["holdout"]["n_clouds"],
+        "holdout_ece_database_condition_only": result["holdout"]["ece_database_condition_only"],
+        "holdout_by_object_ece": result["holdout_by_object"]["ece"],
+        "holdout_objects": len(result["holdout_by_object"]["objects"]),
         "models": {k: {kk: v[kk] for kk in ("holdout_log_loss", "holdout_ece")} for k, v in result["models"].items()},
-        "novel": doc["novel"], "median_recognition_cpu_s": made["median_recognition_cpu_s"],
+        "database_only_models": {k: {kk: v[kk] for kk in ("parameters", "holdout_ece")}
+                                 for k, v in result["database_only"].items()},
+        "database": result["database"], "novel": doc["novel"],
+        "median_recognition_cpu_s": made["median_recognition_cpu_s"],
     }
     return {"json": str(json_path), "png": str(png_path), "summary": _jsonable(summary)}
 

@@ -389,3 +389,19 @@ def test_draw_detections_sets_translucent_ghosts(database, meshes):
     assert len(objects) == 3 and len(transforms) == 3
     assert all(isinstance(c[2], Mesh) and abs(c[3].a() - 0.3) < 1e-9 for c in objects)
     np.testing.assert_allclose(transforms[0][2].GetAsMatrix4(), dets[0].X_WO)
+
+
+def test_recognize_report_on_a_rendered_scenario(database):
+    from drake_grasp.scenario import ObjectPlacement, load_scenario
+
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model="box_tea", x=0.66, y=0.03, yaw=0.7)]
+    report = recognize_report(scenario, database=database, top=3, seed=1)
+    assert report["true_model"] == "box_tea" and report["true_rank"] == 1
+    best = report["detections"][0]
+    assert math.hypot(best["pose"]["x"] - report["true_pose"]["x"], best["pose"]["y"] - report["true_pose"]["y"]) < 0.005
+    assert _yaw_error(best["pose"]["yaw"], report["true_pose"]["yaw"], math.pi) < math.radians(5)
+    assert set(report["timings"]) == {"render_s", "segment_s", "recognize_s"}
+    assert report["seed"] == 1 and scenario.seed == 0  # the caller's scenario is not modified
+    novel = recognize_report(scenario, database=database, top=3, seed=1, exclude_self=True)
+    assert novel["excluded"] == ["box_tea"] and novel["detections"][0]["object_class"] == "box"

@@ -96,9 +96,16 @@ def test_analysis_fits_and_reports_holdout_error(tmp_path):
     classes = {r["object"]: "can" for r in rows} | {"other": "box"}
     result = rc.analyse(rows, n_bins=25, holdout_fraction=0.25, seed=0, classes=classes)
     assert result["kind"] in ("logistic", "two_gaussians")
-    assert len(result["bins"]["n"]) == 25 and result["bins"]["n"].sum() == len(rows)
-    assert result["holdout"]["n_clouds"] == 5 * 30 and len(result["holdout"]["objects"]) == 5
-    assert result["holdout"]["ece"] < 0.1
+    # Every cloud gives two results: database condition and novel condition (always incorrect).
+    assert len(result["bins"]["n"]) == 25 and result["bins"]["n"].sum() == 2 * len(rows)
+    assert result["holdout"]["n_clouds"] == 150 and result["holdout"]["n_results"] == 300
+    assert len(result["holdout_by_object"]["objects"]) == 5
+    assert result["holdout"]["ece"] < 0.1 and result["holdout_by_object"]["ece"] < 0.15
+    only = rc.analyse(rows, include_novel=False, classes=classes)
+    assert only["bins"]["n"].sum() == len(rows) and only["holdout"]["ece"] < 0.1
+    fitted = RecognitionCalibration(only["kind"], only["parameters"])
+    s = np.linspace(0.001, 0.005, 50)
+    assert np.max(np.abs(fitted.probability(s) - truth.probability(s))) < 0.12
     assert result["novel"]["n_clouds"] == len(rows) and result["novel"]["sibling_rate"] == 0.0
     # The written document is plain JSON and load_calibration reads it back as the same curve.
     doc = rc.calibration_document(result, rows, {"function": "test"})
