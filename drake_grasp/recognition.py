@@ -10,9 +10,14 @@ points to the fitted model surface (m); a calibration curve (Fig. 3,
 :mod:`drake_grasp.recognition_calibration`) turns it into the probability that the detection names
 the right model.
 
-Speed comes from doing every model and every starting angle in one vectorised lookup, coarse to
-fine: all hypotheses run a few iterations on ~150 points, then only the promising models (and, per
-model, the promising starting angles) continue on ~400 points; the final score uses every point.
+Speed (~60-80 ms per cluster against all 87 models on one core) comes from doing every model and
+every starting angle in one vectorised lookup, coarse to fine: a nearest-cell search of the starting
+position on 40 points for every hypothesis, 12 iterations on 100 points for the 30 most promising
+models, up to 100 iterations on 300 points for the best 12, and the score on every point
+(:func:`fit_models` describes the stages). The partial view matters: the centroid of the visible
+surface lies between the object's centre and the camera, and a thin-walled container seen from one
+side fits almost as well one wall thickness closer to the camera, so the search runs along the
+viewing direction and open containers get a second start one wall further away.
 
 :func:`recognize_cluster` is the pure algorithm; :class:`ObjectRecognizer` its Drake system;
 :func:`recognize_report` the JSON report behind ``drake-grasp recognize``; :func:`draw_detections`

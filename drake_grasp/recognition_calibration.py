@@ -716,6 +716,13 @@ def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
     data = []
     for r in rows:
         d = {k: r.get(k) for k in keep}
+        for condition in ("database", "novel"):
+            if d.get(condition):  # the best three are plenty to refit or re-plot
+                d[condition] = [[m, round(sc, 7), round(x, 4), round(y, 4), round(yw, 3)]
+                                for m, sc, x, y, yw in d[condition][:3]]
+        for k in ("x", "y", "yaw"):
+            if d.get(k) is not None:
+                d[k] = round(d[k], 5)
         d["split"] = "holdout" if r.get("key") in held else "fit"
         data.append(d)
     bins = {k: result["bins"][k] for k in ("edges", "n", "n_correct", "fraction", "ci95_low", "ci95_high")}
@@ -750,12 +757,20 @@ def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
         "bins": bins,
         "made_by": made,
         "data_fields": {
-            "database / novel": "top detections [model, score (m), x, y, yaw] in that condition",
+            "database / novel": "best three detections [model, score (m), x, y, yaw] in that condition",
             "true_pose": "x, y, yaw of the object after settling",
             "split": "fit or holdout (random clouds; both results of a cloud together)",
         },
         "data": data,
     })
+
+
+def dump_document(doc: dict) -> str:
+    """JSON text of a calibration document: readable header, one line per data row (compact)."""
+    head = {k: v for k, v in doc.items() if k != "data"}
+    text = json.dumps(head, indent=1)
+    rows = ",\n".join("  " + json.dumps(r, separators=(",", ":")) for r in doc.get("data", []))
+    return text[:-2] + ',\n "data": [\n' + rows + "\n ]\n}\n"
 
 
 def default_work_dir() -> Path:
@@ -845,7 +860,7 @@ def run_recognition_calibration(
     doc = calibration_document(result, rows, made)
     json_path = out / "recognition.json"
     tmp = json_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp.write_text(dump_document(doc))
     os.replace(tmp, json_path)
     png_path = out / "recognition.png"
     plot_calibration(result, png_path)
@@ -970,3 +985,45 @@ def evaluate_recognition(
     if json_path is not None:
         Path(json_path).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
     return report
+
+
+# ---------------------------------------------------------------------------------------------------
+# Command line (the drake-grasp CLI wraps the same functions)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m drake_grasp.recognition_calibration {calibrate,evaluate} [options]``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m drake_grasp.recognition_calibration",
+                                     description="Recognition score calibration (Fig. 3) and evaluation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    cal = sub.add_parser("calibrate", help="render the training models, fit and write models/calibration/recognition.*")
+    cal.add_argument("--clouds-per-object", type=int, default=13)
+    cal.add_argument("--rerecognize", action="store_true", help="redo recognition on the saved clusters")
+    cal.add_argument("--database-only", action="store_true", help="fit the database condition alone")
+    cal.add_argument("--out", type=Path, default=None, help="output folder (default models/calibration)")
+    ev = sub.add_parser("evaluate", help="accuracy, speed and memory on the test models")
+    ev.add_argument("--poses", type=int, default=4)
+    ev.add_argument("--json", type=Path, default=None)
+    for p in (cal, ev):
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--workers", type=int, default=1)
+        p.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler")
+    args = parser.parse_args(argv)
+    if args.command == "calibrate":
+        out = run_recognition_calibration(
+            clouds_per_object=args.clouds_per_object, seed=args.seed, workers=args.workers,
+            scheduler=args.scheduler, out_dir=args.out, rerecognize=args.rerecognize,
+            include_novel=not args.database_only,
+        )
+    else:
+        out = evaluate_recognition(poses_per_object=args.poses, seed=args.seed, workers=args.workers,
+                                   scheduler=args.scheduler, json_path=args.json)
+        out = {"summary": out["summary"]}
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -110,7 +110,8 @@ def test_analysis_fits_and_reports_holdout_error(tmp_path):
     # The written document is plain JSON and load_calibration reads it back as the same curve.
     doc = rc.calibration_document(result, rows, {"function": "test"})
     path = tmp_path / "recognition.json"
-    path.write_text(json.dumps(doc))
+    path.write_text(rc.dump_document(doc))
+    assert json.loads(path.read_text())["data"] == json.loads(json.dumps(doc))["data"]
     cal = load_calibration(path)
     s = np.linspace(0.0, 0.01, 50)
     np.testing.assert_allclose(cal.probability(s),
