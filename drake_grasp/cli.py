@@ -158,6 +158,47 @@ def cmd_scene(args) -> int:
     return 0
 
 
+# --- recognize ---------------------------------------------------------------------------------
+
+
+def cmd_recognize(args) -> int:
+    from drake_grasp.recognition import recognize_report
+    from drake_grasp.reports import write_json
+
+    if args.cloud:
+        if not Path(args.cloud).is_file():
+            raise CliError(f"cloud file not found: {args.cloud}")
+        source = args.cloud
+    else:
+        source = _scenario_from_args(args)
+    meshcat = _start_meshcat(args.meshcat)
+    report = recognize_report(source, exclude_self=args.exclude_self, top=args.top,
+                              seed=0 if args.seed is None else args.seed, meshcat=meshcat)
+    report.pop("cluster", None)  # the points are for drawing, not for the report
+    print(write_json(report, args.json))
+    if report["detections"]:
+        best = report["detections"][0]
+        _log(f"best: {best['model']} (score {best['score'] * 1000:.2f} mm, P = {best['probability']:.2f})"
+             + (f"; true model {report['true_model']} ranked {report['true_rank']}" if report.get("true_model") else ""))
+    _finish_meshcat(meshcat, args.html)
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from drake_grasp.reports import write_json
+
+    if args.what == "recognition":
+        from drake_grasp.recognition_calibration import run_recognition_calibration
+
+        out = run_recognition_calibration(
+            clouds_per_object=args.clouds_per_object, seed=args.seed, workers=args.workers,
+            scheduler=args.scheduler, rerecognize=args.rerecognize,
+        )
+        print(write_json({k: str(v) if isinstance(v, Path) else v for k, v in out.items()}, None))
+        return 0
+    raise CliError(f"unknown calibration {args.what!r}")
+
+
 # --- execute -----------------------------------------------------------------------------------
 
 
@@ -203,7 +244,7 @@ def cmd_bench(args) -> int:
         from drake_grasp.object_models import test_set
 
         names = args.objects or test_set()
-        result = run_scene_benchmark(names, poses_per_object=args.poses, seed=args.seed)
+        result = run_scene_benchmark(names, poses_per_object=args.poses or 3, seed=args.seed)
         print_summary(result["summary"])
         if args.json:
             write_json(result, args.json)
@@ -216,6 +257,13 @@ def cmd_bench(args) -> int:
         print_summary(result["summary"])
         if args.json:
             write_json(result, args.json)
+        return 0
+    if args.what == "recognition":
+        from drake_grasp.recognition_calibration import evaluate_recognition
+
+        result = evaluate_recognition(names=args.objects, poses_per_object=args.poses or 4,
+                                      seed=args.seed, json_path=Path(args.json) if args.json else None)
+        print(write_json(result["summary"], None))
         return 0
     raise CliError(f"unknown benchmark {args.what!r}")
 
@@ -287,6 +335,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
     p.set_defaults(func=cmd_scene)
 
+    p = sub.add_parser("recognize", help="fit every database model to the object's cluster")
+    _add_object_options(p)
+    p.add_argument("--cloud", metavar="FILE.ply", help="your own tabletop cloud (PLY or PCD, world frame, z up)")
+    p.add_argument("--exclude-self", action="store_true", help="leave the true model out (novel-object condition)")
+    p.add_argument("--top", type=int, default=10, help="detections reported (default 10)")
+    p.add_argument("--seed", type=int, help="stereo noise and recognizer seed (default 0)")
+    p.add_argument("--meshcat", action="store_true", help="show the detected models as ghosts")
+    p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
+    p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
+    p.set_defaults(func=cmd_recognize)
+
+    p = sub.add_parser("calibrate", help="physics/recognition calibrations (long)")
+    p.add_argument("what", choices=["recognition"], help="recognition: score -> P(correct) (Fig. 3)")
+    p.add_argument("--clouds-per-object", type=int, default=13, help="recognition: clouds per training model")
+    p.add_argument("--rerecognize", action="store_true", help="recognition: redo recognition on saved clusters")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1, help="local dask workers (default 1: in process)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing dask scheduler")
+    p.set_defaults(func=cmd_calibrate)
+
     p = sub.add_parser("execute", help="execute world-frame grasps with the simulated PR2")
     _add_object_options(p, required=True)
     grasps = p.add_mutually_exclusive_group(required=True)
@@ -299,10 +367,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_execute)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["core", "scene", "execute"],
+    p.add_argument("what", choices=["core", "scene", "execute", "recognition"],
                    help="core: regression speed; scene: render and segment the test objects; "
-                        "execute: a simple grasp of each test object with the PR2 in physics")
-    p.add_argument("--poses", type=int, default=3, help="scene: random poses per object (default 3)")
+                        "execute: a simple grasp of each test object with the PR2 in physics; "
+                        "recognition: top-1/top-5 accuracy, novel-condition siblings, speed, memory")
+    p.add_argument("--poses", type=int, help="scene, recognition: random poses per object (default 3, 4)")
     p.add_argument("--objects", nargs="+", metavar="NAME", help="scene, execute: models (default: the test set)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")

@@ -114,3 +114,37 @@ def test_execute_rejects_malformed_grasps(grasp, capsys):
 def test_execute_missing_grasp_file(tmp_path, capsys):
     assert main(["execute", "--object", "can_soup", "--grasps", str(tmp_path / "none.npz")]) == 2
     assert "grasp file not found" in capsys.readouterr().err
+
+
+def test_recognize_json(tmp_path, capsys):
+    out = tmp_path / "rec.json"
+    assert main(["recognize", "--object", "can_soup", "--top", "5", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["true_model"] == "can_soup"
+    assert 1 <= len(report["detections"]) <= 5
+    for d in report["detections"]:
+        assert {"model", "pose", "score", "probability"} <= set(d)
+        assert 0.0 <= d["probability"] <= 1.0
+    scores = [d["score"] for d in report["detections"]]
+    assert scores == sorted(scores)
+    assert "recognize_s" in report["timings"]
+
+
+def test_recognize_exclude_self_leaves_the_true_model_out(tmp_path, capsys):
+    out = tmp_path / "rec.json"
+    assert main(["recognize", "--object", "can_soup", "--exclude-self", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert all(d["model"] != "can_soup" for d in report["detections"])
+
+
+def test_recognize_saved_cloud(tmp_path, capsys):
+    cloud = tmp_path / "cloud.ply"
+    assert main(["scene", "--object", "mug_tall", "--save-cloud", str(cloud)]) == 0
+    capsys.readouterr()
+    assert main(["recognize", "--cloud", str(cloud), "--top", "3"]) == 0
+    assert len(json.loads(capsys.readouterr().out)["detections"]) == 3
+
+
+def test_recognize_missing_cloud(tmp_path, capsys):
+    assert main(["recognize", "--cloud", str(tmp_path / "none.ply")]) == 2
+    assert "cloud file not found" in capsys.readouterr().err
