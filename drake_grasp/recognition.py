@@ -10,9 +10,9 @@ points to the fitted model surface (m); a calibration curve (Fig. 3,
 :mod:`drake_grasp.recognition_calibration`) turns it into the probability that the detection names
 the right model.
 
-Speed (~60-80 ms per cluster against all 87 models on one core) comes from doing every model and
+Speed (~45-60 ms CPU per cluster against all 87 models, median, on one shared core) comes from doing every model and
 every starting angle in one vectorised lookup, coarse to fine: a nearest-cell search of the starting
-position on 40 points for every hypothesis, 12 iterations on 100 points for the 30 most promising
+position on 32 points for every hypothesis, 12 iterations on 100 points for the 30 most promising
 models, up to 100 iterations on 300 points for the best 12, and the score on every point
 (:func:`fit_models` describes the stages). The partial view matters: the centroid of the visible
 surface lies between the object's centre and the camera, and a thin-walled container seen from one
@@ -97,6 +97,8 @@ class RecognizerParams:
     coarse_points, fine_points : cluster points used in stages 1 and 2 (a fixed random subset).
     refine_models, refine_margin, yaw_keep : hypotheses entering stage 2 (as for stage 1); at least
         the requested number of detections.
+    score_points : the raw score averages over every cluster point, or over this many (a fixed random
+        subset) for larger clusters; the mean of 4000 points is within ~0.02 mm of the mean of all.
     max_step : largest translation per iteration (m); keeps a step inside the field's basin.
     max_yaw_step : largest yaw change per iteration (rad).
     tolerance : an iteration moving less than this (m, or rad times 5 cm) ends that hypothesis.
@@ -107,7 +109,7 @@ class RecognizerParams:
     field: DistanceFieldParams = DistanceFieldParams()
     viewpoint: tuple[float, float, float] = (0.07, 0.0, 1.54)
     yaw_starts: int = 8
-    search_points: int = 40
+    search_points: int = 32
     search_range: tuple[float, float] = (-0.25, 0.7)
     search_step: float = 0.002
     search_models: int = 30
@@ -120,6 +122,7 @@ class RecognizerParams:
     refine_models: int = 12
     refine_margin: float = 0.001
     yaw_keep: int = 2
+    score_points: int = 4000
     max_step: float = 0.02
     max_yaw_step: float = 0.5
     tolerance: float = 2e-5
@@ -519,15 +522,30 @@ def _evaluate(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np.ndarray
     return d, J
 
 
+def _residuals_and_jacobian(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np.ndarray):
+    """Distances d (H, M) and their derivatives by x, y and yaw (three (H, M) float32 arrays)."""
+    px, py, pz, c, s = _model_points(q, theta)
+    d, gx, gy = bank.lookup_fit(fid, px, py, pz)
+    jx = gy * s - gx * c  # d p_O / dx = -Rz(-yaw) e_x
+    jy = -(gx * s + gy * c)  # d p_O / dy = -Rz(-yaw) e_y
+    jyaw = gx * py - gy * px  # d p_O / dyaw = (p_Oy, -p_Ox, 0)
+    return d, jx, jy, jyaw
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("hm,hm->h", a, b, dtype=np.float64)
+
+
 def _levenberg_marquardt(
     bank: FieldBank, fid: np.ndarray, symmetric: np.ndarray, q: np.ndarray, theta: np.ndarray,
     iterations: int, params: RecognizerParams,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Minimise the sum of squared truncated distances of ``q`` over each hypothesis' pose.
 
-    Every hypothesis runs at most ``iterations`` steps; converged ones leave the active set so the
-    vectorised work shrinks as the fit settles. Points beyond the truncation have zero gradient and
-    so drop out of the normal equations: the fit is robust to stray points by construction.
+    Every hypothesis runs at most ``iterations`` steps; converged ones leave the active set (and its
+    arrays, which are compacted) so the vectorised work shrinks as the fit settles. Points beyond the
+    truncation have zero gradient and so drop out of the normal equations: the fit is robust to stray
+    points by construction.
 
     Returns
     -------
@@ -538,43 +556,52 @@ def _levenberg_marquardt(
     iters = np.zeros(H, int)
     if H == 0 or iterations <= 0:
         return theta, iters
-    d, J = _evaluate(bank, fid, q, theta, True)
-    cost = np.einsum("hm,hm->h", d, d)
+    idx = np.arange(H)  # hypotheses still active, and their state below
+    th, f_id = theta.copy(), fid.copy()
+    free = np.where(symmetric, 0.0, 1.0).astype(np.float32)[:, None]  # yaw fixed if symmetric
+    d, jx, jy, jyaw = _residuals_and_jacobian(bank, f_id, q, th)
+    jyaw *= free
+    cost = _dot(d, d)
     lam = np.full(H, 1e-3)
-    active = np.arange(H)
-    free = np.where(symmetric, 0.0, 1.0)  # yaw is fixed for rotationally symmetric models
-    eye = np.eye(3)
     for _ in range(iterations):
-        if active.size == 0:
+        if idx.size == 0:
             break
-        Ja = J[active]
-        Ja[..., 2] *= free[active, None]
-        A = np.einsum("hmi,hmj->hij", Ja, Ja)
-        b = np.einsum("hmi,hm->hi", Ja, d[active])
-        diag = np.einsum("hii->hi", A)
+        A = np.empty((idx.size, 3, 3))
+        A[:, 0, 0] = _dot(jx, jx)
+        A[:, 1, 1] = _dot(jy, jy)
+        A[:, 2, 2] = _dot(jyaw, jyaw)
+        A[:, 0, 1] = A[:, 1, 0] = _dot(jx, jy)
+        A[:, 0, 2] = A[:, 2, 0] = _dot(jx, jyaw)
+        A[:, 1, 2] = A[:, 2, 1] = _dot(jy, jyaw)
+        b = np.column_stack([_dot(jx, d), _dot(jy, d), _dot(jyaw, d)])
         # Marquardt scaling (x, y in metres, yaw in radians) plus a floor so a hypothesis whose points
         # are all beyond the truncation (zero gradient) gets a zero step instead of a singular system.
-        M = A + (lam[active, None] * diag + 1e-12)[:, :, None] * eye
+        diag = np.einsum("hii->hi", A)
+        M = A + (lam[:, None] * diag + 1e-12)[:, :, None] * np.eye(3)
         step = -np.linalg.solve(M, b[..., None])[..., 0]
-        step[:, 2] *= free[active]
+        step[:, 2] *= free[:, 0]
         shift = np.hypot(step[:, 0], step[:, 1])
         step[:, :2] *= np.minimum(1.0, params.max_step / np.maximum(shift, 1e-12))[:, None]
         step[:, 2] = np.clip(step[:, 2], -params.max_yaw_step, params.max_yaw_step)
-        trial = theta[active] + step
-        d_new, J_new = _evaluate(bank, fid[active], q, trial, True)
-        cost_new = np.einsum("hm,hm->h", d_new, d_new)
-        better = cost_new < cost[active]
-        iters[active] += 1
-        acc = active[better]
-        theta[acc] = trial[better]
-        d[acc], J[acc], cost[acc] = d_new[better], J_new[better], cost_new[better]
-        lam[acc] = np.maximum(lam[acc] * 0.3, 1e-7)
-        lam[active[~better]] *= 10.0
+        trial = th + step
+        d_new, jx_new, jy_new, jyaw_new = _residuals_and_jacobian(bank, f_id, q, trial)
+        jyaw_new *= free
+        cost_new = _dot(d_new, d_new)
+        better = cost_new < cost
+        iters[idx] += 1
+        th[better], cost[better] = trial[better], cost_new[better]
+        d[better], jx[better], jy[better], jyaw[better] = d_new[better], jx_new[better], jy_new[better], jyaw_new[better]
+        lam = np.where(better, np.maximum(lam * 0.3, 1e-7), lam * 10.0)
         moved = np.hypot(step[:, 0], step[:, 1]) + 0.05 * np.abs(step[:, 2])
         # Done: an accepted step that barely moved while lightly damped (a heavily damped step is
         # short because of the damping, not because the fit has converged), or no descent at all.
-        done = (better & (moved < params.tolerance) & (lam[active] < 1.0)) | (lam[active] > 1e4)
-        active = active[~done]
+        done = (better & (moved < params.tolerance) & (lam < 1.0)) | (lam > 1e4)
+        if done.any():
+            theta[idx[done]] = th[done]
+            keep = ~done
+            idx, th, f_id, free, cost, lam = idx[keep], th[keep], f_id[keep], free[keep], cost[keep], lam[keep]
+            d, jx, jy, jyaw = d[keep], jx[keep], jy[keep], jyaw[keep]
+    theta[idx] = th
     theta[:, 2] = np.where(symmetric, 0.0, _wrap(theta[:, 2]))
     return theta, iters
 
@@ -644,7 +671,8 @@ def fit_models(
        ``coarse_iterations`` Levenberg-Marquardt iterations on ``coarse_points`` points.
     2. fine: the ``refine_models`` best models' ``yaw_keep`` best hypotheses continue on
        ``fine_points`` points, up to ``max_iterations`` in total.
-    3. score: the mean truncated distance over every cluster point; the best hypothesis per model.
+    3. score: the mean truncated distance over every cluster point (``score_points`` at most); the
+       best hypothesis per model.
 
     Parameters
     ----------
@@ -739,8 +767,9 @@ def fit_models(
     iters = it1[k2] + it2
     clock.append(time.perf_counter())
 
-    # Stage 3: the raw score on every point, then the best hypothesis per model.
-    d2, _ = _evaluate(bank, fid[h2], q_all, theta2, False)
+    # Stage 3: the raw score on every point (up to score_points), then the best hypothesis per model.
+    q_score = q_all if len(q_all) <= params.score_points else q_all[order[:params.score_points]]
+    d2, _ = _evaluate(bank, fid[h2], q_score, theta2, False)
     s2 = d2.mean(axis=1)
     best_h: dict[int, int] = {}
     for j in np.argsort(s2, kind="stable"):

@@ -890,6 +890,33 @@ def _field_key(database) -> list:
 # Evaluation on the test set
 
 
+def _time_recognition(rows, cloud_dir: Path, database, params, progress: bool) -> dict:
+    """CPU and wall time of recognize_cluster (database condition) on the saved clusters of ``rows``."""
+    from tqdm import tqdm
+
+    from drake_grasp.recognition import FALLBACK_CALIBRATION, recognize_cluster
+    from drake_grasp.segmentation import TablePlane
+
+    cpu, wall = [], []
+    for row in tqdm(rows, desc="timing", disable=not progress):
+        path = Path(cloud_dir) / f"{row['object']}-{row['index']}-{row['seed']}.npz"
+        if not row.get("n_points") or not path.is_file():
+            continue
+        with np.load(path) as data:
+            points, normal, offset = data["points"], data["table_normal"], float(data["table_offset"])
+        table = TablePlane(normal, offset, np.zeros((0, 2)), 0)
+        t_cpu, t_wall = time.process_time(), time.perf_counter()
+        recognize_cluster(points, table, database, params=params, calibration=FALLBACK_CALIBRATION)
+        cpu.append(time.process_time() - t_cpu)
+        wall.append(time.perf_counter() - t_wall)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    if not cpu:
+        return {"median": None, "p90": None, "max": None, "median_wall": None, "load_average": load}
+    return {"median": float(np.median(cpu)), "p90": float(np.percentile(cpu, 90)), "max": float(np.max(cpu)),
+            "median_wall": float(np.median(wall)), "load_average": load}
+
+
+
 def evaluate_recognition(
     *, names: Sequence[str] | None = None, poses_per_object: int = 4, seed: int = 0, workers: int = 1,
     scheduler: str | None = None, work_dir: Path | None = None, progress: bool = True, json_path: Path | None = None,
@@ -908,10 +935,12 @@ def evaluate_recognition(
     Returns
     -------
     dict ``summary`` with top-1 and top-5 accuracy (database condition), the novel-condition rate of a
-    same-class sibling ranked first, the median recognition CPU time per cluster (all models), the
-    memory of the loaded distance fields (bank bytes and the tracemalloc peak while loading them in
-    this process), the ECE and mean probability of the committed calibration on these clouds; and the
-    per-cloud ``rows``.
+    same-class sibling ranked first, pose errors of the true model's fit, the recognition CPU time per
+    cluster against all models (median, p90, max; measured in a separate pass over the saved clusters,
+    one at a time, with the machine's load average), the memory of the loaded distance fields (bank
+    bytes and the tracemalloc peak while loading them in this process), the ECE of the committed
+    calibration on these clouds (both conditions pooled, as it was fitted, and the database condition
+    alone); and the per-cloud ``rows``.
     """
     import tracemalloc
 
@@ -930,8 +959,12 @@ def evaluate_recognition(
                                     default=str).encode()).hexdigest()[:12]
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "recognition_evaluation"
     jobs = make_jobs(names, poses_per_object, seed)
+    cloud_dir = work / f"clouds-seed{seed}"
     rows = run_jobs(jobs, work / f"rows-seed{seed}-{key}.jsonl", workers=workers, scheduler=scheduler,
-                    progress=progress)
+                    progress=progress, cloud_dir=cloud_dir)
+    # Timing pass: the saved clusters recognised again here, one after the other, so the CPU time is
+    # not inflated by rendering on the other workers (the rows' own times are recorded too).
+    timing = _time_recognition(rows, cloud_dir, database, params, progress)
     db = object_models.load_database()
     rec = [r for r in rows if r.get("database")]
     top1 = [r["database"][0][0] == r["object"] for r in rec]
@@ -950,6 +983,8 @@ def evaluate_recognition(
     cal = load_calibration()
     s, c, _ = outcomes(rec, "database")
     p = cal.probability(s)
+    pooled = pooled_outcomes(rec, include_novel=True)
+    p_pooled = cal.probability(pooled["score"])
     cpu = [r["database_cpu_s"] for r in rec] + [r["novel_cpu_s"] for r in rec]
     failures = [
         {"object": r["object"], "index": r["index"], "top": r["database"][0][0] if r.get("database") else None,
@@ -969,14 +1004,22 @@ def evaluate_recognition(
         "position_error_p90_m": float(np.percentile(pos_err, 90)) if pos_err else None,
         "yaw_error_median_deg": float(np.degrees(np.median(yaw_err))) if yaw_err else None,
         "yaw_error_p90_deg": float(np.degrees(np.percentile(yaw_err, 90))) if yaw_err else None,
-        "median_recognition_cpu_s": float(np.median(cpu)) if cpu else None,
-        "p90_recognition_cpu_s": float(np.percentile(cpu, 90)) if cpu else None,
+        "median_recognition_cpu_s": timing["median"],
+        "p90_recognition_cpu_s": timing["p90"],
+        "max_recognition_cpu_s": timing["max"],
+        "median_recognition_wall_s": timing["median_wall"],
+        "median_recognition_cpu_s_while_rendering": float(np.median(cpu)) if cpu else None,
+        "load_average_1min": timing["load_average"],
         "n_models": len(database),
         "distance_field_bytes": database.bank.nbytes,
         "distance_field_load_peak_bytes": int(peak),
         "calibration": cal.source,
-        "calibration_ece": expected_calibration_error(p, c) if len(s) else None,
-        "mean_probability": float(p.mean()) if len(s) else None,
+        "calibration_ece_both_conditions": expected_calibration_error(p_pooled, pooled["correct"])
+        if len(p_pooled) else None,
+        "calibration_ece_database_condition": expected_calibration_error(p, c) if len(s) else None,
+        "mean_probability_database_condition": float(p.mean()) if len(s) else None,
+        "mean_probability_novel_condition": float(p_pooled[pooled["novel"]].mean()) if pooled["novel"].any() else None,
+        "fraction_correct_both_conditions": float(pooled["correct"].mean()) if len(p_pooled) else None,
         "failures": failures,
     }
     report = {"summary": _jsonable(summary), "rows": rows,
