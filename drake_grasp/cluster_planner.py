@@ -1,0 +1,1175 @@
+"""Cluster-based grasp planning (paper Sec. IV-D, after Hsiao et al. 2010).
+
+The cluster representation r_c is the segmented point cluster itself. This planner needs no model
+database and no recognition: it proposes grasps from the cluster's geometry and scores any grasp with
+the same geometric heuristics (``C(s|g, r_c)``), so the combiner can cross-evaluate proposals of the
+other representations.
+
+Candidates (DESIGN.md 6), in the principal bounding box frame B of the cluster (:class:`Cluster`):
+
+* **overhead** grasps (approach straight down the table normal), closing along either axis of the box,
+  at positions stepped every 2 cm along the other axis;
+* **side** grasps for clusters taller than 5 cm: approaching horizontally through the box's vertical
+  axis, at heights stepped every 2 cm, from several azimuths around the direction from the robot's
+  right shoulder to the object and along the box axes that face the robot;
+* up to 40 overhead grasps centred on the **highest points** (one per 1 cm cell), closing radially
+  (pinching a rim or a thin top).
+
+Each candidate starts clear of the cluster and **advances** along its approach axis in 5 mm steps
+until the palm or a finger would hit points (or the fingertips the table). The advance is exact and
+vectorised: a point at depth x (grasp frame, start pose) inside a box's y-z cross-section is inside
+that box for advances in (x - x_hi, x - x_lo), so one pass over the (grasp, point) pairs gives the
+collision count at every step.
+
+A grasp is **rejected** with fewer than 15 points between the fingers, with points in the palm or the
+fingers, with the table in the way, or when the fingers ran into the object before enclosing it (the
+object is wider than the opening). Accepted grasps are **scored** (:class:`ScoreWeights`): points
+between the fingers, an overhead approach, room to spare in the opening, the object filling the pads'
+height (not grasping at an edge) and alignment with the box reward; the palm's distance to the
+object, the object's lateral offset between the fingers, the distance from the box's centre axis and
+every colliding point penalise. The raw score maps to a success probability through the calibration
+curve (``models/calibration/cluster.json``, :func:`load_calibration`); without one, the original's
+sigmoid centred at 50 (0.95 at 200) is used.
+
+Pure functions: :func:`plan_cluster_grasps`, :func:`score_on_cluster`, :func:`evaluate_on_cluster`,
+:func:`cluster_evaluator`. Drake system: :class:`ClusterGraspPlanner`. Pipeline API for the command
+line: :func:`plan_report`, :func:`run_cluster_pipeline`, :func:`evaluate_pipeline`,
+:func:`benchmark_planner`.
+
+Conventions: world frame W (z up), grasp frame G (+x approach, +y closing, origin midway between
+the pads; DESIGN.md 3); poses are (N, 4, 4) arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import functools
+import json
+import math
+import time
+import warnings
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem, ValueProducer
+
+from drake_grasp import paths
+from drake_grasp import robot as pr2
+from drake_grasp.core import GraspSet, merge_near_duplicates
+from drake_grasp.segmentation import Cluster, SegmentationResult, TablePlane
+
+# ---------------------------------------------------------------------------------------------------
+# Gripper geometry in G (from robot.py; nothing duplicated)
+
+#: Palm front face (x in G): the deepest the object can go into the hand.
+PALM_FACE_X = pr2.PALM_BOX_G[0][1]
+#: Extent of the fingers along the approach axis (x in G); the fingertips are at the upper bound.
+FINGER_X = pr2.FINGER_X_G
+#: Lowest point of a side grasp's palm below G (the palm box's half height).
+PALM_HALF_Z = pr2.PALM_BOX_G[2][1]
+
+#: Version of the candidate generation and score; bump on any change that alters raw scores (the
+#: calibration data are keyed by it).
+SCORE_VERSION = 1
+
+#: Candidate kinds (``ClusterPlan.kinds`` holds the names).
+OVERHEAD, SIDE, HIGH_POINT, GIVEN = "overhead", "side", "high_point", "given"
+_KIND_NAMES = (OVERHEAD, SIDE, HIGH_POINT, GIVEN)
+
+#: Per-candidate outcome codes of :func:`score_on_cluster`.
+OK, REJECT_TABLE, REJECT_COLLISION, REJECT_WIDE, REJECT_FEW_POINTS = 0, 1, 2, 3, 4
+REJECT_NAMES = {
+    OK: "ok",
+    REJECT_TABLE: "table in the way",
+    REJECT_COLLISION: "points in the palm or fingers",
+    REJECT_WIDE: "object wider than the opening",
+    REJECT_FEW_POINTS: "too few points between the fingers",
+}
+
+#: Reasons for an empty plan (prefixes; a detail follows after a colon).
+REASON_NO_CLUSTER = "no cluster"
+REASON_TOO_FEW_POINTS = "cluster too small"
+REASON_TOO_FLAT = "cluster too flat"
+REASON_TOO_WIDE = "object wider than the gripper opening in every direction"
+REASON_NO_GRASP = "no candidate grasp passed the checks"
+
+# How the advance stopped (internal).
+_STOP_END, _STOP_PALM, _STOP_FINGER, _STOP_TABLE = 0, 1, 2, 3
+
+
+@dc.dataclass(frozen=True)
+class ScoreWeights:
+    """Weights of the cluster-grasp score (the original's heuristics; units in the names).
+
+    The scale follows the original: a fair grasp scores about 50 and a very good one 200 or more.
+    """
+
+    per_point: float = 1.0  # per point between the fingers ...
+    point_cap: int = 100  # ... counted up to this many
+    overhead: float = 40.0  # times cos(angle between the approach and straight down), if positive
+    fit: float = 30.0  # room to spare in the opening: full reward at fit_margin per side
+    fit_margin: float = 0.01
+    #: Not at an edge: the object extends beyond G on both sides along z_G (across the fingers' width)
+    #: by at least the fingers' half width plus edge_margin for the full reward.
+    edge: float = 40.0
+    edge_margin: float = 0.015
+    #: Alignment with the box: times cos(2 * angle to the nearest box axis) ** alignment_power, for a
+    #: footprint at least 1 + elongation long as wide; rounder footprints (whose box axes mean little)
+    #: get the full reward in proportion.
+    alignment: float = 30.0
+    alignment_power: float = 4.0
+    elongation: float = 0.2
+    #: The object is wider than the opening just ahead of the fingertips (the advance stopped on it,
+    #: or points lie there outside the fingers): the pads would squeeze a tapering part.
+    widens_ahead: float = 40.0
+    palm_per_mm: float = 1.0  # gap between the palm and the object beyond palm_free ...
+    palm_free: float = 0.005
+    palm_cap: float = 40.0  # ... at most this much penalty
+    side_per_mm: float = 1.0  # lateral offset of the object between the fingers
+    side_cap: float = 30.0
+    centre_per_mm: float = 1.0  # horizontal distance from the box's centre axis beyond centre_free
+    centre_free: float = 0.01
+    centre_cap: float = 60.0
+    per_colliding_point: float = 10.0  # every point in the palm or fingers
+
+
+@dc.dataclass(frozen=True)
+class ClusterPlannerParams:
+    """Parameters of the cluster planner (the original implementation's where it had one)."""
+
+    step: float = 0.005  # advance step along the approach
+    min_points_between: int = 15
+    max_colliding_points: int = 0  # points tolerated in the palm and fingers (each is penalised)
+    table_clearance: float = 0.008  # lowest gripper point above the table (the IK keeps 5 mm)
+    start_clearance: float = 0.01  # candidates start this far clear of the cluster
+    min_cluster_height: float = 0.015  # flatter clusters cannot be held above the table
+    overhead_step: float = 0.02
+    side_min_height: float = 0.05  # side grasps only for clusters taller than this
+    side_height_step: float = 0.02
+    side_top_margin: float = 0.01  # highest side grasp: this far below the top
+    side_azimuths_deg: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0)
+    box_axis_max_angle_deg: float = 75.0  # box-axis approaches this close to the robot-facing one
+    duplicate_azimuth_deg: float = 7.5
+    #: Side approaches fan out around the direction from here to the object: the PR2's right
+    #: shoulder pan joint in W = base footprint (DESIGN.md 6: (-0.05, -0.188)).
+    shoulder_xy: tuple[float, float] = (pr2.p_BT_TORSO_DOWN[0], -0.188)
+    max_high_points: int = 40
+    high_point_band: float = 0.02  # high points are within this of the top
+    high_point_cell: float = 0.01  # at most one high point per cell of this size
+    #: Openings tried, narrowest first: a candidate the fingers cannot enclose is retried wider.
+    openings: tuple[float, ...] = (pr2.DEFAULT_OPEN, pr2.MAX_OPENING)
+    #: The execution opens the gripper to width + this (ik_filter.IkParams.opening_margin), so the
+    #: reported width is the checked opening minus it.
+    opening_margin: float = 0.01
+    duplicate_distance: float = 0.005
+    duplicate_angle_deg: float = 10.0
+    max_grasps: int = 100
+    #: Explicit evaluation with ``advance=True`` searches this far back and forth along the approach.
+    evaluation_backoff: float = 0.02
+    #: Looking this far past the fingertips for the object widening beyond the opening: a horizontal
+    #: approach is then rejected (a corner or a chord of something too wide), an overhead one penalised
+    #: (holding a neck above a wider body is fine).
+    ahead_lookahead: float = 0.03
+    ahead_min_points: int = 3
+    #: Approaches within this angle of straight down count as overhead for that test.
+    overhead_angle_deg: float = 45.0
+    weights: ScoreWeights = ScoreWeights()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Calibration: raw score -> P(success)
+
+#: The original's sigmoid: centred at 50, 0.95 at 200.
+ORIGINAL_SIGMOID = {"k": 1.0, "s0": 50.0, "w": 150.0 / math.log(19.0)}
+
+
+class CalibrationWarning(UserWarning):
+    """The cluster calibration file is missing or unreadable; the original's sigmoid is used."""
+
+
+@dc.dataclass(frozen=True)
+class ScoreCalibration:
+    """Raw cluster score -> probability of success: P(s) = k / (1 + exp(-(s - s0) / w))."""
+
+    parameters: Mapping[str, float]
+    source: str = ""
+    kind: str = "logistic"
+
+    def probability(self, score) -> np.ndarray:
+        """P(success) for raw scores (any shape); in [0, k]."""
+        p = self.parameters
+        s = np.asarray(score, float)
+        z = np.clip(-(s - p["s0"]) / p["w"], -60.0, 60.0)
+        return p["k"] / (1.0 + np.exp(z))
+
+
+FALLBACK_CALIBRATION = ScoreCalibration(dict(ORIGINAL_SIGMOID), "fallback: the original's sigmoid (50 -> 0.5, 200 -> 0.95)")
+
+
+def calibration_path() -> Path:
+    """``models/calibration/cluster.json`` of the model database."""
+    try:
+        root = paths.models_dir()
+    except FileNotFoundError:
+        root = Path(paths.__file__).resolve().parent.parent / "models"
+    return root / "calibration" / "cluster.json"
+
+
+@functools.lru_cache(maxsize=8)
+def _load_calibration_cached(path: str, stamp: int) -> ScoreCalibration:
+    data = json.loads(Path(path).read_text())
+    params = {k: float(data["parameters"][k]) for k in ("k", "s0", "w")}
+    if not (0 < params["k"] <= 1 and params["w"] > 0 and math.isfinite(params["s0"])):
+        raise ValueError(f"invalid calibration parameters {params}")
+    return ScoreCalibration(params, f"{path} ({data.get('kind', 'logistic')})", data.get("kind", "logistic"))
+
+
+def load_calibration(path: Path | str | None = None, *, warn: bool = True) -> ScoreCalibration:
+    """The committed cluster calibration, or :data:`FALLBACK_CALIBRATION` (with a warning) without one.
+
+    Parameters
+    ----------
+    path : calibration JSON; default :func:`calibration_path`.
+    warn : warn (:class:`CalibrationWarning`) when falling back.
+    """
+    path = Path(path) if path is not None else calibration_path()
+    try:
+        return _load_calibration_cached(str(path), path.stat().st_mtime_ns)
+    except FileNotFoundError:
+        why = "not found"
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        why = f"unreadable ({exc})"
+    if warn:
+        warnings.warn(f"cluster calibration {path} {why}; using the original's sigmoid", CalibrationWarning,
+                      stacklevel=2)
+    return FALLBACK_CALIBRATION
+
+
+# ---------------------------------------------------------------------------------------------------
+# Results
+
+
+@dc.dataclass(frozen=True)
+class GraspScores:
+    """Per-grasp results of :func:`score_on_cluster` (all arrays (N,), aligned with the input).
+
+    Attributes
+    ----------
+    X_WG : (N, 4, 4) poses after the advance (the input poses if there was none).
+    score : raw score (``-inf`` where rejected).
+    confidence : calibrated probability (0 where rejected).
+    outcome : ``OK`` or a ``REJECT_*`` code (names in :data:`REJECT_NAMES`).
+    opening : opening the checks used (m).
+    width : width to execute with (``opening - opening_margin``).
+    section_width : extent of the points between the fingers along the closing axis (m).
+    n_between, n_colliding : points between the fingers, and in the palm or fingers.
+    advance : distance advanced along the approach from the start pose (m).
+    terms : score terms by name, (N,) each.
+    """
+
+    X_WG: np.ndarray
+    score: np.ndarray
+    confidence: np.ndarray
+    outcome: np.ndarray
+    opening: np.ndarray
+    width: np.ndarray
+    section_width: np.ndarray
+    n_between: np.ndarray
+    n_colliding: np.ndarray
+    advance: np.ndarray
+    terms: dict
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.outcome == OK
+
+    def __len__(self) -> int:
+        return len(self.score)
+
+
+@dc.dataclass(frozen=True)
+class ClusterPlan:
+    """Output of :func:`plan_cluster_grasps`.
+
+    Attributes
+    ----------
+    grasps : GraspSet, sorted by confidence (``source="cluster"``); empty when none passed.
+    raw_scores, kinds, section_width : (N,) aligned with ``grasps``.
+    reason : why there is no grasp ("" when there is one).
+    n_candidates : candidates generated (all openings counted once).
+    rejections : candidates rejected, by reason name.
+    plan_s : wall time (s).
+    """
+
+    grasps: GraspSet
+    raw_scores: np.ndarray
+    kinds: np.ndarray
+    section_width: np.ndarray
+    reason: str = ""
+    n_candidates: int = 0
+    rejections: Mapping[str, int] = dc.field(default_factory=dict)
+    plan_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return len(self.grasps) > 0
+
+    @staticmethod
+    def empty(reason: str, n_candidates: int = 0, rejections=None, plan_s: float = 0.0) -> "ClusterPlan":
+        return ClusterPlan(GraspSet.empty(), np.zeros(0), np.zeros(0, "<U10"), np.zeros(0), reason,
+                           n_candidates, dict(rejections or {}), plan_s)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Candidates
+
+
+@dc.dataclass
+class _Candidates:
+    """Start poses: rotations R (K, 3, 3) (columns = G's axes in W), start origins p0 (K, 3), how far
+    each may advance (K,), kind indices (K,)."""
+
+    R: np.ndarray
+    p0: np.ndarray
+    travel: np.ndarray
+    kind: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.p0)
+
+    @staticmethod
+    def concatenate(parts: list["_Candidates"]) -> "_Candidates":
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return _Candidates(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int))
+        return _Candidates(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("R", "p0", "travel", "kind")))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _frames(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) rotations with columns x, y (orthogonalised), z = x cross y."""
+    x = _unit(np.atleast_2d(x))
+    y = np.atleast_2d(y)
+    y = _unit(y - np.sum(y * x, axis=1, keepdims=True) * x)
+    return np.stack([x, y, np.cross(x, y)], axis=2)
+
+
+def _symmetric_steps(half_length: float, step: float) -> np.ndarray:
+    """0, +-step, +-2 step, ... within +-half_length (0 always included), in increasing |t|."""
+    n = int(math.floor(max(half_length, 0.0) / step + 1e-9))
+    t = [0.0]
+    for i in range(1, n + 1):
+        t += [i * step, -i * step]
+    return np.array(t)
+
+
+def generate_candidates(cluster: Cluster, table: TablePlane,
+                        params: ClusterPlannerParams = ClusterPlannerParams()) -> _Candidates:
+    """The start poses of the planner's candidate grasps for one cluster (see the module docstring).
+
+    Parameters
+    ----------
+    cluster : the segmented cluster (world frame).
+    table : its table plane.
+    params : planner parameters.
+
+    Returns
+    -------
+    _Candidates with K start poses, each clear of the cluster, and how far each may advance.
+    """
+    P = np.asarray(cluster.points, float)
+    n = np.asarray(table.normal, float)
+    X_WB = np.asarray(cluster.X_WB, float)
+    o_B, ex, ey = X_WB[:3, 3], X_WB[:3, 0], X_WB[:3, 1]
+    heights = table.height_above(P)
+    top = float(heights.max())
+    a, b, _ = (float(v) for v in cluster.extents)
+    tip = FINGER_X[1]
+    parts = []
+
+    # Overhead, aligned with each box axis, stepped along the other one. The fingertips start above
+    # the top; the advance may take them down to the table.
+    start_h = top + tip + params.start_clearance
+    down = np.broadcast_to(-n, (1, 3))
+    for closing, along, length in ((ey, ex, a), (ex, ey, b)):
+        t = _symmetric_steps(length / 2 - params.overhead_step / 4, params.overhead_step)
+        p0 = o_B + t[:, None] * along + start_h * n
+        R = np.repeat(_frames(down, closing[None]), len(t), axis=0)
+        parts.append(_Candidates(R, p0, np.full(len(t), start_h), np.zeros(len(t), int)))
+
+    # Side grasps: horizontal approaches through the box's vertical axis.
+    if top > params.side_min_height:
+        z_lo = params.table_clearance + PALM_HALF_Z
+        z_hi = top - params.side_top_margin
+        zs = np.arange(z_lo, z_hi + 1e-9, params.side_height_step) if z_hi >= z_lo else np.zeros(0)
+        if len(zs):
+            dirs = _side_directions(o_B, ex, ey, n, params)
+            # Start with the fingertips outside the cluster's extent towards the gripper.
+            rel = P - o_B
+            R_list, p_list, travel = [], [], []
+            for d in dirs:
+                along = rel @ d
+                back, front = max(float(-along.min()), 0.0), max(float(along.max()), 0.0)
+                start = back + tip + params.start_clearance
+                R = _frames(d[None], np.cross(n, d)[None])[0]
+                for z in zs:
+                    R_list.append(R)
+                    p_list.append(o_B + z * n - start * d)
+                    travel.append(start + front)
+            k = len(p_list)
+            parts.append(_Candidates(np.array(R_list), np.array(p_list), np.array(travel), np.ones(k, int)))
+
+    # Highest points: one per cell among the points near the top, overhead, closing radially about
+    # the centre of that band (a rim's axis even when a handle shifts the box).
+    band = P[heights >= top - params.high_point_band]
+    if len(band) and params.max_high_points > 0:
+        cells = np.floor((band - o_B) @ np.column_stack([ex, ey]) / params.high_point_cell).astype(np.int64)
+        h_band = table.height_above(band)
+        order = np.lexsort((band[:, 1], band[:, 0], -h_band))  # highest first, ties by position
+        _, first = np.unique(cells[order], axis=0, return_index=True)
+        picks = order[np.sort(first)][: params.max_high_points]  # highest cells first
+        pts = band[picks]
+        centre = band.mean(axis=0)
+        radial = (pts - centre) - np.outer((pts - centre) @ n, n)
+        r_norm = np.linalg.norm(radial, axis=1)
+        radial = np.where(r_norm[:, None] > 1e-3, radial / np.maximum(r_norm, 1e-12)[:, None], ey)
+        p0 = pts - np.outer(table.height_above(pts), n) + start_h * n
+        R = _frames(np.broadcast_to(-n, radial.shape), radial)
+        parts.append(_Candidates(R, p0, np.full(len(pts), start_h), np.full(len(pts), 2)))
+    return _Candidates.concatenate(parts)
+
+
+def _side_directions(o_B, ex, ey, n, params) -> np.ndarray:
+    """Horizontal approach directions (M, 3): fanned around the shoulder-to-object direction, then the
+    box axes within ``box_axis_max_angle_deg`` of it; near-duplicates dropped."""
+    base = np.array([o_B[0] - params.shoulder_xy[0], o_B[1] - params.shoulder_xy[1], 0.0])
+    base = base - (base @ n) * n
+    base = _unit(base) if np.linalg.norm(base) > 1e-9 else _unit(ex - (ex @ n) * n)
+    side = np.cross(n, base)
+    dirs = [math.cos(math.radians(t)) * base + math.sin(math.radians(t)) * side for t in params.side_azimuths_deg]
+    cos_max = math.cos(math.radians(params.box_axis_max_angle_deg))
+    for axis in (ex, -ex, ey, -ey):
+        if axis @ base >= cos_max:
+            dirs.append(axis)
+    kept = []
+    cos_dup = math.cos(math.radians(params.duplicate_azimuth_deg))
+    for d in dirs:
+        if all(d @ k < cos_dup for k in kept):
+            kept.append(d)
+    return np.array(kept)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The geometric test and the score (vectorised over grasps)
+
+
+def _gripper_boxes_G(opening: np.ndarray):
+    """Per-candidate boxes (palm, left, right) as lower/upper (K, 3, 3) [box, axis] arrays in G."""
+    K = len(opening)
+    lo = np.empty((K, 3, 3))
+    hi = np.empty((K, 3, 3))
+    # gripper_boxes(0) gives the shape; the fingers move out by opening / 2 along y.
+    for b, (_, l, h) in enumerate(pr2.gripper_boxes(0.0)):
+        lo[:, b], hi[:, b] = l, h
+    shift = opening / 2
+    lo[:, 1, 1] += shift
+    hi[:, 1, 1] += shift
+    lo[:, 2, 1] -= shift
+    hi[:, 2, 1] -= shift
+    return lo, hi
+
+
+def _box_corners_G(opening: float) -> np.ndarray:
+    """(24, 3) corners of the three gripper boxes in G."""
+    out = []
+    for _, lo, hi in pr2.gripper_boxes(opening):
+        for i in range(8):
+            out.append([(lo, hi)[(i >> j) & 1][j] for j in range(3)])
+    return np.array(out)
+
+
+def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, box_axes: np.ndarray,
+                      extents: np.ndarray, cand: _Candidates, opening: np.ndarray,
+                      params: ClusterPlannerParams) -> dict:
+    """Advance each candidate and score it at its final pose.
+
+    Parameters
+    ----------
+    points : (N, 3) cluster points (W).
+    table : the table plane.
+    centre_W : (3,) a point on the box's vertical centre axis.
+    box_axes : (2, 3) the box's horizontal axes (W).
+    extents : (3,) the box's size (a >= b, h).
+    cand : K start poses and travels.
+    opening : (K,) gripper opening of each candidate.
+
+    Returns
+    -------
+    dict of (K,) arrays: ``advance``, ``outcome``, ``score``, ``n_between``, ``n_colliding``,
+    ``section_width``, ``stop``, ``p_final`` and the score terms.
+    """
+    K, step, w = len(cand), params.step, params.weights
+    n = np.asarray(table.normal, float)
+    R, p0 = cand.R, cand.p0
+    x_G, y_G, z_G = R[:, :, 0], R[:, :, 1], R[:, :, 2]
+    M = np.floor(np.maximum(cand.travel, 0.0) / step + 1e-9).astype(np.int64)
+
+    # The table: the lowest gripper corner rises or sinks linearly with the advance.
+    corners = np.stack([_box_corners_G(o) for o in opening])  # (K, 24, 3)
+    h_corner = np.einsum("kcj,kij,i->kc", corners, R, n) + (table.height_above(p0))[:, None]
+    h0 = h_corner.min(axis=1)
+    rate = x_G @ n
+    table_start = h0 < params.table_clearance - 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        j_table = np.where(rate < -1e-12, np.floor((h0 - params.table_clearance) / (-rate * step) + 1e-9), np.inf)
+    j_limit = np.minimum(M, np.where(np.isfinite(j_table), np.maximum(j_table, -1), M)).astype(np.int64)
+
+    # (grasp, point) pairs inside the gripper's y-z cross-section (the advance keeps y and z).
+    P = np.asarray(points, float)
+    ref = P.mean(axis=0) if len(P) else np.zeros(3)
+    Pc, pc = P - ref, p0 - ref  # small magnitudes for accuracy
+    # einsum, not BLAS: an inner dimension of 3 gains nothing from threads, which only contend.
+    Y = np.einsum("kj,nj->kn", y_G, Pc)
+    Y -= np.einsum("kj,kj->k", y_G, pc)[:, None]
+    Z = np.einsum("kj,nj->kn", z_G, Pc)
+    Z -= np.einsum("kj,kj->k", z_G, pc)[:, None]
+    lo, hi = _gripper_boxes_G(opening)
+    y_reach = np.maximum(hi[:, 0, 1], hi[:, 1, 1])  # palm or finger outer face
+    edge_window = pr2.FINGER_HALF_Z + w.edge_margin + 0.01  # how far along z_G the edge test looks
+    z_reach = np.maximum(np.max(hi[:, :, 2], axis=1), edge_window)
+    flat = np.flatnonzero((np.abs(Y) < y_reach[:, None]) & (np.abs(Z) < z_reach[:, None]))
+    N = len(P)
+    kk, nn = np.divmod(flat, max(N, 1))
+    y, z = Y.ravel()[flat], Z.ravel()[flat]
+    x = np.einsum("ij,ij->i", Pc[nn] - pc[kk], x_G[kk])
+
+    # Collision counts at every step: a difference array over (grasp, step), palm and fingers apart.
+    width_steps = int(M.max()) + 2 if K else 2
+    diff = np.zeros((2, K * width_steps), np.int64)
+    for b in range(3):
+        l, h = lo[kk, b], hi[kk, b]
+        inside = np.flatnonzero((y > l[:, 1]) & (y < h[:, 1]) & (z > l[:, 2]) & (z < h[:, 2]))
+        ki = kk[inside]
+        enter, leave = x[inside] - h[inside, 0], x[inside] - l[inside, 0]  # advance range inside the box
+        j_in = np.maximum(np.floor(enter / step + 1e-9).astype(np.int64) + 1, 0)
+        j_out = np.minimum(np.ceil(leave / step - 1e-9).astype(np.int64) - 1, M[ki])
+        keep = j_out >= j_in
+        ki, j_in, j_out = ki[keep], j_in[keep], j_out[keep]
+        row = 0 if b == 0 else 1
+        diff[row] += np.bincount(ki * width_steps + j_in, minlength=K * width_steps)
+        diff[row] -= np.bincount(ki * width_steps + j_out + 1, minlength=K * width_steps)
+    counts = np.cumsum(diff.reshape(2, K, width_steps), axis=2)  # (2, K, steps)
+    total = counts.sum(axis=0)
+    steps = np.arange(width_steps)
+    bad = (total > params.max_colliding_points) & (steps[None, :] <= M[:, None])
+    j_bad = np.where(bad.any(axis=1), np.argmax(bad, axis=1), width_steps)
+    j_final = np.minimum(j_bad - 1, j_limit)
+    start_collision = j_bad == 0
+    stop = np.full(K, _STOP_END)
+    by_contact = (j_bad - 1 <= j_limit) & (j_bad <= M) & ~start_collision
+    jb = np.minimum(j_bad, width_steps - 1)
+    finger_hit = counts[1, np.arange(K), jb] > 0
+    stop[by_contact & finger_hit] = _STOP_FINGER
+    stop[by_contact & ~finger_hit] = _STOP_PALM
+    stop[~by_contact & (j_limit < M)] = _STOP_TABLE
+    j_eval = np.maximum(j_final, 0)
+    s = j_eval * step
+    n_colliding = total[np.arange(K), j_eval]
+
+    # Points between the fingers at the final pose.
+    xf = x - s[kk]
+    half = opening[kk] / 2
+    between = (xf >= FINGER_X[0]) & (xf <= FINGER_X[1]) & (np.abs(y) < half) & (np.abs(z) < pr2.FINGER_HALF_Z)
+    kb, yb, zb, xb = kk[between], y[between], z[between], xf[between]
+    n_between = np.bincount(kb, minlength=K)
+    y_min = np.full(K, np.inf)
+    y_max = np.full(K, -np.inf)
+    x_min = np.full(K, np.inf)
+    np.minimum.at(y_min, kb, yb)
+    np.maximum.at(y_max, kb, yb)
+    np.minimum.at(x_min, kb, xb)
+    has = n_between > 0
+    y_min, y_max, x_min = (np.where(has, v, 0.0) for v in (y_min, y_max, x_min))
+    section = y_max - y_min
+    # The object's extent along z_G on either side of G, in the slab the fingers close on.
+    slab = (xf >= FINGER_X[0]) & (xf <= FINGER_X[1]) & (np.abs(y) < half) & (np.abs(z) < edge_window)
+    z_lo = np.zeros(K)
+    z_hi = np.zeros(K)
+    np.minimum.at(z_lo, kk[slab], z[slab])
+    np.maximum.at(z_hi, kk[slab], z[slab])
+    edge_extent = np.minimum(z_hi, -z_lo)
+    # Points just past the fingertips and outside the opening: the object widens beyond it ahead.
+    ahead = ((xf > FINGER_X[1]) & (xf <= FINGER_X[1] + params.ahead_lookahead) & (np.abs(z) < pr2.FINGER_HALF_Z)
+             & (np.abs(y) >= half))
+    widens = np.bincount(kk[ahead], minlength=K) >= params.ahead_min_points
+    overhead = -(x_G @ n) >= math.cos(math.radians(params.overhead_angle_deg))
+
+    # Score terms.
+    p_final = p0 + s[:, None] * x_G
+    terms = {}
+    terms["points"] = w.per_point * np.minimum(n_between, w.point_cap)
+    terms["overhead"] = w.overhead * np.clip(-(x_G @ n), 0.0, 1.0)
+    clearance = np.where(has, (opening - section) / 2, 0.0)
+    terms["fit"] = w.fit * np.clip(clearance / w.fit_margin, 0.0, 1.0)
+    terms["edge"] = w.edge * np.clip(edge_extent / (pr2.FINGER_HALF_Z + w.edge_margin), 0.0, 1.0)
+    # Alignment of the closing axis (or, if it is nearly vertical, the approach) with the box axes.
+    def horizontal(v):
+        return v - np.outer(v @ n, n)
+    y_h, x_h = horizontal(y_G), horizontal(x_G)
+    use_y = np.linalg.norm(y_h, axis=1) >= 0.5
+    v = np.where(use_y[:, None], y_h, x_h)
+    v_norm = np.linalg.norm(v, axis=1)
+    c1, c2 = np.abs(v @ box_axes[0]), np.abs(v @ box_axes[1])
+    cos_d = np.where(v_norm > 1e-9, np.maximum(c1, c2) / np.maximum(v_norm, 1e-12), 1.0)
+    aligned = np.clip(2 * cos_d**2 - 1, 0.0, 1.0) ** w.alignment_power  # cos(2 * angle) ** power
+    a, b = float(extents[0]), float(extents[1])
+    e = float(np.clip((a - b) / max(w.elongation * a, 1e-9), 0.0, 1.0))
+    terms["alignment"] = w.alignment * (e * aligned + (1.0 - e))
+    palm_gap = np.where(has, x_min - PALM_FACE_X, 0.0)
+    terms["palm"] = -np.minimum(w.palm_per_mm * 1000 * np.maximum(palm_gap - w.palm_free, 0.0), w.palm_cap)
+    side_offset = np.where(has, np.abs(y_max + y_min) / 2, 0.0)
+    terms["side"] = -np.minimum(w.side_per_mm * 1000 * side_offset, w.side_cap)
+    d_centre = np.linalg.norm(horizontal(p_final - centre_W), axis=1)
+    terms["centre"] = -np.minimum(w.centre_per_mm * 1000 * np.maximum(d_centre - w.centre_free, 0.0), w.centre_cap)
+    terms["widens_ahead"] = -w.widens_ahead * ((stop == _STOP_FINGER) | widens)
+    terms["collisions"] = -w.per_colliding_point * n_colliding
+    score = sum(terms.values())
+
+    outcome = np.full(K, OK)
+    few = n_between < params.min_points_between
+    outcome[few] = REJECT_FEW_POINTS
+    outcome[few & (stop == _STOP_FINGER)] = REJECT_WIDE
+    outcome[widens & ~overhead] = REJECT_WIDE
+    outcome[n_colliding > params.max_colliding_points] = REJECT_COLLISION
+    outcome[start_collision] = REJECT_COLLISION
+    outcome[table_start | (j_limit < 0)] = REJECT_TABLE
+    score = np.where(outcome == OK, score, -np.inf)
+    return dict(advance=s, outcome=outcome, score=score, n_between=n_between, n_colliding=n_colliding,
+                section_width=section, stop=stop, p_final=p_final, terms=terms)
+
+
+def _check_cluster(cluster: Cluster, table: TablePlane | None, params: ClusterPlannerParams) -> str:
+    """Why a cluster cannot be grasped at all (before any candidate), or ""."""
+    if table is None or cluster is None:
+        return f"{REASON_NO_CLUSTER}: no table plane or cluster"
+    n_pts = len(cluster.points)
+    if n_pts < params.min_points_between:
+        return (f"{REASON_TOO_FEW_POINTS}: {n_pts} points, fewer than the {params.min_points_between} a "
+                "grasp needs between the fingers")
+    h = float(table.height_above(np.asarray(cluster.points, float)).max())
+    if h < params.min_cluster_height:
+        return (f"{REASON_TOO_FLAT}: its top is {100 * h:.1f} cm above the table, below the "
+                f"{100 * params.min_cluster_height:.1f} cm the fingertips need")
+    return ""
+
+
+def _box_geometry(cluster: Cluster, table: TablePlane):
+    X_WB = np.asarray(cluster.X_WB, float)
+    return X_WB[:3, 3], np.stack([X_WB[:3, 0], X_WB[:3, 1]])
+
+
+def _poses(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    X = np.tile(np.eye(4), (len(p), 1, 1))
+    X[:, :3, :3] = R
+    X[:, :3, 3] = p
+    return X
+
+
+def _score_with_openings(points, table, centre, axes, extents, cand: _Candidates, params: ClusterPlannerParams,
+                         opening0: np.ndarray | None = None) -> tuple[dict, np.ndarray]:
+    """Score at the first opening; retry wider those the fingers could not enclose. Returns the merged
+    result dict and the opening of each candidate."""
+    K = len(cand)
+    openings = list(params.openings)
+    opening = np.full(K, openings[0]) if opening0 is None else np.asarray(opening0, float).copy()
+    res = _score_candidates(points, table, centre, axes, extents, cand, opening, params)
+    for o in openings[1:]:
+        retry = np.flatnonzero((res["outcome"] == REJECT_WIDE) & (opening < o - 1e-12))
+        if not len(retry):
+            break
+        sub = _Candidates(cand.R[retry], cand.p0[retry], cand.travel[retry], cand.kind[retry])
+        wide = _score_candidates(points, table, centre, axes, extents, sub, np.full(len(retry), o), params)
+        better = wide["outcome"] == OK
+        idx = retry[better]
+        opening[idx] = o
+        for key, val in wide.items():
+            if key == "terms":
+                for t, arr in val.items():
+                    res["terms"][t][idx] = arr[better]
+            else:
+                res[key][idx] = val[better]
+    return res, opening
+
+
+def plan_cluster_grasps(cluster: Cluster, table: TablePlane,
+                        params: ClusterPlannerParams = ClusterPlannerParams(),
+                        calibration: ScoreCalibration | None = None) -> ClusterPlan:
+    """Plan grasps on one point cluster.
+
+    Parameters
+    ----------
+    cluster : Cluster
+        Segmented points (world frame) with their principal bounding box.
+    table : TablePlane
+        The table the cluster stands on.
+    params : ClusterPlannerParams
+    calibration : ScoreCalibration, optional
+        Raw score -> confidence; default :func:`load_calibration`.
+
+    Returns
+    -------
+    ClusterPlan
+        Grasps sorted by confidence (near-duplicates merged, at most ``params.max_grasps``) with
+        ``source="cluster"``, their raw scores, kinds and section widths; empty with a ``reason`` when
+        nothing passed (too few points, too flat, wider than the opening in every direction, ...).
+    """
+    start = time.perf_counter()
+    why = _check_cluster(cluster, table, params)
+    if why:
+        return ClusterPlan.empty(why, plan_s=time.perf_counter() - start)
+    calibration = calibration if calibration is not None else load_calibration()
+    cand = generate_candidates(cluster, table, params)
+    centre, axes = _box_geometry(cluster, table)
+    res, opening = _score_with_openings(np.asarray(cluster.points, float), table, centre, axes, cluster.extents, cand, params)
+    outcome = res["outcome"]
+    counts = {REJECT_NAMES[c]: int(np.sum(outcome == c)) for c in REJECT_NAMES if c != OK and np.any(outcome == c)}
+    ok = np.flatnonzero(outcome == OK)
+    if not len(ok):
+        return ClusterPlan.empty(_no_grasp_reason(cluster, counts, len(cand), params), len(cand), counts,
+                                 time.perf_counter() - start)
+    X = _poses(cand.R[ok], res["p_final"][ok])
+    raw = res["score"][ok]
+    width = opening[ok] - params.opening_margin
+    conf = calibration.probability(raw)
+    grasps = GraspSet(X, width, conf, "cluster")
+    # Sort by raw score (ties: candidate order), then merge near-duplicates keeping the best.
+    order = np.argsort(-raw, kind="stable")
+    grasps = grasps[order]
+    # merge_near_duplicates ranks by confidence; rank by raw score instead so saturated confidences
+    # still keep the better grasp.
+    keep = merge_near_duplicates(grasps.with_confidence(raw[order]), params.duplicate_distance,
+                                 math.radians(params.duplicate_angle_deg), params.max_grasps)
+    sel = order[keep]
+    return ClusterPlan(
+        grasps=grasps[keep], raw_scores=raw[sel], kinds=np.array([_KIND_NAMES[k] for k in cand.kind[ok][sel]]),
+        section_width=res["section_width"][ok][sel], reason="", n_candidates=len(cand), rejections=counts,
+        plan_s=time.perf_counter() - start,
+    )
+
+
+def _no_grasp_reason(cluster: Cluster, counts: dict, n_candidates: int, params: ClusterPlannerParams) -> str:
+    a, b, h = (float(v) for v in cluster.extents)
+    widest = max(params.openings)
+    summary = ", ".join(f"{v} {k}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1]))
+    wide = counts.get(REJECT_NAMES[REJECT_WIDE], 0)
+    if b > widest and wide >= max(counts.values()):
+        return (f"{REASON_TOO_WIDE}: footprint {100 * a:.1f} x {100 * b:.1f} cm, opening at most "
+                f"{100 * widest:.1f} cm ({summary} of {n_candidates} candidates)")
+    return f"{REASON_NO_GRASP}: {summary} of {n_candidates} candidates"
+
+
+# ---------------------------------------------------------------------------------------------------
+# Explicit evaluation of any grasp
+
+
+def score_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=None, advance: bool = False,
+                     params: ClusterPlannerParams = ClusterPlannerParams(),
+                     calibration: ScoreCalibration | None = None) -> GraspScores:
+    """The planner's geometric checks and score for given grasps, with every detail.
+
+    Parameters
+    ----------
+    X_WG : (N, 4, 4) or (4, 4)
+        Grasp poses in the world.
+    cluster, table : the cluster representation.
+    widths : (N,) or scalar, optional
+        Widths the grasps would be executed with; the checks use the execution's opening
+        ``clip(width + opening_margin, openings[0], openings[-1])``. Without widths each grasp is
+        checked at the narrowest opening and, if the fingers cannot enclose the object, the widest.
+    advance : bool
+        Search along each grasp's approach axis like the planner: start ``evaluation_backoff`` back
+        and advance in 5 mm steps until contact, at most ``evaluation_backoff`` past the given pose.
+        Without it the grasp is judged exactly where it is (points in the fingers reject it).
+    params, calibration : as :func:`plan_cluster_grasps`.
+
+    Returns
+    -------
+    GraspScores aligned with the input.
+    """
+    X = np.asarray(X_WG, float)
+    if X.ndim == 2:
+        X = X[None]
+    if X.ndim != 3 or X.shape[1:] != (4, 4):
+        raise ValueError(f"X_WG must have shape (N, 4, 4), got {X.shape}")
+    N = len(X)
+    calibration = calibration if calibration is not None else load_calibration()
+    R, p = X[:, :3, :3], X[:, :3, 3]
+    if advance:
+        back = params.evaluation_backoff
+        cand = _Candidates(R, p - back * R[:, :, 0], np.full(N, 2 * back), np.full(N, 3))
+    else:
+        cand = _Candidates(R, p, np.zeros(N), np.full(N, 3))
+    opening0 = None
+    if widths is not None:
+        wid = np.broadcast_to(np.asarray(widths, float), (N,))
+        opening0 = np.clip(wid + params.opening_margin, min(params.openings), max(params.openings))
+    fail = _check_cluster(cluster, table, params) if N else ""
+    if N == 0 or fail:
+        zeros = np.zeros(N)
+        outcome = np.full(N, REJECT_FEW_POINTS)
+        return GraspScores(X.copy(), np.full(N, -np.inf), zeros, outcome, zeros, zeros, zeros,
+                           np.zeros(N, int), np.zeros(N, int), zeros, {})
+    centre, axes = _box_geometry(cluster, table)
+    pts = np.asarray(cluster.points, float)
+    if opening0 is None:
+        res, opening = _score_with_openings(pts, table, centre, axes, cluster.extents, cand, params)
+    else:
+        res, opening = _score_candidates(pts, table, centre, axes, cluster.extents, cand, opening0, params), opening0
+    ok = res["outcome"] == OK
+    conf = np.where(ok, calibration.probability(np.where(ok, res["score"], 0.0)), 0.0)
+    X_out = _poses(R, res["p_final"])
+    advanced = res["advance"] - (params.evaluation_backoff if advance else 0.0)
+    return GraspScores(X_out, res["score"], conf, res["outcome"], opening, opening - params.opening_margin,
+                       res["section_width"], res["n_between"], res["n_colliding"], advanced, res["terms"])
+
+
+def evaluate_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=None, advance: bool = False,
+                        params: ClusterPlannerParams = ClusterPlannerParams(),
+                        calibration: ScoreCalibration | None = None) -> np.ndarray:
+    """C(s | g, r_c): the calibrated confidence of each grasp on the cluster (0 where rejected).
+
+    Parameters and checks as :func:`score_on_cluster`; returns an (N,) array.
+    """
+    return score_on_cluster(X_WG, cluster, table, widths=widths, advance=advance, params=params,
+                            calibration=calibration).confidence
+
+
+def cluster_evaluator(cluster: Cluster, table: TablePlane, *, advance: bool = False,
+                      params: ClusterPlannerParams = ClusterPlannerParams(),
+                      calibration: ScoreCalibration | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """``f(X_WG (K, 4, 4)) -> (K,)``: :func:`evaluate_on_cluster` bound to one cluster, in the form the
+    combiner (``drake_grasp.core.combine``, ``robust``) expects."""
+    calibration = calibration if calibration is not None else load_calibration()
+
+    def evaluate(X_WG: np.ndarray) -> np.ndarray:
+        return evaluate_on_cluster(X_WG, cluster, table, advance=advance, params=params, calibration=calibration)
+
+    return evaluate
+
+
+# ---------------------------------------------------------------------------------------------------
+# All clusters of a segmentation
+
+
+@dc.dataclass(frozen=True)
+class SegmentationPlan:
+    """Grasps for every cluster of a segmentation.
+
+    Attributes
+    ----------
+    grasps : all clusters' grasps, sorted by confidence.
+    cluster_index, raw_scores, kinds, section_width : (N,) aligned with ``grasps``.
+    plans : one :class:`ClusterPlan` per cluster.
+    reason : why there is no grasp at all ("" otherwise).
+    """
+
+    grasps: GraspSet
+    cluster_index: np.ndarray
+    raw_scores: np.ndarray
+    kinds: np.ndarray
+    section_width: np.ndarray
+    plans: list
+    reason: str = ""
+
+
+def plan_segmentation(segmentation: SegmentationResult,
+                      params: ClusterPlannerParams = ClusterPlannerParams(),
+                      calibration: ScoreCalibration | None = None) -> SegmentationPlan:
+    """Plan on every cluster of a segmentation and pool the grasps (sorted by confidence)."""
+    if not segmentation.clusters:
+        return SegmentationPlan(GraspSet.empty(), np.zeros(0, int), np.zeros(0), np.zeros(0, "<U10"), np.zeros(0),
+                                [], f"{REASON_NO_CLUSTER}: {segmentation.reason or 'nothing segmented'}")
+    calibration = calibration if calibration is not None else load_calibration()
+    plans = [plan_cluster_grasps(c, segmentation.table, params, calibration) for c in segmentation.clusters]
+    grasps = GraspSet.concatenate([p.grasps for p in plans])
+    index = np.concatenate([np.full(len(p.grasps), i) for i, p in enumerate(plans)]).astype(int)
+    raw = np.concatenate([p.raw_scores for p in plans])
+    kinds = np.concatenate([p.kinds for p in plans]).astype(str)
+    section = np.concatenate([p.section_width for p in plans])
+    order = np.argsort(-raw, kind="stable")
+    if len(plans) == 1:
+        reason = plans[0].reason
+    else:
+        reason = "" if len(grasps) else "; ".join(f"cluster {i}: {p.reason}" for i, p in enumerate(plans))
+    return SegmentationPlan(grasps[order], index[order], raw[order], kinds[order], section[order], plans, reason)
+
+
+class ClusterGraspPlanner(LeafSystem):
+    """Proposes grasps on every segmented cluster (the cluster representation's planner).
+
+    .. pydrake_system::
+
+        name: ClusterGraspPlanner
+        input_ports:
+        - segmentation
+        output_ports:
+        - grasps
+        - plan
+
+    ``segmentation`` is a :class:`~drake_grasp.segmentation.SegmentationResult` (abstract value);
+    ``grasps`` a :class:`~drake_grasp.core.GraspSet` (world frame, sorted, ``source="cluster"``);
+    ``plan`` the full :class:`SegmentationPlan` (per-cluster plans, raw scores, reasons).
+    """
+
+    def __init__(self, params: ClusterPlannerParams = ClusterPlannerParams(),
+                 calibration: ScoreCalibration | None = None):
+        super().__init__()
+        self._params = params
+        self._calibration = calibration if calibration is not None else load_calibration()
+        self.segmentation_input_port = self.DeclareAbstractInputPort(
+            "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected")))
+        # Both outputs come from one cached plan.
+        self._plan_cache = self.DeclareCacheEntry(
+            "plan_cache",
+            ValueProducer(allocate=lambda: AbstractValue.Make(_EMPTY_SEGMENTATION_PLAN), calc=self._calc_plan_cache),
+            prerequisites_of_calc={self.input_port_ticket(self.segmentation_input_port.get_index())})
+        self.grasps_output_port = self.DeclareAbstractOutputPort(
+            "grasps", lambda: AbstractValue.Make(GraspSet.empty()), self._calc_grasps,
+            prerequisites_of_calc={self._plan_cache.ticket()})
+        self.plan_output_port = self.DeclareAbstractOutputPort(
+            "plan", lambda: AbstractValue.Make(_EMPTY_SEGMENTATION_PLAN), self._calc_plan,
+            prerequisites_of_calc={self._plan_cache.ticket()})
+
+    def _calc_plan_cache(self, context, value):
+        value.set_value(plan_segmentation(self.segmentation_input_port.Eval(context), self._params,
+                                          self._calibration))
+
+    def _calc_grasps(self, context, output):
+        output.set_value(self._plan_cache.Eval(context).grasps)
+
+    def _calc_plan(self, context, output):
+        output.set_value(self._plan_cache.Eval(context))
+
+
+_EMPTY_SEGMENTATION_PLAN = SegmentationPlan(GraspSet.empty(), np.zeros(0, int), np.zeros(0), np.zeros(0, "<U10"),
+                                            np.zeros(0), [], "not evaluated")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Pipeline: render or read a cloud, segment, plan (and execute)
+
+
+@dc.dataclass
+class PlannedScene:
+    """What :func:`plan_source` saw and planned.
+
+    Attributes
+    ----------
+    points : (N, 3) the cloud (world frame, finite points).
+    segmentation : the segmenter's result.
+    plan : grasps of the target cluster (a scenario) or of every cluster (a cloud file).
+    target : index of the target cluster, or None (every cluster).
+    timings : {render_s, settle_s (scenario only), segment_s, plan_s}.
+    source : "scenario" or "cloud"; name : the object's model or the file's name.
+    true_pose : {x, y, z, yaw} of the object after settling (scenario only).
+    """
+
+    points: np.ndarray
+    segmentation: SegmentationResult
+    plan: SegmentationPlan
+    target: int | None
+    timings: dict
+    source: str
+    name: str
+    true_pose: dict | None = None
+
+
+def read_cloud(path) -> np.ndarray:
+    """(N, 3) finite points of a PLY or PCD file (open3d), world frame, metres, z up."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"cloud file not found: {path}")
+    if path.suffix.lower() not in (".ply", ".pcd"):
+        raise ValueError(f"{path}: expected a .ply or .pcd point cloud")
+    points = np.asarray(o3d.io.read_point_cloud(str(path)).points, float)
+    points = points[np.all(np.isfinite(points), axis=1)] if len(points) else points.reshape(0, 3)
+    if len(points) == 0:
+        raise ValueError(f"{path}: no points read (empty or unreadable cloud)")
+    return points
+
+
+def nearest_cluster(segmentation: SegmentationResult, xy) -> int | None:
+    """Index of the cluster whose box centre is nearest to ``xy`` (2,) in the table plane, or None."""
+    if not segmentation.clusters:
+        return None
+    d = [float(np.hypot(*(np.asarray(c.X_WB)[:2, 3] - np.asarray(xy, float)[:2]))) for c in segmentation.clusters]
+    return int(np.argmin(d))
+
+
+def plan_source(source, seed: int = 0, *, params: ClusterPlannerParams = ClusterPlannerParams(),
+                calibration: ScoreCalibration | None = None) -> PlannedScene:
+    """Render (a :class:`~drake_grasp.scenario.Scenario`) or read (a PLY/PCD path, or (N, 3) points) a
+    tabletop cloud, segment it and plan cluster grasps.
+
+    Parameters
+    ----------
+    source : Scenario, str/Path of a .ply/.pcd file, or (N, 3) array of world-frame points.
+    seed : the scenario's stereo-noise seed (a copy is rendered), or the segmenter's RANSAC seed for
+        clouds.
+
+    Returns
+    -------
+    PlannedScene. For a scenario the target is the cluster nearest the first object's placement.
+    """
+    from drake_grasp.scenario import Scenario
+    from drake_grasp.segmentation import SegmenterParams, segment_cloud
+
+    calibration = calibration if calibration is not None else load_calibration()
+    timings = {}
+    if isinstance(source, Scenario):
+        from drake_grasp.reports import pose_summary
+        from drake_grasp.scene import build_scene, observe
+
+        scenario = dc.replace(source, seed=int(seed))
+        obs, _ = observe(build_scene(scenario))
+        points, seg = obs.points, obs.segmentation
+        timings.update(settle_s=round(obs.settle_s, 4), render_s=round(obs.render_s, 4),
+                       segment_s=round(obs.segment_s, 4))
+        placement = scenario.objects[0]
+        target = nearest_cluster(seg, (placement.x, placement.y))
+        name = placement.model or Path(placement.mesh).stem
+        kind, true_pose = "scenario", pose_summary(obs.true_poses[0])
+    else:
+        if isinstance(source, (str, Path)):
+            name, points = Path(source).name, read_cloud(source)
+        else:
+            name, points = "points", np.asarray(source, float).reshape(-1, 3)
+        t0 = time.perf_counter()
+        seg = segment_cloud(points, SegmenterParams(seed=int(seed)))
+        timings["segment_s"] = round(time.perf_counter() - t0, 4)
+        target, kind, true_pose = None, "cloud", None
+    t0 = time.perf_counter()
+    if target is None:
+        plan = plan_segmentation(seg, params, calibration)
+    else:
+        only = SegmentationResult(seg.table, [seg.clusters[target]], seg.reason, seg.n_input_points,
+                                  seg.n_valid_points)
+        plan = plan_segmentation(only, params, calibration)
+        plan = dc.replace(plan, cluster_index=np.full(len(plan.grasps), target))
+    if not seg.clusters:
+        plan = dc.replace(plan, reason=f"{REASON_NO_CLUSTER}: {seg.reason or 'nothing segmented'}")
+    timings["plan_s"] = round(time.perf_counter() - t0, 4)
+    return PlannedScene(points, seg, plan, target, timings, kind, name, true_pose)
+
+
+def grasp_rows(plan: SegmentationPlan, max_grasps: int | None = None) -> list[dict]:
+    """JSON-ready ranked grasps: rank, position, quaternion (w, x, y, z), width, confidence, raw score,
+    kind, cluster."""
+    g = plan.grasps if max_grasps is None else plan.grasps[:max_grasps]
+    rows = []
+    for i in range(len(g)):
+        rows.append({
+            "rank": i, "position": [round(float(v), 6) for v in g.positions[i]],
+            "quaternion_wxyz": [round(float(v), 6) for v in g.quaternions[i]],
+            "width": round(float(g.width[i]), 6), "confidence": round(float(g.confidence[i]), 6),
+            "raw_score": round(float(plan.raw_scores[i]), 3), "kind": str(plan.kinds[i]),
+            "cluster": int(plan.cluster_index[i]),
+        })
+    return rows
+
+
+def plan_report(source, seed: int = 0, *, meshcat=None, max_grasps: int | None = None,
+                params: ClusterPlannerParams = ClusterPlannerParams(),
+                calibration: ScoreCalibration | None = None) -> dict:
+    """Plan cluster grasps for a scenario or a cloud and report them (the ``drake-grasp plan --planner
+    cluster`` JSON).
+
+    Parameters
+    ----------
+    source : Scenario, PLY/PCD path or (N, 3) points (see :func:`plan_source`).
+    seed : stereo-noise seed of the rendered scenario, or the segmenter's seed for a cloud.
+    meshcat : optional Meshcat: draws the cloud, the clusters and the grasps coloured by confidence.
+    max_grasps : report at most this many (all by default).
+
+    Returns
+    -------
+    dict (JSON-ready): ``planner``, ``source``, ``object``, ``n_cloud_points``, ``segmentation``,
+    ``target_cluster``, ``n_grasps``, ``grasps`` (ranked: ``position``, ``quaternion_wxyz``,
+    ``width``, ``confidence``, ``raw_score``, ``kind``, ``cluster``), ``reason`` ("" unless there is no
+    grasp), ``rejections`` per cluster, ``calibration``, ``true_pose`` (scenario) and ``timings``
+    {segment_s, plan_s, ...}.
+    """
+    from drake_grasp.reports import segmentation_summary
+
+    calibration = calibration if calibration is not None else load_calibration()
+    scene = plan_source(source, seed, params=params, calibration=calibration)
+    if meshcat is not None:
+        from drake_grasp.grasp_drawing import draw_grasps
+        from drake_grasp.visualization import draw_segmentation
+
+        draw_segmentation(meshcat, scene.points, scene.segmentation)
+        draw_grasps(meshcat, scene.plan.grasps if max_grasps is None else scene.plan.grasps[:max_grasps])
+    return {
+        "planner": "cluster", "source": scene.source, "object": scene.name,
+        "n_cloud_points": int(len(scene.points)), "segmentation": segmentation_summary(scene.segmentation),
+        "target_cluster": scene.target, "n_grasps": int(len(scene.plan.grasps)),
+        "grasps": grasp_rows(scene.plan, max_grasps), "reason": scene.plan.reason,
+        "rejections": [{"n_candidates": p.n_candidates, **p.rejections} for p in scene.plan.plans],
+        "calibration": calibration.source, "true_pose": scene.true_pose, "timings": scene.timings,
+    }
+
+
+def run_cluster_pipeline(scenario, seed: int = 0, *, meshcat=None, max_tries: int = 20,
+                         params: ClusterPlannerParams = ClusterPlannerParams(),
+                         calibration: ScoreCalibration | None = None) -> dict:
+    """Render, segment, plan with the cluster planner and execute with the PR2 in physics.
+
+    The ranked grasps of the target cluster (at most ``max_tries``) go to
+    :func:`~drake_grasp.execution.execute_grasps`, which skips IK-infeasible ones and executes the
+    first feasible.
+
+    Returns
+    -------
+    dict (JSON-ready): the execution report's fields (``success``, ``reason``, ``tried``,
+    ``executed_index``, ``ik_failures``, ...) plus ``planner`` (the :func:`plan_report` dict) and
+    ``executed_grasp`` (that grasp's row, or None); ``timings`` gains ``segment_s`` and ``plan_s``.
+    """
+    from drake_grasp.execution import execute_grasps
+    from drake_grasp.reports import segmentation_summary
+
+    calibration = calibration if calibration is not None else load_calibration()
+    scene = plan_source(scenario, seed, params=params, calibration=calibration)
+    planner = {
+        "planner": "cluster", "object": scene.name, "n_cloud_points": int(len(scene.points)),
+        "segmentation": segmentation_summary(scene.segmentation), "target_cluster": scene.target,
+        "n_grasps": int(len(scene.plan.grasps)), "grasps": grasp_rows(scene.plan, max_tries),
+        "reason": scene.plan.reason,
+        "rejections": [{"n_candidates": p.n_candidates, **p.rejections} for p in scene.plan.plans],
+        "calibration": calibration.source, "timings": scene.timings,
+    }
+    grasps = scene.plan.grasps[:max_tries]
+    if meshcat is not None:
+        from drake_grasp.grasp_drawing import draw_grasps
+        from drake_grasp.visualization import draw_segmentation
+
+        draw_segmentation(meshcat, scene.points, scene.segmentation)
+        draw_grasps(meshcat, grasps)
+    run_scenario = dc.replace(scenario, seed=int(seed))
+    if len(grasps) == 0:
+        report = {"object": scene.name, "success": False, "reason": f"no cluster grasp: {scene.plan.reason}",
+                  "tried": 0, "executed_index": -1, "ik_failures": [], "n_grasps": 0, "timings": {}}
+    else:
+        report = execute_grasps(run_scenario, grasps.X, grasps.width, seed=seed, meshcat=meshcat)
+    i = report.get("executed_index", -1)
+    report["executed_grasp"] = planner["grasps"][i] if i is not None and i >= 0 else None
+    report["planner"] = planner
+    report["timings"] = {**report.get("timings", {}), "segment_s": scene.timings.get("segment_s"),
+                         "plan_s": scene.timings.get("plan_s")}
+    return report
