@@ -199,6 +199,53 @@ def cmd_calibrate(args) -> int:
     raise CliError(f"unknown calibration {args.what!r}")
 
 
+# --- plan and run --------------------------------------------------------------------------------
+
+
+PLANNERS = ("cluster",)
+
+
+def _plan_source(args):
+    if getattr(args, "cloud", None):
+        if not Path(args.cloud).is_file():
+            raise CliError(f"cloud file not found: {args.cloud}")
+        return args.cloud
+    return _scenario_from_args(args)
+
+
+def cmd_plan(args) -> int:
+    from drake_grasp.reports import write_json
+
+    source = _plan_source(args)
+    meshcat = _start_meshcat(args.meshcat)
+    seed = 0 if args.seed is None else args.seed
+    from drake_grasp.cluster_planner import plan_report
+
+    report = plan_report(source, seed=seed, meshcat=meshcat)
+    print(write_json(report, args.json))
+    _log(f"{args.planner} planner: {report['n_grasps']} grasps"
+         + (f" ({report['reason']})" if report.get("reason") else "")
+         + f" in {report['timings']['plan_s']:.3f} s")
+    _finish_meshcat(meshcat, args.html)
+    return 0 if report["n_grasps"] else 1
+
+
+def cmd_run(args) -> int:
+    from drake_grasp.reports import write_json
+
+    scenario = _scenario_from_args(args)
+    meshcat = _start_meshcat(args.meshcat)
+    seed = 0 if args.seed is None else args.seed
+    from drake_grasp.cluster_planner import run_cluster_pipeline
+
+    report = run_cluster_pipeline(scenario, seed=seed, meshcat=meshcat)
+    print(write_json(report, args.json))
+    _log(f"{report['object']}: {'success' if report['success'] else 'failure'} ({report['reason']}), "
+         f"tried {report['tried']}, executed index {report['executed_index']}")
+    _finish_meshcat(meshcat, args.html)
+    return 0 if report["success"] else 1
+
+
 # --- execute -----------------------------------------------------------------------------------
 
 
@@ -272,6 +319,7 @@ def cmd_bench(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """Perceive an object as the PR2 would, recognise it, plan grasps on its cluster, execute one."""
     from drake_grasp.reports import write_json
     from drake_grasp.scenario import ObjectPlacement, load_scenario
 
@@ -281,22 +329,40 @@ def cmd_demo(args) -> int:
     scenario.objects = [ObjectPlacement(model=args.object, x=DEFAULT_X, y=DEFAULT_Y, yaw=0.4)]
     scenario.seed = args.seed
     meshcat = _start_meshcat(args.meshcat)
-    _log(f"demo: {args.object} on the table, seen by the PR2 head camera")
-    report = run_scene(scenario, meshcat=meshcat, save_cloud=out / "cloud.ply", plot=out / "segmentation.png")
-    write_json(report, out / "scene.json")
-    t = report["timings"]
-    _log(f"  rendered {report['n_cloud_points']} points in {t['render_s']:.2f} s, "
-         f"segmented in {t['segment_s']:.2f} s")
-    for i, c in enumerate(report["clusters"]):
-        _log(f"  cluster {i}: {c['n_points']} points, centroid {c['centroid']}, extents {c['extents']}")
-    true = report["true_pose"]
-    if report["clusters"]:
-        c = report["clusters"][0]["box_center"]
-        _log(f"  true position ({true['x']:.3f}, {true['y']:.3f}); cluster box centre "
-             f"({c[0]:.3f}, {c[1]:.3f})")
-    _log(f"wrote {out / 'scene.json'}, {out / 'cloud.ply'}, {out / 'segmentation.png'}")
+
+    _log(f"1. perception: {args.object} on the table, seen by the PR2 head camera")
+    scene = run_scene(scenario, meshcat=meshcat, save_cloud=out / "cloud.ply", plot=out / "segmentation.png")
+    write_json(scene, out / "scene.json")
+    t = scene["timings"]
+    _log(f"   rendered {scene['n_cloud_points']} points in {t['render_s']:.2f} s, segmented in {t['segment_s']:.2f} s")
+    for i, c in enumerate(scene["clusters"]):
+        _log(f"   cluster {i}: {c['n_points']} points, extents {c['extents']}")
+    if not scene["clusters"]:
+        _log(f"   no object found: {scene['reason']}")
+        return 1
+
+    from drake_grasp.recognition import recognize_report
+
+    _log("2. recognition against the model database")
+    recognition = recognize_report(scenario, top=5, seed=args.seed)
+    recognition.pop("cluster", None)
+    write_json(recognition, out / "recognition.json")
+    for d in recognition["detections"][:3]:
+        _log(f"   {d['model']:<20} score {d['score'] * 1000:5.2f} mm   P(correct) {d['probability']:.2f}")
+    _log(f"   true model ranked {recognition['true_rank']} ({recognition['timings']['recognize_s']:.2f} s)")
+
+    from drake_grasp.cluster_planner import run_cluster_pipeline
+
+    _log("3. cluster planner + PR2 execution in hydroelastic physics")
+    run = run_cluster_pipeline(scenario, seed=args.seed, meshcat=meshcat)
+    write_json(run, out / "execution.json")
+    _log(f"   {run['planner']['n_grasps']} grasps planned; tried {run['tried']}, executed index "
+         f"{run['executed_index']}: {'SUCCESS' if run['success'] else 'failure'}"
+         + (f" ({run['reason']})" if run["reason"] else "")
+         + f", object lifted {run['lift_height']:.3f} m")
+    _log(f"wrote {out}/scene.json, recognition.json, execution.json, cloud.ply, segmentation.png")
     _finish_meshcat(meshcat, args.html)
-    return 0 if report["clusters"] else 1
+    return 0 if run["success"] else 1
 
 
 # --- parser ------------------------------------------------------------------------------------
@@ -334,6 +400,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png", help="write a top/side view of the segmentation")
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
     p.set_defaults(func=cmd_scene)
+
+    p = sub.add_parser("plan", help="plan grasps from the head camera cloud (or your own cloud)")
+    p.add_argument("--planner", choices=PLANNERS, required=True)
+    _add_object_options(p)
+    p.add_argument("--cloud", metavar="FILE.ply", help="your own tabletop cloud (PLY or PCD, world frame, z up)")
+    p.add_argument("--seed", type=int, help="stereo-noise seed (default 0)")
+    p.add_argument("--meshcat", action="store_true", help="draw the grasps as grippers coloured by confidence")
+    p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
+    p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("run", help="perceive, plan, and execute with the PR2, as one pipeline")
+    p.add_argument("--planner", choices=PLANNERS, required=True)
+    _add_object_options(p, required=True)
+    p.add_argument("--seed", type=int, help="stereo noise and IK seed (default 0)")
+    p.add_argument("--meshcat", action="store_true", help="show and record the execution")
+    p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save the recording as a page")
+    p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("recognize", help="fit every database model to the object's cluster")
     _add_object_options(p)
@@ -377,7 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("demo", help="the main job: perceive an object as the PR2 would")
+    p = sub.add_parser("demo", help="the main job: perceive, recognise, plan and grasp an object")
     p.add_argument("--object", default="can_soup", help="database model (default can_soup)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
