@@ -217,3 +217,131 @@ def test_symmetric_regression_on_the_axis_and_far_away():
     out = regress(Xk, Xk, c, symmetry_axis=(0, 0, 1))
     np.testing.assert_allclose(out, [0.7], atol=1e-9)
     assert regress(pose((0.0, 0, 1.0)), Xk, c, symmetry_axis=(0, 0, 1))[0] == 0.0
+
+
+# -- symmetric kernel: closed forms and quadrature against brute force --------------------------
+def brute_force_pair_integrals(terms, kappa, panels=48, order=10):
+    """Integral over the circle and max of log N for pair terms (k0, a, b, A2, B2, C2), by
+    composite Gauss-Legendre on the arcs between the kinks (where the kernel is smooth)."""
+    k0, a, b, A2, B2, C2 = (np.asarray(t)[:, None] for t in terms)
+    g = kappa / 4
+    rw = np.hypot(B2, C2)
+    nu = np.arctan2(C2, B2)
+    th = np.where(np.abs(A2) < rw, np.arccos(np.clip(-A2 / np.where(rw > 0, rw, 1), -1, 1)),
+                  np.pi)  # no kink: one arc, the whole circle
+    x, w = np.polynomial.legendre.leggauss(order)
+    total = np.zeros(len(k0))
+    for lo, hi in ((nu - th, nu + th), (nu + th, nu - th + 2 * np.pi)):
+        edges = lo + (hi - lo) * np.linspace(0, 1, panels + 1)[None, :]
+        mid, half = 0.5 * (edges[:, 1:] + edges[:, :-1]), 0.5 * (edges[:, 1:] - edges[:, :-1])
+        d = (mid[:, :, None] + half[:, :, None] * x).reshape(len(k0), -1)
+        ww = (half[:, :, None] * w).reshape(len(k0), -1)
+        E = k0 + a * np.cos(d) + b * np.sin(d) + g * np.abs(A2 + B2 * np.cos(d) + C2 * np.sin(d))
+        total += (np.exp(E) * ww).sum(1)
+    grid = np.linspace(-np.pi, np.pi, 6001)[None, :]
+    E = k0 + a * np.cos(grid) + b * np.sin(grid) + g * np.abs(A2 + B2 * np.cos(grid)
+                                                              + C2 * np.sin(grid))
+    return total, E.max(1), grid[0, 1] - grid[0, 0]
+
+
+def symmetric_pair_terms(Xk, Xq, kappa, n_pairs, seed):
+    """Pair terms of random (query, known) pairs whose best rotated copy has N >= e^-8."""
+    from drake_grasp.core import symmetry as sym
+    R = sym.axis_frame((0, 0, 1))
+    Fk = sym.features(*sym.reduce_poses(Xk, R), 0.01)
+    Fq = sym.features(*sym.reduce_poses(Xq, R), 0.01)
+    rng = np.random.default_rng(seed)
+    i = rng.integers(0, len(Xq), 20 * n_pairs)
+    j = rng.integers(0, len(Xk), 20 * n_pairs)
+    terms = sym.pair_terms(Fq[:, i], Fk[:, j], kappa)
+    keep = np.flatnonzero(sym.log_sup(*terms, kappa) >= -8.0)[:n_pairs]
+    return tuple(t[keep] for t in terms)
+
+
+@pytest.mark.parametrize("kappa", [3.0, 10.0])
+@pytest.mark.parametrize("model", ["can", "random", "wide"])
+def test_symmetric_pair_integrals_match_brute_force_quadrature(model, kappa):
+    from drake_grasp.core import bench, symmetry as sym
+    if model == "can":
+        Xk, _, Xq = bench.make_symmetric_data(539, 400, np.random.default_rng(21))
+    else:
+        Xk, _, Xq = symmetric_data((0, 0, 1), 22, n_known=300, n_query=300)
+        if model == "wide":  # a 15 cm radius bowl-like model: sharp azimuthal kernels
+            Xk[:, :2, 3] *= 2.5
+            Xq[:, :2, 3] *= 2.5
+    terms = symmetric_pair_terms(Xk, Xq, kappa, 800, seed=23)
+    assert len(terms[0]) == 800
+    integral, log_sup = sym.pair_integrals(*terms, kappa)
+    ref, grid_max, step = brute_force_pair_integrals(terms, kappa)
+    np.testing.assert_allclose(integral, ref, rtol=1e-7, atol=0)
+    # The supremum is the closed form: never below the fine grid's maximum, and above it by at
+    # most the grid's curvature error (|d^2 log N / d delta^2| <= R on each branch).
+    g = kappa / 4
+    R = np.hypot(np.abs(terms[1]) + g * np.abs(terms[4]), np.abs(terms[2]) + g * np.abs(terms[5]))
+    assert np.all(log_sup >= grid_max - 1e-12)
+    assert np.all(log_sup - grid_max <= 0.5 * R * (step / 2) ** 2 + 1e-12)
+
+
+def test_symmetric_index_modes_agree():
+    from drake_grasp.core import bench
+    Xk, c, Xq = bench.make_symmetric_data(539, 300, np.random.default_rng(24))
+    outs = [GraspRegressor(Xk, c, symmetry_axis=(0, 0, 1), index=ix)(Xq)
+            for ix in ("auto", "grid", "kdtree")]
+    np.testing.assert_allclose(outs[1], outs[0], atol=1e-12)
+    np.testing.assert_allclose(outs[2], outs[0], atol=1e-12)
+    assert outs[0].max() > 0.3
+
+
+def test_symmetric_truncation_only_drops_pairs_below_the_cutoff():
+    # Truncated = dense restricted to the pairs whose best rotated copy has N >= e^-8: the
+    # difference is within the per-query bound (dropped integrals) / (kept integrals).
+    from drake_grasp.core import bench, symmetry as sym
+    Xk, c, Xq = bench.make_symmetric_data(539, 200, np.random.default_rng(25))
+    reg = GraspRegressor(Xk, c, symmetry_axis=(0, 0, 1))
+    trunc, dense = reg(Xq), reg(Xq, method="dense")
+    R = sym.axis_frame((0, 0, 1))
+    Fk = sym.features(*sym.reduce_poses(Xk, R), 0.01)
+    Fq = sym.features(*sym.reduce_poses(Xq, R), 0.01)
+    i, j = np.repeat(np.arange(len(Xq)), len(Xk)), np.tile(np.arange(len(Xk)), len(Xq))
+    integral, log_sup = sym.pair_integrals(*sym.pair_terms(Fq[:, i], Fk[:, j], 10.0), 10.0)
+    dropped = log_sup < -8.0
+    assert np.all(np.exp(log_sup[dropped]) < np.exp(-8.0))
+    bound = (np.bincount(i, np.where(dropped, integral, 0), len(Xq))
+             / np.bincount(i, np.where(dropped, 0, integral), len(Xq)))
+    err = np.abs(trunc - dense)
+    assert np.all(err <= bound + 1e-12)
+    assert err.max() > 0  # some pairs were dropped
+
+
+# -- the optional max_neighbors cap ---------------------------------------------------------------
+def test_capped_regression_is_exact_with_few_neighbours_and_bounded_otherwise():
+    Xk, c, Xq = object_data(1000, 400, 0.2, seed=26)  # ~9 pairs per query
+    exact = GraspRegressor(Xk, c)(Xq)
+    out, bound = GraspRegressor(Xk, c, max_neighbors=64)(Xq, return_bound=True)
+    np.testing.assert_array_equal(bound, 0.0)
+    np.testing.assert_allclose(out, exact, atol=1e-14)
+    # 20x the density: many queries have more than K known grasps within the cutoff.
+    Xk, c, Xq = object_data(20000, 400, 0.2, seed=27)
+    exact = GraspRegressor(Xk, c)(Xq)
+    for K in (8, 32):
+        reg = GraspRegressor(Xk, c, max_neighbors=K)
+        out, bound = reg(Xq, return_bound=True)
+        assert reg.last_pairs <= K * len(Xq)
+        err = np.abs(out - exact)
+        assert np.all(err <= bound + 1e-12)
+        assert np.all(err[bound == 0] <= 1e-14)
+        assert np.mean(bound > 0) > 0.5 and err.max() > 1e-6  # the cap does bite here
+    assert regress(Xq, Xk, c, max_neighbors=32).shape == (400,)
+
+
+def test_max_neighbors_validation_and_exact_paths_report_zero_bounds():
+    Xk, c, Xq = object_data(100, 10, 0.1, seed=28)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="max_neighbors"):
+            GraspRegressor(Xk, c, max_neighbors=bad)
+    with pytest.raises(ValueError, match="max_neighbors"):
+        GraspRegressor(Xk, c, symmetry_axis=(0, 0, 1), max_neighbors=8)
+    for kw, method in ((dict(), "truncated"), (dict(), "dense"),
+                       (dict(symmetry_axis=(0, 0, 1)), "truncated")):
+        out, bound = GraspRegressor(Xk, c, **kw)(Xq, method=method, return_bound=True)
+        assert out.shape == bound.shape == (10,) and not bound.any()

@@ -52,6 +52,14 @@ _GRID_MAX_CANDIDATES = 150
 _QUERY_CHUNK = 4096
 #: Elements of one dense (queries x known) block.
 _DENSE_BLOCK = 1 << 22
+#: Symmetric models with at most this many known grasps find candidate pairs by one matrix
+#: product per block of queries (``index="auto"``); larger ones use a cell grid.
+_SYM_BLOCK_MAX_KNOWN = 4096
+#: (query x known) pairs handled per block on the symmetric path: small enough for the work
+#: arrays to stay in cache.
+_SYM_BLOCK_PAIRS = 1 << 13
+#: (query x known) coefficients computed per set of matrix products on the symmetric path.
+_SYM_MATMUL_PAIRS = 1 << 16
 
 
 def _combine_terms(i, j, w_sum, w_max, c, n_query, tie_order=None):
@@ -79,13 +87,22 @@ def _combine_terms(i, j, w_sum, w_max, c, n_query, tie_order=None):
     S = np.bincount(i, weights=w_sum, minlength=n_query)
     A = np.bincount(i, weights=w_sum * c[j], minlength=n_query)
     n_max = np.zeros(n_query)
-    np.maximum.at(n_max, i, w_max)
+    starts = None
+    if len(i) and np.all(i[1:] >= i[:-1]):  # pairs grouped by query: segment reductions
+        starts = np.flatnonzero(np.r_[True, i[1:] != i[:-1]])
+        n_max[i[starts]] = np.maximum.reduceat(w_max, starts)
+    else:
+        np.maximum.at(n_max, i, w_max)
     # h*: the most similar known grasp; ties go to the lowest index (like numpy argmax).
     hit = np.flatnonzero(w_max == n_max[i])
     ih, jh = i[hit], j[hit]
     rank = jh if tie_order is None else tie_order[jh]
     best = np.full(n_query, M, dtype=np.intp)
-    np.minimum.at(best, ih, rank)
+    if starts is not None and len(ih):
+        hs = np.flatnonzero(np.r_[True, ih[1:] != ih[:-1]])
+        best[ih[hs]] = np.minimum.reduceat(rank, hs)
+    else:
+        np.minimum.at(best, ih, rank)
     c_star = np.zeros(n_query)
     sel = rank == best[ih]
     c_star[ih[sel]] = c[jh[sel]]
@@ -120,7 +137,18 @@ class GraspRegressor:
     index : {"auto", "grid", "kdtree"}, default "auto"
         Spatial index of the sparse path: a uniform cell grid, a k-d tree, or whichever is
         expected to be faster for the data. They return the same pairs, so the choice affects
-        speed only. The symmetric path always uses a k-d tree over its reduced coordinates.
+        speed only. On the symmetric path ``"auto"`` compares a block of queries with every
+        known grasp by matrix products (model-sized sets, up to 4096 grasps) or uses a cell
+        grid over (radius, height); the pairs kept are the same.
+    max_neighbors : int, optional
+        Optional cap of the truncated path (not the default, not for symmetric models): each
+        query uses only its ``max_neighbors`` nearest known grasps in the index space
+        [p / sigma_p, sqrt(kappa / 2) x] (position plus approach direction, the space of
+        the truncation test) among those within the cutoff. The result is exactly the
+        truncated one whenever at most ``max_neighbors`` known grasps lie within the cutoff
+        of a query; otherwise its error is bounded per query (``return_bound=True``). The
+        number of kernel pairs is then at most ``max_neighbors`` per query however dense the
+        known set is, at the price of that (reported) error.
     leafsize : int, default 16
         Leaf size of the k-d trees.
     workers : int, default 1
@@ -129,7 +157,7 @@ class GraspRegressor:
 
     def __init__(self, X_known, c_known=None, sigma_p: float = 0.01, kappa: float = 10.0,
                  symmetry_axis=None, cutoff_sigmas: float = 4.0, index: str = "auto",
-                 leafsize: int = 16, workers: int = 1):
+                 leafsize: int = 16, workers: int = 1, max_neighbors: int | None = None):
         if c_known is None:
             if not hasattr(X_known, "confidence"):
                 raise ValueError("c_known is required unless X_known is a GraspSet")
@@ -145,11 +173,26 @@ class GraspRegressor:
         self.leafsize = int(leafsize)
         self.workers = int(workers)
         self.symmetric = symmetry_axis is not None
+        if max_neighbors is not None:
+            if isinstance(max_neighbors, bool) or int(max_neighbors) != max_neighbors \
+                    or max_neighbors < 1:
+                raise ValueError(f"max_neighbors must be a positive integer, got "
+                                 f"{max_neighbors!r}")
+            if self.symmetric:
+                raise ValueError("max_neighbors is not supported with symmetry_axis")
+            max_neighbors = int(max_neighbors)
+        self.max_neighbors = max_neighbors
+        #: Diagnostics: (query, known) kernel pairs evaluated by the last call.
+        self.last_pairs = 0
         self._built = False
         if self.symmetric:
+            # The symmetry-reduced known set is built once: radius, height and the orientation
+            # in the azimuthal frame (struct-of-arrays features), plus its 4-D index embedding.
             self._R_MA = _sym.axis_frame(symmetry_axis)
             self.symmetry_axis = self._R_MA[:, 2].copy()
-            self._rho, self._z, self._Rc = _sym.reduce_poses(self.X_known, self._R_MA)
+            rho, z, Rc = _sym.reduce_poses(self.X_known, self._R_MA)
+            self._sym_feat = _sym.features(rho, z, Rc, self.sigma_p)  # (11, M)
+            self._sym_emb = _sym.index_embedding(rho, z, Rc, self.sigma_p, self.kappa)  # (M, 4)
         else:
             self.symmetry_axis = None
 
@@ -167,8 +210,7 @@ class GraspRegressor:
         if self._built or len(self) == 0:
             return self
         if self.symmetric:
-            pts = _sym.index_embedding(self._rho, self._z, self._Rc, self.sigma_p, self.kappa)
-            self._tree = cKDTree(pts, leafsize=self.leafsize)
+            self._build_symmetric_index()
         else:
             p = self.X_known[:, :3, 3]
             self._grid = CellGrid(p, self.radius)
@@ -186,7 +228,7 @@ class GraspRegressor:
         return self
 
     # -- evaluation --------------------------------------------------------------------------
-    def __call__(self, X_query, method: str = "truncated") -> np.ndarray:
+    def __call__(self, X_query, method: str = "truncated", return_bound: bool = False):
         """Regressed confidence of each query grasp.
 
         Parameters
@@ -194,26 +236,39 @@ class GraspRegressor:
         X_query : array_like (N, 4, 4) or (4, 4), or GraspSet
             Query poses, in the model frame.
         method : {"truncated", "dense"}
+        return_bound : bool, default False
+            Also return, per query, a bound on the difference from the exact truncated value
+            (non-zero only with ``max_neighbors``, where a query had more known grasps within
+            the cutoff than the cap).
 
         Returns
         -------
         ndarray (N,)
+            Confidences. With ``return_bound``, a tuple (confidences, bounds).
         """
         if method not in _METHODS:
             raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
         Xq = as_poses(X_query, "X_query")
         n = len(Xq)
+        bound = np.zeros(n)
+        self.last_pairs = 0
         if n == 0 or len(self) == 0:
-            return np.zeros(n)
-        if self.symmetric:
-            return self._symmetric(Xq, method)
-        if method == "dense":
-            return self._dense(Xq)
-        self.build_index()
-        out = np.empty(n)
-        for s in range(0, n, _QUERY_CHUNK):
-            out[s:s + _QUERY_CHUNK] = self._truncated(Xq[s:s + _QUERY_CHUNK])
-        return out
+            out = np.zeros(n)
+        elif self.symmetric:
+            out = self._symmetric(Xq, method)
+        elif method == "dense":
+            out = self._dense(Xq)
+            self.last_pairs = n * len(self)
+        else:
+            self.build_index()
+            out = np.empty(n)
+            for s in range(0, n, _QUERY_CHUNK):
+                sl = slice(s, s + _QUERY_CHUNK)
+                if self.max_neighbors:
+                    out[sl], bound[sl] = self._capped(Xq[sl])
+                else:
+                    out[sl] = self._truncated(Xq[sl])
+        return (out, bound) if return_bound else out
 
     def pairs(self, X_query):
         """Truncated (query, known) pairs and squared index distances (non-symmetric path).
@@ -264,6 +319,12 @@ class GraspRegressor:
     def _truncated(self, Xq):
         n = len(Xq)
         i, k, v2 = self._pairs(Xq)
+        self.last_pairs += len(i)
+        N = self._kernel(Xq, i, k, v2)
+        return _combine_terms(i, k, N, N, self._c_sorted, n, tie_order=self._order)
+
+    def _kernel(self, Xq, i, k, v2):
+        """N(g_i, h_k) of index pairs from their squared index distances v2."""
         # Struct-of-arrays gathers (one contiguous row per quaternion component) keep the
         # per-pair work to a handful of streaming numpy operations.
         G = np.take(unit_quaternions(Xq[:, :3, :3]).T, i, axis=1)  # (4, P)
@@ -276,8 +337,50 @@ class GraspRegressor:
         logn = np.minimum(d1, dd, out=d1)
         logn *= -self.kappa
         logn -= 0.5 * v2
-        N = np.exp(logn, out=logn)
-        return _combine_terms(i, k, N, N, self._c_sorted, n, tie_order=self._order)
+        return np.exp(logn, out=logn)
+
+    def _capped(self, Xq):
+        """Truncated regression over at most ``max_neighbors`` nearest known grasps per query.
+
+        The K nearest known grasps in the index space (k-d tree), among those within the
+        cutoff, are exactly the truncated path's pairs whenever at most K lie within the
+        cutoff. Otherwise every skipped pair is at least as far (index distance) as the K-th
+        kept one, d_K, so its kernel is below B = exp(-d_K^2 / 2), and there are at most
+        (cell-grid candidates - K) of them (the grid's positional candidates contain the
+        cutoff ball). With D = that count x B and S the kept kernel sum, the skipped mass
+        changes L by at most (c_max - c_min) D / (S + D) and c_h* N(g, h*) by at most
+        max|c| B; hence the bound on C, which is 0 when the K-th slot is empty or no grid
+        candidate is left over.
+        """
+        n, K, M = len(Xq), self.max_neighbors, len(self)
+        if self._tree is None:
+            self._tree = cKDTree(self._emb, leafsize=self.leafsize)
+        eq = self._embed(Xq)
+        c = self.cutoff_sigmas
+        dist, idx = self._tree.query(eq, k=K, distance_upper_bound=c * (1 + 1e-12),
+                                     workers=self.workers)
+        dist, idx = dist.reshape(n, K), idx.reshape(n, K)
+        valid = (idx < M) & (dist <= c)  # the truncated path's pairs: distance <= cutoff
+        i = np.nonzero(valid)[0]  # row-major: grouped by query
+        k = idx[valid]
+        self.last_pairs += len(i)
+        N = self._kernel(Xq, i, k, dist[valid] ** 2)
+        out = _combine_terms(i, k, N, N, self._c_sorted, n, tie_order=self._order)
+        bound = np.zeros(n)
+        full = np.flatnonzero(valid[:, K - 1])
+        if len(full):
+            qi, _, lengths = self._grid.ranges(Xq[full, :3, 3])
+            n_cand = np.bincount(qi, weights=lengths, minlength=len(full))
+            n_drop = np.maximum(n_cand - K, 0.0)
+            B = np.exp(-0.5 * dist[full, K - 1] ** 2)
+            D = n_drop * B
+            S = np.bincount(i, weights=N, minlength=n)[full]
+            cs = self._c_sorted
+            spread, top = float(cs.max() - cs.min()), float(np.abs(cs).max())
+            with np.errstate(invalid="ignore", divide="ignore"):
+                b_L = spread * np.where(D > 0, D / (S + D), 0.0)
+            bound[full] = np.where(n_drop > 0, np.maximum(b_L, top * B), 0.0)
+        return out, bound
 
     def _dense(self, Xq):
         M = len(self)
@@ -295,30 +398,104 @@ class GraspRegressor:
             out[s:s + rows] = np.minimum(L, self.c_known[k] * n_star)
         return out
 
+    # -- rotationally symmetric models ----------------------------------------------------------
+    def _sym_mode(self) -> str:
+        if self.index == "auto":
+            return "block" if len(self) <= _SYM_BLOCK_MAX_KNOWN else "grid"
+        return self.index
+
+    def _build_symmetric_index(self):
+        """Candidate search over the 4-D reduced embedding (see :func:`.symmetry.index_embedding`).
+
+        ``block``: every (query, known) embedding distance from one matrix product per block of
+        queries (fastest for the few hundred to few thousand grasps of one model); ``grid``: a
+        cell grid over (radius, height), O(1) candidates per query at bounded density;
+        ``kdtree``: a k-d tree over the embedding. All three then keep the same pairs.
+        """
+        mode = self._sym_mode()
+        M = len(self)
+        self._sym_order = np.arange(M)
+        if mode == "grid":
+            pts = np.zeros((M, 3))
+            pts[:, :2] = self._sym_emb[:, :2] * self.sigma_p  # (rho, z) in metres
+            self._sym_grid = CellGrid(pts, self.radius)
+            self._sym_order = self._sym_grid.order
+        elif mode == "kdtree":
+            self._sym_tree = cKDTree(self._sym_emb, leafsize=self.leafsize)
+        o = self._sym_order
+        self._sym_feat_s = np.ascontiguousarray(self._sym_feat[:, o])
+        # Heights relative to the known set's mean keep the expanded squares of the bilinear
+        # form well conditioned (the kernel only depends on height differences).
+        self._sym_z0 = float(self._sym_feat_s[1].mean())
+        self._sym_feat_s[1] -= self._sym_z0
+        self._sym_emb_s = np.ascontiguousarray(self._sym_emb[o])
+        self._sym_c_s = self.c_known[o]
+        self._sym_bilinear = _sym.bilinear_features(self._sym_feat_s, self.kappa, "known")
+
+    def _sym_candidates(self, eq):
+        """(query, known) pairs, known in index order, whose embedding distance is within the
+        cutoff (plus a rounding margin: the exact supremum test follows)."""
+        c2 = self.cutoff_sigmas ** 2 * (1.0 + 1e-9) + 1e-9
+        if self._sym_mode() == "kdtree":
+            res = cKDTree(eq, leafsize=self.leafsize).sparse_distance_matrix(
+                self._sym_tree, np.sqrt(c2), output_type="ndarray")
+            return res["i"].astype(np.intp), res["j"].astype(np.intp)
+        pts = np.zeros((len(eq), 3))
+        pts[:, :2] = eq[:, :2] * self.sigma_p
+        i, k = self._sym_grid.candidates(pts)
+        diff = np.take(self._sym_emb_s, k, axis=0)
+        diff -= np.take(eq, i, axis=0)
+        diff *= diff
+        keep = diff.sum(axis=1) <= c2
+        return i[keep], k[keep]
+
     def _symmetric(self, Xq, method):
         n, M = len(Xq), len(self)
+        self.build_index()
         rho_q, z_q, Rc_q = _sym.reduce_poses(Xq, self._R_MA)
-        if method == "dense":
-            # Every pair, whole circle: exact up to quadrature.
-            i = np.repeat(np.arange(n), M)
-            j = np.tile(np.arange(M), n)
-            budget = None
+        Fq = _sym.features(rho_q, z_q, Rc_q, self.sigma_p)
+        Fq[1] -= self._sym_z0
+        # Truncation: pairs whose best rotated copy has N < exp(-cutoff^2 / 2) are skipped.
+        floor = None if method == "dense" else -0.5 * self.cutoff_sigmas ** 2
+        acc = _sym.PairIntegrals(self.kappa)
+        ii, kk = [], []
+        if method == "dense" or self._sym_mode() == "block":
+            # The six pair coefficients of a block of queries against every known grasp are
+            # six small matrix products; the exact supremum test then selects the pairs.
+            Qf = _sym.bilinear_features(Fq, self.kappa, "query")
+            rows = max(1, _SYM_MATMUL_PAIRS // M)
+            for s in range(0, n, rows):
+                nq = min(n, s + rows) - s
+                terms = [(Q[s:s + nq] @ K.T).ravel() for Q, K in zip(Qf, self._sym_bilinear)]
+                for b in range(0, nq * M, _SYM_BLOCK_PAIRS):
+                    sl = slice(b, b + _SYM_BLOCK_PAIRS)
+                    sel = acc.add(*(t[sl] for t in terms), floor=floor)
+                    flat = b + (np.arange(len(terms[0][sl])) if sel is None else sel)
+                    qi, ki = np.divmod(flat, M)
+                    qi += s
+                    ii.append(qi)
+                    kk.append(ki)
         else:
-            self.build_index()
-            emb = _sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa)
-            pairs = cKDTree(emb, leafsize=self.leafsize).sparse_distance_matrix(
-                self._tree, self.cutoff_sigmas, output_type="ndarray")
-            i = pairs["i"].astype(np.intp)
-            j = pairs["j"].astype(np.intp)
-            budget = self.cutoff_sigmas ** 2 - pairs["v"] ** 2
-        integral, log_sup = _sym.pair_integrals(rho_q, z_q, Rc_q, self._rho, self._z, self._Rc,
-                                                i, j, budget, self.sigma_p, self.kappa)
-        return _combine_terms(i, j, integral, np.exp(log_sup), self.c_known, n)
+            eq = _sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa)
+            i, k = self._sym_candidates(eq)
+            for s in range(0, len(i), _SYM_BLOCK_PAIRS):
+                ib, kb = i[s:s + _SYM_BLOCK_PAIRS], k[s:s + _SYM_BLOCK_PAIRS]
+                terms = _sym.pair_terms(np.take(Fq, ib, axis=1),
+                                        np.take(self._sym_feat_s, kb, axis=1), self.kappa)
+                sel = acc.add(*terms, floor=floor)
+                ii.append(ib if sel is None else ib[sel])
+                kk.append(kb if sel is None else kb[sel])
+        integral, log_sup = acc.solve()
+        self.last_pairs += len(integral)
+        i = np.concatenate(ii) if ii else np.zeros(0, np.intp)
+        k = np.concatenate(kk) if kk else np.zeros(0, np.intp)
+        return _combine_terms(i, k, integral, np.exp(log_sup), self._sym_c_s, n,
+                              tie_order=self._sym_order)
 
 
 def regress(X_query, X_known, c_known=None, sigma_p: float = 0.01, kappa: float = 10.0,
             symmetry_axis=None, method: str = "truncated", cutoff_sigmas: float = 4.0,
-            index: str = "auto") -> np.ndarray:
+            index: str = "auto", max_neighbors: int | None = None) -> np.ndarray:
     """Regressed confidence C(s|g, r) of query grasps from known grasps (Eq. 2-3).
 
     Parameters
@@ -342,6 +519,8 @@ def regress(X_query, X_known, c_known=None, sigma_p: float = 0.01, kappa: float 
         ignored (and closer ones whose kernel is provably below exp(-cutoff_sigmas^2 / 2)).
     index : {"auto", "grid", "kdtree"}
         Spatial index of the sparse path (speed only; same result).
+    max_neighbors : int, optional
+        Optional cap of the truncated path, see :class:`GraspRegressor`.
 
     Returns
     -------
@@ -354,5 +533,6 @@ def regress(X_query, X_known, c_known=None, sigma_p: float = 0.01, kappa: float 
     grasps, build a :class:`GraspRegressor` once.
     """
     reg = GraspRegressor(X_known, c_known, sigma_p=sigma_p, kappa=kappa,
-                         symmetry_axis=symmetry_axis, cutoff_sigmas=cutoff_sigmas, index=index)
+                         symmetry_axis=symmetry_axis, cutoff_sigmas=cutoff_sigmas, index=index,
+                         max_neighbors=max_neighbors)
     return reg(X_query, method=method)

@@ -22,21 +22,58 @@ copy tends to the supremum over delta. Hence, with I(g, h) = integral_{-pi}^{pi}
 which is what a regression against a dense copy of the known set converges to, and which is
 unchanged when the query is rotated about the axis (its reduced coordinates do not change).
 
-The integral is a midpoint rule over the window of delta where the kernel can exceed the
-cutoff, with spacing at most half the kernel's angular width sigma_p / sqrt(rho_g rho_h) (and
-at most pi / 16 for the orientation factor); the midpoint rule is spectrally accurate for a
-smooth periodic or Gaussian-like integrand. The supremum starts at the best node and takes a
-few safeguarded Newton steps on the analytic log-kernel.
+Closed forms
+------------
+With g = kappa / 4, the x columns giving (A1, B1, C1) and the summed y and z columns
+(A2, B2, C2), and rr = rho_g rho_h / sigma_p^2:
+
+    log N(delta) = k0 + a cos delta + b sin delta + g |w(delta)|,   w = A2 + B2 cos + C2 sin
+    k0 = -(drho^2 + dz^2) / (2 sigma_p^2) - rr + g (1 + A1) - kappa,  a = rr + g B1,  b = g C1
+
+Because |w| = max(w, -w), N = max(N+, N-) with the two *branches*
+
+    log N+-(delta) = K+- + R+- cos(delta - mu+-),   K+- = k0 +- g A2,
+    R+- = |(a +- g B2, b +- g C2)|,                  mu+- = atan2(b +- g C2, a +- g B2)
+
+so the supremum is exact and free: ``log sup N = max(K+ + R+, K- + R-)``; and each branch
+integrates over the whole circle to the Bessel function 2 pi e^K I0(R). The branches meet
+where w = 0: at most two kinks, bounding a *short arc* S (at most a half circle) on which one
+branch (b) is the larger and its complement on which the other (a) is. Hence, exactly,
+
+    I = 2 pi e^{K_a} I0(R_a) + integral over S of (N_b - N_a) d delta,
+
+with 0 <= first term <= I (no cancellation). The remaining integrand is smooth on S and
+vanishes at its ends; it is integrated by Gauss-Legendre in u = tan((delta - m) / 2) (no
+trigonometric function per node), on S clipped to where either branch can exceed
+exp(-_CLIP_LOG) times its peak, with a node count chosen per pair from an a-priori error model
+(calibrated so that the relative error of I stays below ~1e-9; the tests check 1e-7 against
+brute-force quadrature). Pairs are grouped by node count so each group is one vectorised
+(pairs x nodes) evaluation.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import i0e
 
-#: Upper bound on the number of elements of one (pairs x nodes) work array.
-_CHUNK_ELEMENTS = 1 << 21
-#: Largest node spacing in delta (radians): resolves the orientation factor (26 deg bandwidth).
-_MAX_NODE_SPACING = np.pi / 16
+#: Pairs processed per vectorised block: small enough for the work arrays to stay in cache.
+_PAIR_BLOCK = 4096
+#: Branch values below exp(-_CLIP_LOG) times the branch's peak are dropped from the arc
+#: correction (relative error < 1e-10 * sqrt(R) of the integral).
+_CLIP_LOG = 23.0
+#: Gauss-Legendre node counts of the arc correction, and the largest a-priori difficulty
+#: (:func:`_node_demand`) each count is used for. Calibrated (with a 5 % margin) so that the
+#: relative error of every pair integral stayed below 1e-8 on 50,000 pairs from can-, bowl-
+#: and random-like known sets with kappa = 3, 10 and 20 (the tests check 1e-7 against
+#: brute-force quadrature).
+_GL_Z_TOL = 1e-9
+_GL_COUNTS = np.array([4, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64, 96])
+_GL_DEMAND = 0.95 * np.array([0.224, 0.369, 0.684, 1.026, 3.107, 6.822, 10.629, 14.363,
+                              22.351, 35.0, 50.0, np.inf])
+#: Positive halves of the Gauss-Legendre rules, built on first use.
+_GL_RULES: dict = {}
+#: Elements of one (pairs x nodes) work array of the arc correction.
+_NODE_BLOCK = 1 << 14
 
 
 def axis_frame(axis) -> np.ndarray:
@@ -103,109 +140,377 @@ def index_embedding(rho, z, R_c, sigma_p: float, kappa: float) -> np.ndarray:
                             a * x[:, 2]])
 
 
-def _coeffs(Rg: np.ndarray, Rh: np.ndarray) -> np.ndarray:
-    """(P, 6) coefficients (A, B, C) of the x-column term then of the summed y, z terms."""
-    out = np.empty((len(Rg), 6))
-    for k, cols in enumerate(((0,), (1, 2))):
-        u = Rg[:, :, cols]
-        v = Rh[:, :, cols]
-        out[:, 3 * k] = (u[:, 2] * v[:, 2]).sum(-1)
-        out[:, 3 * k + 1] = (u[:, 0] * v[:, 0] + u[:, 1] * v[:, 1]).sum(-1)
-        out[:, 3 * k + 2] = (u[:, 1] * v[:, 0] - u[:, 0] * v[:, 1]).sum(-1)
+def features(rho, z, R_c, sigma_p: float) -> np.ndarray:
+    """Struct-of-arrays rows (11, N): rho / sigma_p, z / sigma_p, then R_c column by column."""
+    out = np.empty((11, len(rho)))
+    out[0] = rho / sigma_p
+    out[1] = z / sigma_p
+    out[2:] = R_c.transpose(2, 1, 0).reshape(9, -1)  # rows: x0 x1 x2 y0 y1 y2 z0 z1 z2
     return out
 
 
-def _log_kernel(delta, base, rr, co, kappa):
-    """log N at angles delta (P, Q); base = (drho^2 + dz^2)/sigma^2, rr = rho_g rho_h/sigma^2."""
-    c, s = np.cos(delta), np.sin(delta)
-    b = base[:, None]
-    r = rr[:, None]
-    xx = co[:, 0, None] + co[:, 1, None] * c + co[:, 2, None] * s
-    w = co[:, 3, None] + co[:, 4, None] * c + co[:, 5, None] * s
-    overlap = np.clip((1.0 + xx + np.abs(w)) * 0.25, 0.0, 1.0)
-    return -0.5 * (b + 2.0 * r * (1.0 - c)) + kappa * (overlap - 1.0)
-
-
-def _refine_sup(delta, logn, base, rr, co, kappa, step_max, iterations=4):
-    """Safeguarded Newton ascent on log N(delta) from the best node; returns the best log N."""
-    d = delta.copy()
-    best = logn.copy()
-    for _ in range(iterations):
-        c, s = np.cos(d), np.sin(d)
-        w = co[:, 3] + co[:, 4] * c + co[:, 5] * s
-        sg = np.where(w < 0, -1.0, 1.0)  # branch of |w| at the current point
-        g1 = -rr * s + 0.25 * kappa * (-co[:, 1] * s + co[:, 2] * c
-                                       + sg * (-co[:, 4] * s + co[:, 5] * c))
-        g2 = -rr * c + 0.25 * kappa * (-co[:, 1] * c - co[:, 2] * s
-                                       + sg * (-co[:, 4] * c - co[:, 5] * s))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            step = np.where(g2 < 0, -g1 / g2, np.sign(g1) * step_max)
-        step = np.clip(np.nan_to_num(step), -step_max, step_max)
-        trial = d + step
-        lt = _log_kernel(trial[:, None], base, rr, co, kappa)[:, 0]
-        better = lt > best
-        d = np.where(better, trial, d)
-        best = np.where(better, lt, best)
-    return best
-
-
-def pair_integrals(rho_g, z_g, Rc_g, rho_h, z_h, Rc_h, i, j, budget, sigma_p, kappa):
-    """Kernel integral over rotations and its supremum for query/known pairs (i, j).
+def pair_terms(Fg: np.ndarray, Fh: np.ndarray, kappa: float):
+    """Branch parameters of gathered pairs.
 
     Parameters
     ----------
-    rho_g, z_g, Rc_g : reduced query coordinates, shapes (N,), (N,), (N, 3, 3)
-    rho_h, z_h, Rc_h : reduced known coordinates, shapes (M,), (M,), (M, 3, 3)
-    i, j : ndarray (P,)
-        Query and known index of each pair.
-    budget : ndarray (P,) or None
-        Remaining squared-distance budget (in sigma_p units) for the angular term: the window
-        of delta is where 2 rho_g rho_h (1 - cos delta) / sigma_p^2 <= budget. None means the
-        whole circle (exact, used by the dense path).
+    Fg, Fh : ndarray (11, P)
+        :func:`features` of the query and of the known grasp of each pair.
+
+    Returns
+    -------
+    k0, a, b, A2, B2, C2 : ndarray (P,)
+        ``log N(delta) = k0 + a cos delta + b sin delta + (kappa / 4) |A2 + B2 cos + C2 sin|``.
+    """
+    g = 0.25 * kappa
+    A1 = Fg[4] * Fh[4]
+    B1 = Fg[2] * Fh[2]
+    B1 += Fg[3] * Fh[3]
+    C1 = Fg[3] * Fh[2]
+    C1 -= Fg[2] * Fh[3]
+    A2 = Fg[7] * Fh[7]
+    A2 += Fg[10] * Fh[10]
+    B2 = Fg[5] * Fh[5]
+    B2 += Fg[6] * Fh[6]
+    B2 += Fg[8] * Fh[8]
+    B2 += Fg[9] * Fh[9]
+    C2 = Fg[6] * Fh[5]
+    C2 -= Fg[5] * Fh[6]
+    C2 += Fg[9] * Fh[8]
+    C2 -= Fg[8] * Fh[9]
+    rr = Fg[0] * Fh[0]
+    d = Fg[0] - Fh[0]
+    d *= d
+    dz = Fg[1] - Fh[1]
+    dz *= dz
+    d += dz
+    d *= -0.5
+    # k0 = g (1 + A1) - kappa - rr - (drho^2 + dz^2) / 2
+    A1 *= g
+    A1 += g - kappa
+    A1 -= rr
+    A1 += d
+    B1 *= g
+    B1 += rr
+    C1 *= g
+    return A1, B1, C1, A2, B2, C2
+
+
+def bilinear_features(F: np.ndarray, kappa: float, side: str):
+    """Per-grasp factors of the six pair coefficients, which are bilinear in the two grasps.
+
+    For queries (``side="query"``) and known grasps (``side="known"``) with features
+    :func:`features` F, ``coefficient_c = Q_c @ K_c.T`` for c in (k0, a, b, A2, B2, C2), so a
+    block of queries against a whole known set is six small matrix products. (The rr terms of
+    k0 cancel: -rr - (drho^2 + dz^2) / 2 = z_g z_h - |p_g|^2 / 2 - |p_h|^2 / 2 in sigma units.)
+    """
+    g = 0.25 * kappa
+    rho, z = F[0], F[1]
+    half_sq = 0.5 * (rho * rho + z * z)
+    one = np.ones_like(rho)
+    if side == "query":
+        cols = ([g * F[4], z, (g - kappa) - half_sq, one],
+                [rho, g * F[2], g * F[3]],
+                [g * F[3], -g * F[2]],
+                [F[7], F[10]],
+                [F[5], F[6], F[8], F[9]],
+                [F[6], -F[5], F[9], -F[8]])
+    elif side == "known":
+        cols = ([F[4], z, one, -half_sq],
+                [rho, F[2], F[3]],
+                [F[2], F[3]],
+                [F[7], F[10]],
+                [F[5], F[6], F[8], F[9]],
+                [F[5], F[6], F[8], F[9]])
+    else:
+        raise ValueError(side)
+    return [np.ascontiguousarray(np.stack(c, axis=1)) for c in cols]
+
+
+def _branches(k0, a, b, A2, B2, C2, kappa):
+    """The two branches: a (constant k0 + g|A2|) and b (k0 - g|A2|, the larger one on S)."""
+    g = 0.25 * kappa
+    # With sgn = +1 for A2 < 0 (S is where w > 0) and -1 otherwise, branch b is log N with
+    # |w| -> sgn * w, so its cosine and sine coefficients are a + sgn g B2 and b + sgn g C2.
+    sgn = np.where(A2 < 0, g, -g)
+    sB = sgn * B2
+    sC = sgn * C2
+    gA = np.abs(A2)
+    gA *= g
+    Ka = k0 + gA
+    Kb = k0 - gA
+    ab_, bb_ = a + sB, b + sC
+    aa_, ba_ = a - sB, b - sC
+    Ra = np.hypot(aa_, ba_)
+    Rb = np.hypot(ab_, bb_)
+    return sgn, Ka, Kb, aa_, ba_, ab_, bb_, Ra, Rb
+
+
+def log_sup(k0, a, b, A2, B2, C2, kappa: float) -> np.ndarray:
+    """log sup_delta N(g, R(delta) h): the larger of the two branch maxima, exactly."""
+    _, Ka, Kb, _, _, _, _, Ra, Rb = _branches(k0, a, b, A2, B2, C2, kappa)
+    return np.maximum(Ka + Ra, Kb + Rb)
+
+
+def pair_integrals(k0, a, b, A2, B2, C2, kappa: float, nodes: int | None = None):
+    """Integral of N(g, R(delta) h) over delta in [-pi, pi] and log of its supremum.
+
+    Parameters are those returned by :func:`pair_terms` (shape (P,) each). ``nodes`` forces
+    the (even) Gauss-Legendre node count of the arc correction (a convergence reference).
 
     Returns
     -------
     integral : ndarray (P,)
-        integral of N(g, R(delta) h) d delta over the window (radians).
     log_sup : ndarray (P,)
-        log of sup_delta N(g, R(delta) h).
     """
-    P = len(i)
-    integral = np.zeros(P)
-    log_sup = np.full(P, -np.inf)
-    if P == 0:
-        return integral, log_sup
-    inv_s2 = 1.0 / (sigma_p * sigma_p)
-    base = ((rho_g[i] - rho_h[j]) ** 2 + (z_g[i] - z_h[j]) ** 2) * inv_s2
-    rr = rho_g[i] * rho_h[j] * inv_s2
-    if budget is None:
-        W = np.full(P, np.pi)
+    acc = PairIntegrals(kappa)
+    for s in range(0, len(k0), _PAIR_BLOCK):
+        sl = slice(s, s + _PAIR_BLOCK)
+        acc.add(k0[sl], a[sl], b[sl], A2[sl], B2[sl], C2[sl])
+    return acc.solve(nodes)
+
+
+class PairIntegrals:
+    """Accumulates pairs block by block (:meth:`add`), then integrates every short-arc
+    correction at once, grouped by node count (:meth:`solve`)."""
+
+    def __init__(self, kappa: float):
+        self.kappa = float(kappa)
+        self.n = 0
+        self.base, self.lsup, self.arc_pos, self.arc_par = [], [], [], []
+
+    def add(self, k0, a, b, A2, B2, C2, floor: float | None = None):
+        """Add pairs; with ``floor``, only those with ``log sup N >= floor``.
+
+        Returns the positions (within this call's arrays) of the pairs added (None when no
+        ``floor`` is given: all of them).
+        """
+        g = 0.25 * self.kappa
+        sel = None
+        if floor is not None:
+            # Cheap pre-test: log sup N <= k0 + |a| + |b| + g (|A2| + |B2| + |C2|).
+            ub = np.abs(A2)
+            ub += np.abs(B2)
+            ub += np.abs(C2)
+            ub *= g
+            ub += k0
+            ub += np.abs(a)
+            ub += np.abs(b)
+            sel = np.flatnonzero(ub >= floor)
+            k0, a, b, A2, B2, C2 = (x[sel] for x in (k0, a, b, A2, B2, C2))
+        # Branch b (constant Kb = k0 - g|A2|, the larger one on S) has cosine and sine
+        # coefficients (a, b) + s (B2, C2) with s = +g for A2 < 0 (S is where w > 0), else -g;
+        # branch a (Ka = k0 + g|A2|) has (a, b) - s (B2, C2).
+        sgn = np.where(A2 < 0, g, -g)
+        sB = sgn * B2
+        sC = sgn * C2
+        ab_, bb_ = a + sB, b + sC
+        aa_ = a - sB
+        ba_ = b - sC
+        Ra = np.hypot(aa_, ba_)
+        Rb = np.hypot(ab_, bb_)
+        gA = np.abs(A2)
+        gA *= g
+        top_a = k0 + gA
+        top_a += Ra  # max of branch a
+        top_b = k0 - gA
+        top_b += Rb  # max of branch b
+        lsup = np.maximum(top_a, top_b)
+        if floor is not None:
+            keep = np.flatnonzero(lsup >= floor)
+            if len(keep) < len(lsup):
+                sel = sel[keep]
+                A2, B2, C2, sgn, aa_, ba_, ab_, bb_, Ra, Rb, top_a, top_b, lsup = (
+                    x[keep] for x in (A2, B2, C2, sgn, aa_, ba_, ab_, bb_, Ra, Rb, top_a,
+                                      top_b, lsup))
+        if len(lsup) == 0:
+            return sel
+        offset = self.n
+        self.n += len(lsup)
+        base = np.exp(top_a)
+        base *= i0e(Ra)
+        base *= 2.0 * np.pi
+        self.base.append(base)
+        self.lsup.append(lsup)
+        absA = np.abs(A2)
+        rw = np.hypot(B2, C2)
+        kink = absA < rw
+        idx = None
+        if not kink.all():
+            idx = np.flatnonzero(kink)
+            if len(idx) == 0:
+                return sel
+            absA, rw, sgn, B2, C2, aa_, ba_, ab_, bb_, Ra, Rb, top_a, top_b, base = (
+                x[idx] for x in (absA, rw, sgn, B2, C2, aa_, ba_, ab_, bb_, Ra, Rb, top_a,
+                                 top_b, base))
+        # S is centred on m with (cos m, sin m) = sign(s) (B2, C2) / |(B2, C2)| and has
+        # half-width h with cos h = |A2| / |(B2, C2)|, so tan(h / 2) = sqrt((rw - |A2|) /
+        # (rw + |A2|)).
+        inv = np.sign(sgn)
+        inv /= rw
+        cm = B2 * inv
+        sm = C2 * inv
+        t = rw - absA
+        t /= rw + absA
+        np.sqrt(t, out=t)
+        # Branch coefficients relative to m: log N = K + P cos(delta - m) + Q sin(delta - m).
+        # The branches differ by 2 g |w|, which is even about m, so Qa = Qb (unclipped).
+        Pa = aa_ * cm
+        Pa += ba_ * sm
+        Pb = ab_ * cm
+        Pb += bb_ * sm
+        Qb = bb_ * cm
+        Qb -= ab_ * sm
+        Qa = Qb
+        clip = np.flatnonzero(np.minimum(Ra, Rb) >= _CLIP_LOG)
+        cos_h = None
+        if len(clip):
+            # Clip S to the branches' windows |delta - mu| <= W, R (1 - cos W) = _CLIP_LOG,
+            # when both are at most a quarter turn wide (each then meets S in one interval).
+            Qa = Qb.copy()
+            cos_h = absA / rw
+            half = np.arccos(np.minimum(cos_h[clip], 1.0))
+            lo, hi = np.full(len(clip), np.inf), np.full(len(clip), -np.inf)
+            for Pc, Qc, Rc in ((Pa[clip], Qa[clip], Ra[clip]), (Pb[clip], Qb[clip], Rb[clip])):
+                d = np.arctan2(Qc, Pc)  # the branch's peak, relative to m
+                W = np.arccos(1.0 - _CLIP_LOG / Rc)
+                lb, ub_ = np.maximum(-half, d - W), np.minimum(half, d + W)
+                ok = lb < ub_
+                lo = np.where(ok, np.minimum(lo, lb), lo)
+                hi = np.where(ok, np.maximum(hi, ub_), hi)
+            empty = ~(lo < hi)
+            lo[empty] = hi[empty] = 0.0
+            off = 0.5 * (lo + hi)  # re-centre on the clipped interval
+            co, so = np.cos(off), np.sin(off)
+            for Pv, Qv in ((Pa, Qa), (Pb, Qb)):
+                p_, q_ = Pv[clip], Qv[clip]
+                Pv[clip] = p_ * co + q_ * so
+                Qv[clip] = q_ * co - p_ * so
+            t[clip] = np.tan(0.25 * (hi - lo))
+            cos_h[clip] = np.cos(0.5 * (hi - lo))
+        demand = _node_demand(t, cos_h, np.log(base), top_b - Rb, Pb, Qb, Rb)
+        clipped = np.zeros(len(t), bool)
+        clipped[clip] = True
+        pos = np.arange(offset, offset + len(kink)) if idx is None else offset + idx
+        ca = top_a - Ra
+        ca -= Pa
+        cb = top_b - Rb
+        cb -= Pb
+        self.arc_pos.append(pos)
+        self.arc_par.append((t, ca, Pa, Qa, cb, Pb, Qb, demand, clipped))
+        return sel
+
+    def solve(self, nodes: int | None = None):
+        """Returns (integral, log_sup) of every pair added, in order."""
+        integral = np.concatenate(self.base) if self.base else np.zeros(0)
+        lsup = np.concatenate(self.lsup) if self.lsup else np.zeros(0)
+        if not self.arc_pos:
+            return integral, lsup
+        pos = np.concatenate(self.arc_pos)
+        t, ca, pa, qa, cb, pb, qb, demand, clipped = (
+            np.concatenate([p[c] for p in self.arc_par]) for c in range(9))
+        if nodes is None:
+            level = np.zeros(len(t), np.intp)
+            for thr in _GL_DEMAND[:-1]:
+                level += demand > thr  # the smallest count whose demand limit exceeds it
+            level[~(demand > 0)] = -1  # negligible correction
+        else:
+            level = np.zeros(len(t), np.intp)
+        level[~(t > 0)] = -1  # empty interval
+        level[clipped & (level >= 0)] += len(_GL_COUNTS)  # clipped arcs: the general loop
+        corr = np.zeros(len(t))
+        n_levels = 2 * len(_GL_COUNTS)
+        counts = np.bincount(level + 1, minlength=n_levels + 1)
+        for L in np.flatnonzero(counts[1:]):
+            group = np.flatnonzero(level == L)
+            general = L >= len(_GL_COUNTS)
+            q = int(nodes) if nodes is not None else int(_GL_COUNTS[L % len(_GL_COUNTS)])
+            if q not in _GL_RULES:
+                _GL_RULES[q] = _half_rule(q)
+            xk, wk = _GL_RULES[q]  # positive half of the symmetric rule
+            step = max(1, _NODE_BLOCK // len(xk))
+            for b0 in range(0, len(group), step):
+                sel = group[b0:b0 + step]
+                corr[sel] = _arc_sum(t[sel], xk, wk, ca[sel], pa[sel], qa[sel], cb[sel],
+                                     pb[sel], qb[sel], general)
+        np.maximum(corr, 0.0, out=corr)
+        integral[pos] += corr
+        return integral, lsup
+
+
+def _half_rule(n: int):
+    """Positive nodes and weights of the n-point (even n) Gauss-Legendre rule."""
+    if n % 2:
+        raise ValueError("the arc correction uses even Gauss-Legendre rules")
+    x, w = np.polynomial.legendre.leggauss(n)
+    return x[n // 2:].copy(), w[n // 2:].copy()
+
+
+def _arc_sum(t, xk, wk, ca, pa, qa, cb, pb, qb, general):
+    """Gauss-Legendre sum of (N_b - N_a) d delta over [-t, t] in u = tan((delta - m') / 2),
+    using the node pairs +-u: log N = (K - P) + P r2 +- Q ru, r2 = 2 / (1 + u^2), ru = r2 u.
+
+    Work arrays are (nodes / 2, pairs): the inner loops run over the pairs, contiguously.
+    """
+    u = xk[:, None] * t  # (n / 2, p)
+    r2 = u * u
+    r2 += 1.0
+    np.divide(2.0, r2, out=r2)  # 1 + cos(delta - m') = d delta / du
+    ru = r2 * u  # sin(delta - m')
+    Lb = r2 * pb
+    Lb += cb
+    qr = ru * qb
+    e1 = Lb + qr
+    Lb -= qr
+    np.exp(e1, out=e1)
+    np.exp(Lb, out=Lb)
+    e1 += Lb  # N_b(+u) + N_b(-u)
+    if not general:
+        # Unclipped arc: Qa = Qb, so N_a(+-u) = N_b(+-u) exp(-Delta(u)) with Delta even in u.
+        F = r2 * (pa - pb)
+        F += ca - cb
+        np.exp(F, out=F)
+        np.subtract(1.0, F, out=F)
+        e1 *= F
     else:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cosw = 1.0 - np.maximum(budget, 0.0) / (2.0 * rr)
-        W = np.where(cosw <= -1.0, np.pi, np.arccos(np.clip(cosw, -1.0, 1.0)))
-        W = np.nan_to_num(W, nan=np.pi)  # rr == 0: the position term does not depend on delta
+        La = r2 * pa
+        La += ca
+        np.multiply(ru, qa, out=qr)
+        f1 = La + qr
+        La -= qr
+        np.exp(f1, out=f1)
+        np.exp(La, out=La)
+        e1 -= f1
+        e1 -= La
+    e1 *= r2
+    out = wk @ e1
+    out *= t
+    return out
+
+
+def _node_demand(t, cos_h, log_base, Kb, Pb, Qb, Rb):
+    """A-priori difficulty of the short-arc correction (input of the node-count table).
+
+    sqrt(R_b) tan(h / 2) (width of branch b's bump against the interval, in the integration
+    variable) times sqrt(z), z = log(max of branch b on S x arc length / (_GL_Z_TOL x base
+    term)): how many orders of magnitude of the bump matter. ``cos_h`` may be None (then
+    derived from t).
+    """
+    t2 = t * t
+    t2 += 1.0
+    if cos_h is None:
+        cos_h = 2.0 / t2 - 1.0
+    sin_h = 2.0 * t / t2
+    # max over |s| <= h of P cos s + Q sin s: R if the peak is inside, else the nearer end.
+    top = Pb * cos_h
+    top += np.abs(Qb) * sin_h
+    np.copyto(top, Rb, where=Pb >= Rb * cos_h)
+    top += Kb
+    top -= log_base
     with np.errstate(divide="ignore"):
-        spacing = np.minimum(0.5 / np.sqrt(rr), _MAX_NODE_SPACING)
-    Q = np.maximum(np.ceil(2.0 * W / spacing - 1e-9), 1).astype(np.int64)
-    # Pairs are grouped by node count so each group is one vectorised (pairs x Q) evaluation.
-    order = np.argsort(Q, kind="stable")
-    Qs = Q[order]
-    starts = np.flatnonzero(np.r_[True, Qs[1:] != Qs[:-1]])
-    ends = np.r_[starts[1:], P]
-    for a, b in zip(starts, ends):
-        q = int(Qs[a])
-        t = (np.arange(q) + 0.5) * (2.0 / q) - 1.0
-        step_rows = max(1, _CHUNK_ELEMENTS // q)
-        for c0 in range(a, b, step_rows):
-            sel = order[c0:min(b, c0 + step_rows)]
-            co = _coeffs(Rc_g[i[sel]], Rc_h[j[sel]])
-            Wsel = W[sel]
-            delta = Wsel[:, None] * t[None, :]
-            logn = _log_kernel(delta, base[sel], rr[sel], co, kappa)
-            integral[sel] = np.exp(logn).sum(axis=1) * (2.0 * Wsel / q)
-            k = np.argmax(logn, axis=1)
-            rows = np.arange(len(sel))
-            log_sup[sel] = _refine_sup(delta[rows, k], logn[rows, k], base[sel], rr[sel], co,
-                                       kappa, step_max=2.0 * Wsel / q)
-    return integral, log_sup
+        top += np.log(4.0 / _GL_Z_TOL * t)  # 4 t >= the interval length 2h
+    np.maximum(top, 0.0, out=top)
+    top *= Rb
+    np.sqrt(top, out=top)
+    top *= t
+    return top
