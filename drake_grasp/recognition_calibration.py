@@ -382,24 +382,33 @@ def _nll(p: np.ndarray, correct: np.ndarray) -> float:
 
 
 def fit_logistic(scores: np.ndarray, correct: np.ndarray) -> dict:
-    """Maximum-likelihood capped logistic P = k / (1 + exp((s - s0) / w)) (scores in m)."""
+    """Maximum-likelihood capped logistic P = k / (1 + exp((s - s0) / w)) (scores in m).
+
+    Nelder-Mead over unconstrained parameters (k = sigmoid(a), s0 in millimetres, w = 10 um + exp(b)
+    mm) from a few starting midpoints: three parameters, no gradients or bounds to get wrong.
+    """
     from drake_grasp.recognition import RecognitionCalibration
 
-    def loss(theta):
-        k, s0, logw = theta
-        cal = RecognitionCalibration("logistic", {"k": k, "s0": s0, "w": math.exp(logw)})
-        return _nll(cal.probability(scores), correct)
+    s_mm = np.asarray(scores, float) * 1000.0
 
-    s_mid = float(np.median(scores))
+    def unpack(theta):
+        a, s0, b = theta
+        return {"k": 1.0 / (1.0 + math.exp(-a)), "s0": s0 / 1000.0, "w": (0.01 + math.exp(b)) / 1000.0}
+
+    def loss(theta):
+        if not np.all(np.abs(theta) < 50):
+            return np.inf
+        return _nll(RecognitionCalibration("logistic", unpack(theta)).probability(s_mm / 1000.0), correct)
+
+    k0 = min(max(float(np.mean(correct)), 0.05), 0.95)
     best = None
-    for s0 in (np.percentile(scores, 50), np.percentile(scores, 80), np.percentile(scores, 95)):
-        res = optimize.minimize(loss, [max(correct.mean(), 0.5), s0, math.log(0.0005)], method="L-BFGS-B",
-                                bounds=[(0.01, 1.0), (0.0, 0.05), (math.log(1e-5), math.log(0.02))])
+    for q in (50, 80, 95):
+        start = [math.log(k0 / (1 - k0)), float(np.percentile(s_mm, q)), math.log(0.5)]
+        res = optimize.minimize(loss, start, method="Nelder-Mead",
+                                options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 4000})
         if best is None or res.fun < best.fun:
             best = res
-    k, s0, logw = best.x
-    del s_mid
-    return {"k": float(k), "s0": float(s0), "w": float(math.exp(logw))}
+    return {k: float(v) for k, v in unpack(best.x).items()}
 
 
 def fit_two_gaussians(scores: np.ndarray, correct: np.ndarray) -> dict:
