@@ -10,8 +10,8 @@ The original executed 490 GraspIt!-planned grasps on the real PR2 and mapped Gra
   (compliant hydroelastic pads) and the coupled finger motor are taken verbatim from
   ``models/pr2/pr2_right_arm.sdf``; six PD-controlled joints (three prismatic, three revolute about the
   grasp frame) replace the arm. The hand starts at the pregrasp (10 cm back along -x_G), approaches,
-  closes with the grip-force limit, lifts 12 cm, moves 25 cm to the side and holds 1 s, like
-  :class:`drake_grasp.executive.GraspExecutive`; the outcome is judged like
+  closes with the grip-force limit, lifts 12 cm, moves 25 cm to the side and holds, like
+  :class:`drake_grasp.executive.GraspExecutive` (faster, at a 2 ms step: :data:`CALIBRATION_GRIPPER`); the outcome is judged like
   :mod:`drake_grasp.execution` (object's lowest point >= 5 cm above the table and both fingers on it).
   Execution is exact (no pose error): the execution errors are Eq. 4's business;
 * results are appended one JSON line per grasp to a work file, so an interrupted run resumes;
@@ -20,8 +20,8 @@ The original executed 490 GraspIt!-planned grasps on the real PR2 and mapped Gra
   fitted by maximum likelihood. ``models/calibration/grasps.json`` records the parameters, the raw data
   and how they were made; ``models/calibration/grasps.png`` is the plot.
 
-Until that file exists :data:`PROVISIONAL` is used: the same curve with ``a = 0.9, s = 0.04, k = 1.5``,
-chosen by hand so that the metric's typical good grasps (quality 0.05-0.1) map to 0.6-0.9 and
+Until that file exists :data:`PROVISIONAL` is used: the same curve with ``a = 0.95, s = 0.04, k = 1.5``,
+chosen by hand (the ceiling is the original curve's 0.95) so that the metric's typical good grasps (quality 0.05-0.1) map to 0.6-0.93 and
 marginal ones (< 0.02) below 0.3. It is a placeholder, not a measurement.
 """
 
@@ -77,7 +77,7 @@ class GraspCalibration:
 
 
 #: Hand-chosen placeholder until the physics calibration exists (see the module notes).
-PROVISIONAL = GraspCalibration(0.9, 0.04, 1.5, "provisional")
+PROVISIONAL = GraspCalibration(0.95, 0.04, 1.5, "provisional")
 
 
 def calibration_path() -> Path:
@@ -151,6 +151,11 @@ class FloatingGripperParams:
     hold: float = 1.0
     time_step: float = 0.001
 
+
+#: The calibration's gripper: the same motions, faster, at a 2 ms step (4-6x fewer wall seconds; on the
+#: grasps compared the outcome and the final lift height agreed with the 1 ms executive timing).
+CALIBRATION_GRIPPER = FloatingGripperParams(time_step=0.002, settle=0.2, approach=0.6, close=0.5, grip_settle=0.2,
+                                            lift=0.8, side=1.0, hold=0.5)
 
 _GRIPPER_LINKS = ("r_wrist_roll_link", "r_gripper_palm_link", "r_gripper_l_finger_link", "r_gripper_r_finger_link")
 _GRIPPER_JOINTS = ("r_gripper_palm_joint", "r_gripper_l_finger_joint", "r_gripper_r_finger_joint")
@@ -373,3 +378,288 @@ def simulate_grasp(model, X_OG, width: float, *, x: float = 0.65, y: float = 0.0
     reason = "" if success else ("dropped" if max_lift >= 0.02 else "missed")
     return {"success": success, "reason": reason, "lift_height": round(lift, 5), "max_lift_height": round(max_lift, 5),
             "held": bool(held), "wall_s": round(time.perf_counter() - start, 3)}
+
+
+# ---------------------------------------------------------------------------------------------------
+# The experiment
+
+
+def calibration_grasps(models: list[str] | None = None, n_grasps: int = 440, n_bins: int = 10,
+                       zero_fraction: float = 0.08, seed: int = 0) -> list[dict]:
+    """Database grasps of the training models to execute, stratified over the nominal quality.
+
+    The positive qualities of the pooled grasps are cut into ``n_bins`` quantile bins and the same
+    number of grasps is drawn from each (round robin over the models, so every model contributes);
+    ``zero_fraction`` of the grasps have quality 0 (rejected by the metric for anything but the table,
+    whose pregrasp would start the hand inside it).
+
+    Returns
+    -------
+    list of dict
+        ``id`` ("model:index"), ``model``, ``index`` (row in the model's database file), ``quality``,
+        ``robust_quality``, ``width``, ``X_OG`` (16 floats, row-major).
+    """
+    from drake_grasp.grasp_database import load_model_grasps
+    from drake_grasp.grasp_quality import GraspQualityEvaluator, TABLE
+    from drake_grasp.object_models import get_model, train_set
+
+    rng = np.random.default_rng(seed)
+    names = sorted(models) if models is not None else train_set()
+    pool = []
+    for name in names:
+        g = load_model_grasps(name)
+        for i in range(len(g)):
+            pool.append((name, i, float(g.quality[i]), float(g.robust_quality[i]), float(g.width[i]), g.X_OG[i]))
+    if not pool:
+        raise ValueError("no database grasps for the calibration models; build the database first")
+    q = np.array([p[2] for p in pool])
+    positive = np.flatnonzero(q > 0)
+    zero = np.flatnonzero(q <= 0)
+    if len(zero):  # no grasp whose pregrasp is in the table: the simulation would start in collision
+        keep = []
+        for name in sorted({pool[i][0] for i in zero}):
+            idx = [i for i in zero if pool[i][0] == name]
+            ev = GraspQualityEvaluator.from_model(get_model(name))
+            _, d = ev.evaluate(np.array([pool[i][5] for i in idx]), np.array([pool[i][4] for i in idx]),
+                               return_details=True)
+            keep += [i for i, r in zip(idx, d["reason"]) if r != TABLE]
+        zero = np.array(sorted(keep), dtype=int)
+    n_zero = min(len(zero), int(round(zero_fraction * n_grasps)))
+    n_pos = n_grasps - n_zero
+    edges = np.quantile(q[positive], np.linspace(0, 1, n_bins + 1))
+    which = np.clip(np.searchsorted(edges, q[positive], side="right") - 1, 0, n_bins - 1)
+    chosen = []
+    per_bin = [n_pos // n_bins + (1 if b < n_pos % n_bins else 0) for b in range(n_bins)]
+    for b in range(n_bins):
+        members = positive[which == b]
+        by_model: dict[str, list[int]] = {}
+        for i in rng.permutation(members):
+            by_model.setdefault(pool[i][0], []).append(int(i))
+        order = sorted(by_model)
+        rng.shuffle(order)
+        picked = []
+        while len(picked) < per_bin[b] and any(by_model[m] for m in order):
+            for m in order:
+                if by_model[m] and len(picked) < per_bin[b]:
+                    picked.append(by_model[m].pop())
+        chosen += picked
+    chosen += [int(i) for i in rng.choice(zero, n_zero, replace=False)] if n_zero else []
+    out = []
+    for i in sorted(chosen, key=lambda i: (pool[i][0], pool[i][1])):
+        name, idx, qual, rob, width, X = pool[i]
+        out.append({"id": f"{name}:{idx}", "model": name, "index": idx, "quality": qual, "robust_quality": rob,
+                    "width": width, "X_OG": [float(v) for v in np.asarray(X).reshape(-1)]})
+    return out
+
+
+def _execute(item: dict, params: FloatingGripperParams) -> dict:
+    """Run one calibration grasp (the unit of work of a dask worker)."""
+    X = np.asarray(item["X_OG"], float).reshape(4, 4)
+    try:
+        result = simulate_grasp(item["model"], X, item["width"], params=params)
+    except Exception as exc:  # a simulation failure is recorded, not fatal for the whole run
+        result = {"success": False, "reason": f"error: {type(exc).__name__}: {exc}", "lift_height": 0.0,
+                  "max_lift_height": 0.0, "held": False, "wall_s": 0.0}
+    return {"id": item["id"], "model": item["model"], "index": item["index"], "quality": item["quality"],
+            "robust_quality": item["robust_quality"], **result}
+
+
+def default_work_file(tag: str) -> Path:
+    path = paths.cache_dir() / "grasp_calibration"
+    path.mkdir(parents=True, exist_ok=True)
+    return path / f"{tag}.jsonl"
+
+
+def fit_curve(quality, success) -> GraspCalibration:
+    """Maximum-likelihood fit of ``P(q) = a (1 - exp(-(q / s)^k))`` to outcomes of grasps with q > 0."""
+    from scipy.optimize import minimize
+
+    q = np.asarray(quality, float)
+    y = np.asarray(success, float)
+    m = q > 0
+    q, y = q[m], y[m]
+
+    def nll(theta):
+        a = 1.0 / (1.0 + np.exp(-theta[0]))
+        s, k = np.exp(theta[1]), np.exp(theta[2])
+        p = np.clip(a * (1 - np.exp(-np.power(q / s, k))), 1e-9, 1 - 1e-9)
+        return -np.sum(y * np.log(p) + (1 - y) * np.log(1 - p))
+
+    best = None
+    for s0 in np.quantile(q, [0.1, 0.3, 0.6]):
+        for k0 in (0.7, 1.5, 3.0):
+            r = minimize(nll, [2.0, np.log(s0), np.log(k0)], method="Nelder-Mead",
+                         options={"xatol": 1e-6, "fatol": 1e-8, "maxiter": 4000})
+            if best is None or r.fun < best.fun:
+                best = r
+    a = 1.0 / (1.0 + np.exp(-best.x[0]))
+    return GraspCalibration(float(a), float(np.exp(best.x[1])), float(np.exp(best.x[2])), "fit")
+
+
+def binned(quality, success, n_bins: int = 10, n_boot: int = 2000, seed: int = 0) -> list[dict]:
+    """Success fraction per quality bin (q = 0 alone, then quantile bins of q > 0) with 95% bootstrap CIs."""
+    rng = np.random.default_rng(seed)
+    q = np.asarray(quality, float)
+    y = np.asarray(success, float)
+    rows = []
+    groups = [np.flatnonzero(q <= 0)]
+    pos = np.flatnonzero(q > 0)
+    if len(pos):
+        edges = np.quantile(q[pos], np.linspace(0, 1, n_bins + 1))
+        which = np.clip(np.searchsorted(edges, q[pos], side="right") - 1, 0, n_bins - 1)
+        groups += [pos[which == b] for b in range(n_bins)]
+    for g in groups:
+        if len(g) == 0:
+            continue
+        boot = rng.choice(y[g], (n_boot, len(g)), replace=True).mean(axis=1)
+        rows.append({"q_low": float(q[g].min()), "q_high": float(q[g].max()), "q_mean": float(q[g].mean()),
+                     "n": int(len(g)), "success_rate": float(y[g].mean()),
+                     "ci95": [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))]})
+    return rows
+
+
+def plot_calibration(result: dict, path: Path) -> None:
+    """Fig. 5-style plot: binned success rates with 95% bootstrap bars and the fitted curve."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bins = result["bins"]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    x = np.array([b["q_mean"] for b in bins])
+    r = np.array([b["success_rate"] for b in bins])
+    lo = np.array([b["ci95"][0] for b in bins])
+    hi = np.array([b["ci95"][1] for b in bins])
+    ax.errorbar(x, r, yerr=[r - lo, hi - r], fmt="o-", color="tab:blue", capsize=3,
+                label="simulated execution (95% bootstrap CI)")
+    p = result["parameters"]
+    cal = GraspCalibration(p["a"], p["s"], p["k"])
+    qq = np.linspace(0, max(x.max(), 1e-3) * 1.1, 300)
+    ax.plot(qq, cal.probability(qq), "k-", label=f"P = {p['a']:.2f} (1 - exp(-(q/{p['s']:.3f})^{p['k']:.2f}))")
+    ax.set_xlabel("grasp quality q (Ferrari-Canny epsilon with penalties)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"Grasp quality -> success ({result['n_grasps']} executions, {len(result['models'])} models)")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, *, workers: int = 1,
+                          scheduler: str | None = None, progress: bool = True, seed: int = 0,
+                          params: FloatingGripperParams = CALIBRATION_GRIPPER, n_bins: int = 10,
+                          work_file: Path | None = None, out_dir: Path | None = None, write: bool = True) -> dict:
+    """Execute database grasps of the training models in physics and fit quality -> success (Fig. 5).
+
+    Parameters
+    ----------
+    models : default :func:`~drake_grasp.object_models.train_set` (never the test set).
+    n_grasps : executions (the paper: 490).
+    workers : parallel simulations (a dask LocalCluster when > 1); ``scheduler`` uses an existing cluster.
+    work_file : JSON lines of finished executions; an interrupted run resumes from it. Default under the
+        cache directory, named after the grasp sample and the gripper parameters.
+    out_dir : where ``grasps.json`` and ``grasps.png`` go (default ``models/calibration``).
+    write : write the JSON and the plot.
+
+    Returns
+    -------
+    dict
+        What ``grasps.json`` holds: ``kind``, ``parameters`` {a, s, k}, ``bins``, ``raw``, ``method``, ...
+    """
+    from tqdm import tqdm
+
+    from drake_grasp.grasp_quality import QualityParams
+
+    items = calibration_grasps(models, n_grasps, n_bins, seed=seed)
+    tag = hashlib.sha256(json.dumps({"ids": [i["id"] for i in items], "params": dc.asdict(params),
+                                     "version": CALIBRATION_VERSION}, sort_keys=True).encode()).hexdigest()[:12]
+    work = Path(work_file) if work_file is not None else default_work_file(tag)
+    done = {}
+    if work.is_file():
+        for line in work.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                done[row["id"]] = row
+    todo = [i for i in items if i["id"] not in done]
+    bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="grasp calibration", unit="grasp",
+               disable=not progress)
+
+    def record(row: dict) -> None:
+        done[row["id"]] = row
+        with work.open("a") as f:
+            f.write(json.dumps(row, sort_keys=True) + "\n")
+        bar.update()
+
+    if todo and workers <= 1 and scheduler is None:
+        for item in todo:
+            record(_execute(item, params))
+    elif todo:
+        from dask.distributed import Client, LocalCluster, as_completed
+
+        cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None)
+        client = Client(scheduler or cluster)
+        try:
+            for future in as_completed([client.submit(_execute, i, params, pure=False) for i in todo]):
+                record(future.result())
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    bar.close()
+
+    raw = [done[i["id"]] for i in items]
+    q = np.array([r["quality"] for r in raw])
+    y = np.array([bool(r["success"]) for r in raw])
+    cal = fit_curve(q, y)
+    result = {
+        "kind": "a * (1 - exp(-(q / s)^k)) for q > 0, 0 for q <= 0",
+        "version": CALIBRATION_VERSION,
+        "parameters": {"a": cal.a, "s": cal.s, "k": cal.k},
+        "n_grasps": len(raw),
+        "success_rate": float(y.mean()),
+        "success_rate_q0": float(y[q <= 0].mean()) if (q <= 0).any() else None,
+        "models": sorted({r["model"] for r in raw}),
+        "bins": binned(q, y, n_bins, seed=seed),
+        "method": {
+            "grasps": "offline database grasps of the training models, stratified over the nominal quality "
+                      f"({n_bins} quantile bins of q > 0, plus grasps with q = 0), seed {seed}",
+            "execution": "free-floating PR2 gripper (palm, fingers, pads and finger motor from "
+                         "models/pr2/pr2_right_arm.sdf) on six PD joints; pregrasp 10 cm back, approach, close "
+                         "with the grip-force limit, lift 12 cm, move 25 cm to the side, hold; exact "
+                         "execution (perturbations are Eq. 4's part); timing and step in gripper_params",
+            "success": "object's lowest point >= 5 cm above the table and both fingers on it at the end",
+            "fit": "maximum likelihood over the grasps with q > 0 (Nelder-Mead, several starts)",
+            "bootstrap": "2000 resamples per bin, 2.5/97.5 percentiles",
+            "gripper_params": dc.asdict(params),
+            "quality_params_digest": QualityParams().digest(),
+        },
+        "raw": [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()} for r in raw],
+    }
+    if write:
+        out = Path(out_dir) if out_dir is not None else calibration_path().parent
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "grasps.json").write_text(json.dumps(result, sort_keys=True, indent=1) + "\n")
+        plot_calibration(result, out / "grasps.png")
+    return result
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Grasp quality -> success calibration (Fig. 5) in physics")
+    parser.add_argument("--grasps", type=int, default=440)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--scheduler", default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    result = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler,
+                                   seed=args.seed)
+    print(json.dumps({k: result[k] for k in ("parameters", "n_grasps", "success_rate", "success_rate_q0")}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

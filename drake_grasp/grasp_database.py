@@ -103,6 +103,27 @@ def _dump(obj) -> bytes:
     return (json.dumps(obj, sort_keys=True, indent=2) + "\n").encode()
 
 
+class _Lock:
+    """Exclusive lock on ``out/.lock`` around manifest updates, so concurrent builds into one folder
+    (e.g. two ``db build`` runs on different models) merge their entries instead of overwriting them."""
+
+    def __init__(self, out: Path):
+        self.path = out / ".lock"
+
+    def __enter__(self):
+        import fcntl
+
+        self.f = open(self.path, "a")
+        fcntl.flock(self.f, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+
+        fcntl.flock(self.f, fcntl.LOCK_UN)
+        self.f.close()
+
+
 # ---------------------------------------------------------------------------------------------------
 # One model (runs on a worker)
 
@@ -271,26 +292,28 @@ def build_database(models: Sequence[str] | None = None, workers: int | None = No
     relabel = [n for n in names if not force and status[n]["needs"] == "relabel"]
     skipped = [n for n in names if n not in todo and n not in relabel]
 
-    manifest = read_manifest(out)
-    entries = dict(manifest.get("models", {}))
-    timings = _read_json(out / TIMINGS)
+    def commit(updates: dict[str, dict], timing: dict[str, dict]) -> None:
+        """Merge entries into the manifest (and timings) on disk, under the folder's lock."""
+        with _Lock(out):
+            entries = dict(read_manifest(out).get("models", {}))
+            entries.update(updates)
+            timings = _read_json(out / TIMINGS)
+            timings.update(timing)
+            header = _manifest_header(params, calibration)
+            _atomic_write(out / MANIFEST, _dump({**header, "models": dict(sorted(entries.items()))}))
+            _atomic_write(out / TIMINGS, _dump(dict(sorted(timings.items()))))
 
-    def commit() -> None:
-        header = _manifest_header(params, calibration)
-        _atomic_write(out / MANIFEST, _dump({**header, "models": dict(sorted(entries.items()))}))
-        _atomic_write(out / TIMINGS, _dump(dict(sorted(timings.items()))))
-
-    for name in relabel:
-        entries[name] = _relabel(name, out, calibration, entries[name])
     if relabel:
-        commit()
+        entries = read_manifest(out).get("models", {})
+        commit({name: _relabel(name, out, calibration, entries[name]) for name in relabel}, {})
+
+    timings: dict[str, dict] = {}
 
     def accept(result: dict) -> None:
         name = result["model"]
         _atomic_write(out / result["entry"]["file"], result["npz"])
-        entries[name] = result["entry"]
         timings[name] = result["timing"]
-        commit()  # after every model, so an interrupted build resumes where it stopped
+        commit({name: result["entry"]}, {name: result["timing"]})  # after every model: resumable
 
     bar = tqdm(total=len(todo), desc="grasp database", unit="model", disable=not progress)
     if todo and workers == 0 and scheduler is None:
@@ -323,7 +346,7 @@ def build_database(models: Sequence[str] | None = None, workers: int | None = No
                 cluster.close()
     bar.close()
     if not todo and not relabel and not (out / MANIFEST).is_file():
-        commit()
+        commit({}, {})
     return {"built": todo, "relabelled": relabel, "skipped": skipped,
             "timings": {n: timings.get(n) for n in todo}, "out_dir": str(out)}
 
