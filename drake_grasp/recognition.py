@@ -589,8 +589,12 @@ def _levenberg_marquardt(
         cost_new = _dot(d_new, d_new)
         better = cost_new < cost
         iters[idx] += 1
-        th[better], cost[better] = trial[better], cost_new[better]
-        d[better], jx[better], jy[better], jyaw[better] = d_new[better], jx_new[better], jy_new[better], jyaw_new[better]
+        # Most steps are accepted: keep the new arrays and copy back only the rejected rows.
+        worse = ~better
+        if worse.any():
+            trial[worse], cost_new[worse] = th[worse], cost[worse]
+            d_new[worse], jx_new[worse], jy_new[worse], jyaw_new[worse] = d[worse], jx[worse], jy[worse], jyaw[worse]
+        th, cost, d, jx, jy, jyaw = trial, cost_new, d_new, jx_new, jy_new, jyaw_new
         lam = np.where(better, np.maximum(lam * 0.3, 1e-7), lam * 10.0)
         moved = np.hypot(step[:, 0], step[:, 1]) + 0.05 * np.abs(step[:, 2])
         # Done: an accepted step that barely moved while lightly damped (a heavily damped step is
