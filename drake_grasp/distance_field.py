@@ -12,14 +12,18 @@ models per cluster cheap. Each field is
   quantised to ``uint8`` (0.2 mm steps): 73 MB for the 87-model database instead of 290 MB as
   float32, well below the stereo noise and the cell size in precision.
 
-Distances are exact to the nearest triangle near the surface (where the score is decided) and come
-from a Euclidean distance transform further out (where only the pull towards the surface matters).
-Candidate triangles for the exact part are those of the surface samples (every 3 mm, as the original)
-and of the triangle centroids nearest to each cell.
+The surface is sampled every 3 mm (as the original) plus every triangle's centroid. Within 8 mm of
+the surface (where the score is decided) each cell gets the exact distance to the nearest of the
+candidate triangles of its nearest samples (mean error 0.06-0.18 mm against trimesh's exact
+point-mesh distance, at most ~1 mm right at the surface where trilinear interpolation rounds the
+kink of an unsigned distance). Further out the distance is to the sample found by scipy's Euclidean
+distance transform (its nearest occupied cell; ~0.3 mm too long on average, where only the pull
+towards the surface matters). Building takes ~0.3-2 s per model (~35 s for the database).
 
-Fields are cached under ``paths.cache_dir() / "distance_fields"`` in files named by the model, the
-SHA-256 of the mesh file and a hash of the field parameters, so a changed mesh or changed parameters
-build a new field, and an unchanged one loads in milliseconds.
+Fields are cached under ``paths.cache_dir() / "distance_fields"`` as ``.npy`` grids with ``.json``
+headers, named by the model, the SHA-256 of the mesh file and a hash of the field parameters, so a
+changed mesh or changed parameters build a new field (the stale one is deleted), and loading all 87
+takes ~0.2 s (memory-mapped, copied once into the bank).
 
 :class:`FieldBank` concatenates many fields into one flat array so a single vectorised trilinear
 lookup serves every (model, hypothesis, point) triple at once.
@@ -276,7 +280,7 @@ def load_field(path: Path, mmap: bool = False) -> DistanceField:
 
 def load_or_build_field(
     name: str, mesh_path: Path, params: DistanceFieldParams = DistanceFieldParams(), *,
-    cache: Path | None = None, mesh_loader=None, mmap: bool = False,
+    cache: Path | None = None, mesh_loader=None, mmap: bool = False, mesh_sha256: str | None = None,
 ) -> tuple[DistanceField, bool]:
     """The cached field of a mesh file, built and cached if missing or stale.
 
@@ -288,12 +292,13 @@ def load_or_build_field(
     cache : cache folder (default ``paths.cache_dir() / 'distance_fields'``).
     mesh_loader : callable returning the trimesh (default: ``trimesh.load(mesh_path)``).
     mmap : return a memory-mapped grid when the field is read from the cache.
+    mesh_sha256 : the mesh file's hash if already known (saves reading the file again).
 
     Returns
     -------
     (field, built): ``built`` is True when the field had to be computed.
     """
-    sha = mesh_file_sha256(mesh_path)
+    sha = mesh_sha256 or mesh_file_sha256(mesh_path)
     path = field_cache_path(name, sha, params, cache)
     if path.is_file() and path.with_suffix(".json").is_file():
         try:
@@ -339,8 +344,14 @@ class FieldBank:
 
     @classmethod
     def from_fields(cls, fields: Sequence[DistanceField]) -> "FieldBank":
+        """Pack fields (copied into one array; a single in-memory field is used in place)."""
         if not fields:
             raise ValueError("no distance fields to pack")
+        if len(fields) == 1 and isinstance(fields[0].grid, np.ndarray) and not isinstance(fields[0].grid, np.memmap) \
+                and fields[0].grid.flags.c_contiguous:
+            f = fields[0]
+            return cls((f.name,), f.grid.reshape(-1), np.zeros(1, np.int64), np.array([f.shape], np.int64),
+                       np.array([f.origin], float), float(f.cell_size), float(f.truncation))
         h, trunc = fields[0].cell_size, fields[0].truncation
         for f in fields:
             if f.cell_size != h or f.truncation != trunc:
@@ -565,7 +576,7 @@ def load_bank(
     models : name -> ObjectModel (anything with ``mesh_path`` and ``load_mesh()``).
     params : field parameters.
     cache : cache folder override.
-    progress : show a tqdm bar (useful when fields have to be built: ~0.5-2 s per model).
+    progress : show a tqdm bar when some fields have to be built (~0.3-2 s per model).
 
     Returns
     -------
@@ -577,10 +588,13 @@ def load_bank(
     if not names:
         raise ValueError("no models to load distance fields for")
     fields, built = [], []
-    for name in tqdm(names, desc="distance fields", disable=not progress):
+    # The bar is only worth showing when fields have to be built (loading takes a fraction of a second).
+    shas = {n: mesh_file_sha256(models[n].mesh_path) for n in names}
+    missing = [n for n in names if not field_cache_path(n, shas[n], params, cache).with_suffix(".json").is_file()]
+    for name in tqdm(names, desc="building distance fields", disable=not (progress and missing)):
         m = models[name]
         field, was_built = load_or_build_field(
-            name, m.mesh_path, params, cache=cache, mesh_loader=m.load_mesh, mmap=True
+            name, m.mesh_path, params, cache=cache, mesh_loader=m.load_mesh, mmap=True, mesh_sha256=shas[name]
         )
         fields.append(dc.replace(field, name=name))
         if was_built:
