@@ -804,7 +804,8 @@ def run_recognition_calibration(
     out_dir : where ``recognition.json`` and ``recognition.png`` go (default
         ``models/calibration``).
     work_dir : resumable intermediate results (default ``paths.cache_dir() /
-        'recognition_calibration'``); delete it (or change ``seed``) to start afresh.
+        'recognition_calibration'``), keyed by :func:`scene_key` and :func:`recognizer_key`; delete it
+        (or change ``seed``) to start afresh.
     n_bins, holdout_fraction, include_novel : analysis settings (:func:`analyse`).
     progress : tqdm progress.
     save_clouds : keep each cluster in ``work_dir`` so ``rerecognize`` can redo recognition without
@@ -826,22 +827,19 @@ def run_recognition_calibration(
     if clouds_per_object < 1:
         raise ValueError("clouds_per_object must be at least 1")
     work = Path(work_dir) if work_dir is not None else default_work_dir()
-    # Results depend on the recognizer: key them by its parameters and the database's meshes.
     database = default_database()
     params = RecognizerParams()
-    recognizer_key = hashlib.sha256(json.dumps(
-        [dc.asdict(params), _field_key(database)], sort_keys=True, default=str
-    ).encode()).hexdigest()[:12]
-    results_path = work / f"rows-seed{seed}-{recognizer_key}.jsonl"
-    cloud_dir = work / f"clouds-seed{seed}" if save_clouds else None
+    scene, recognizer = scene_key(), recognizer_key(params, database)
+    results_path = work / f"rows-seed{seed}-{scene}-{recognizer}.jsonl"
+    cloud_dir = work / f"clouds-seed{seed}-{scene}" if save_clouds else None
     jobs = make_jobs(names, clouds_per_object, seed)
     start = time.perf_counter()
     if rerecognize:
         previous = {}
-        for other in sorted(work.glob(f"rows-seed{seed}-*.jsonl")):
+        for other in sorted(work.glob(f"rows-seed{seed}-{scene}-*.jsonl")):
             previous.update(_read_rows(other))
         rows = [previous[j.key] for j in jobs if j.key in previous]
-        rows = rerecognize_rows(rows, cloud_dir or work / f"clouds-seed{seed}", progress=progress)
+        rows = rerecognize_rows(rows, cloud_dir or work / f"clouds-seed{seed}-{scene}", progress=progress)
         results_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     rows = run_jobs(jobs, results_path, workers=workers, scheduler=scheduler, progress=progress,
                     cloud_dir=cloud_dir)
@@ -858,7 +856,7 @@ def run_recognition_calibration(
         "n_jobs": len(jobs), "n_rows": len(rows),
         "clouds_without_cluster": sum(1 for r in rows if not r.get("n_points")),
         "recognizer_parameters": dc.asdict(params),
-        "recognizer_key": recognizer_key,
+        "scene_key": scene, "recognizer_key": recognizer,
         "scene": "drake_grasp.scene default scenario (PR2 head stereo camera, stereo noise, segmenter)",
         "git_commit": _git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -888,6 +886,35 @@ def run_recognition_calibration(
         "median_recognition_cpu_s": made["median_recognition_cpu_s"],
     }
     return {"json": str(json_path), "png": str(png_path), "summary": _jsonable(summary)}
+
+
+def scene_key() -> str:
+    """Identity of what a rendered cloud depends on: the default scenario, the segmenter's parameters,
+    the source of the scene, noise and segmentation modules, and the object meshes.
+
+    Rendered clouds are cached under it, so any change there renders afresh.
+    """
+    from pydrake.common.yaml import yaml_dump_typed
+
+    from drake_grasp import object_models, scenario, scene, segmentation, stereo_noise
+    from drake_grasp.segmentation import SegmenterParams
+
+    h = hashlib.sha256()
+    h.update(yaml_dump_typed(scenario.load_scenario()).encode())
+    h.update(json.dumps(dc.asdict(SegmenterParams()), sort_keys=True, default=str).encode())
+    for module in (scenario, scene, segmentation, stereo_noise):
+        h.update(Path(module.__file__).read_bytes())
+    for name, model in sorted(object_models.load_database().items()):
+        h.update(name.encode())
+        h.update(model.mesh_path.read_bytes())
+        h.update(model.sdf_path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def recognizer_key(params, database) -> str:
+    """Identity of the recognizer: its parameters and its distance fields."""
+    return hashlib.sha256(json.dumps([dc.asdict(params), _field_key(database)], sort_keys=True,
+                                     default=str).encode()).hexdigest()[:12]
 
 
 def _field_key(database) -> list:
@@ -964,13 +991,12 @@ def evaluate_recognition(
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     params = RecognizerParams()
-    key = hashlib.sha256(json.dumps([dc.asdict(params), _field_key(database)], sort_keys=True,
-                                    default=str).encode()).hexdigest()[:12]
+    scene, recognizer = scene_key(), recognizer_key(params, database)
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "recognition_evaluation"
     jobs = make_jobs(names, poses_per_object, seed)
-    cloud_dir = work / f"clouds-seed{seed}"
-    rows = run_jobs(jobs, work / f"rows-seed{seed}-{key}.jsonl", workers=workers, scheduler=scheduler,
-                    progress=progress, cloud_dir=cloud_dir)
+    cloud_dir = work / f"clouds-seed{seed}-{scene}"
+    rows = run_jobs(jobs, work / f"rows-seed{seed}-{scene}-{recognizer}.jsonl", workers=workers,
+                    scheduler=scheduler, progress=progress, cloud_dir=cloud_dir)
     # Timing pass: the saved clusters recognised again here, one after the other, so the CPU time is
     # not inflated by rendering on the other workers (the rows' own times are recorded too).
     timing = _time_recognition(rows, cloud_dir, database, params, progress)
