@@ -172,8 +172,9 @@ def cmd_recognize(args) -> int:
     else:
         source = _scenario_from_args(args)
     meshcat = _start_meshcat(args.meshcat)
-    report = recognize_report(source, exclude_self=args.exclude_self, top=args.top,
-                              seed=0 if args.seed is None else args.seed, meshcat=meshcat)
+    # seed None keeps a scenario file's own noise seed; a cloud's true model comes from --object.
+    report = recognize_report(source, exclude_self=args.exclude_self, top=args.top, seed=args.seed,
+                              true_model=args.object if args.cloud else None, meshcat=meshcat)
     report.pop("cluster", None)  # the points are for drawing, not for the report
     print(write_json(report, args.json))
     if report["detections"]:
@@ -192,7 +193,7 @@ def cmd_calibrate(args) -> int:
 
         out = run_recognition_calibration(
             clouds_per_object=args.clouds_per_object, seed=args.seed, workers=args.workers,
-            scheduler=args.scheduler, rerecognize=args.rerecognize,
+            scheduler=args.scheduler, rerecognize=args.rerecognize, include_novel=not args.database_only,
         )
         print(write_json({k: str(v) if isinstance(v, Path) else v for k, v in out.items()}, None))
         return 0
@@ -309,7 +310,8 @@ def cmd_bench(args) -> int:
         from drake_grasp.recognition_calibration import evaluate_recognition
 
         result = evaluate_recognition(names=args.objects, poses_per_object=args.poses or 4,
-                                      seed=args.seed, json_path=Path(args.json) if args.json else None)
+                                      seed=args.seed, workers=args.workers,
+                                      json_path=Path(args.json) if args.json else None)
         print(write_json(result["summary"], None))
         return 0
     raise CliError(f"unknown benchmark {args.what!r}")
@@ -435,6 +437,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", choices=["recognition"], help="recognition: score -> P(correct) (Fig. 3)")
     p.add_argument("--clouds-per-object", type=int, default=13, help="recognition: clouds per training model")
     p.add_argument("--rerecognize", action="store_true", help="recognition: redo recognition on saved clusters")
+    p.add_argument("--database-only", action="store_true",
+                   help="recognition: fit on the database condition alone (default: database and novel pooled)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="local dask workers (default 1: in process)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing dask scheduler")
@@ -459,6 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=int, help="scene, recognition: random poses per object (default 3, 4)")
     p.add_argument("--objects", nargs="+", metavar="NAME", help="scene, execute: models (default: the test set)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1, help="recognition: local dask workers")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.set_defaults(func=cmd_bench)
 
