@@ -218,8 +218,9 @@ def run_jobs(jobs: Sequence, results_path: Path, function, *, workers: int = 1, 
     with open(results_path, "a") as out, tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=desc,
                                               disable=not progress) as bar:
         def record(row):
+            row = _jsonable(row)  # what a resumed run reads back
             done[row["key"]] = row
-            out.write(json.dumps(_jsonable(row)) + "\n")
+            out.write(json.dumps(row) + "\n")
             out.flush()  # resumable: every finished job is on disk
             bar.update(1)
 
@@ -267,16 +268,23 @@ def fit_logistic(scores: np.ndarray, success: np.ndarray, start: tuple | None = 
     lo, hi = float(s.min()), float(s.max())
 
     def nll(theta):
-        p = np.clip(logistic(s, *theta), 1e-9, 1 - 1e-9)
-        return -np.mean(y * np.log(p) + (1 - y) * np.log(1 - p))
+        """Mean negative log-likelihood and its gradient (analytic: the fit runs inside bootstraps)."""
+        k, s0, w = theta
+        u = np.clip((s - s0) / w, -60.0, 60.0)
+        sig = 1.0 / (1.0 + np.exp(-u))
+        p = np.clip(k * sig, 1e-9, 1 - 1e-9)
+        dl_dp = -(y / p - (1 - y) / (1 - p)) / len(s)
+        dsig = k * sig * (1 - sig)
+        grad = np.array([np.sum(dl_dp * sig), np.sum(dl_dp * dsig * (-1.0 / w)), np.sum(dl_dp * dsig * (-u / w))])
+        return -np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)), grad
 
     bounds = [(0.05, 1.0), (lo - 500.0, hi + 500.0), (1.0, 1000.0)]
-    starts = [start] if start is not None else []
-    starts += [(0.95, float(np.median(s)), 30.0), (0.99, 50.0, 50.0), (0.8, lo, 100.0)]
+    starts = [start] if start is not None else [(0.95, float(np.median(s)), 30.0), (0.99, 50.0, 50.0),
+                                                  (0.8, lo, 100.0)]
     best = None
     for x0 in starts:
         x0 = [float(np.clip(v, b[0], b[1])) for v, b in zip(x0, bounds)]
-        res = optimize.minimize(nll, x0, method="L-BFGS-B", bounds=bounds)
+        res = optimize.minimize(nll, x0, method="L-BFGS-B", jac=True, bounds=bounds)
         if best is None or res.fun < best.fun:
             best = res
     k, s0, w = (float(v) for v in best.x)
@@ -732,3 +740,51 @@ def _jsonable(value):
     if isinstance(value, np.bool_):
         return bool(value)
     return value
+
+
+# ---------------------------------------------------------------------------------------------------
+# python -m drake_grasp.cluster_calibration {calibrate, evaluate, bench}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry: ``calibrate`` (writes models/calibration/cluster.*), ``evaluate`` (the
+    cluster-only pipeline on the test set) and ``bench`` (planning and evaluation times)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m drake_grasp.cluster_calibration")
+    sub = parser.add_subparsers(dest="command", required=True)
+    cal = sub.add_parser("calibrate", help="execute cluster grasps on the training models and fit the curve")
+    cal.add_argument("--scenes-per-object", type=int, default=2)
+    cal.add_argument("--executions-per-scene", type=int, default=3)
+    cal.add_argument("--analyse-only", action="store_true")
+    ev = sub.add_parser("evaluate", help="cluster-only pipeline on the test models, one pose each")
+    ev.add_argument("--max-tries", type=int, default=20)
+    bench = sub.add_parser("bench", help="planning time per cluster and evaluation time of 1,000 grasps")
+    bench.add_argument("--n-eval", type=int, default=1000)
+    for p in (cal, ev, bench):
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--json", default=None, help="also write the result here")
+    for p in (cal, ev):
+        p.add_argument("--workers", type=int, default=1)
+        p.add_argument("--scheduler", default=None, help="dask scheduler address (instead of local workers)")
+    args = parser.parse_args(argv)
+    if args.command == "calibrate":
+        out = run_cluster_calibration(scenes_per_object=args.scenes_per_object, seed=args.seed,
+                                      workers=args.workers, scheduler=args.scheduler,
+                                      executions_per_scene=args.executions_per_scene,
+                                      analyse_only=args.analyse_only)
+    elif args.command == "evaluate":
+        out = evaluate_pipeline(seed=args.seed, workers=args.workers, scheduler=args.scheduler,
+                                max_tries=args.max_tries)
+        out = {"summary": out["summary"], "rows": out["rows"]}
+    else:
+        out = benchmark_planner(seed=args.seed, n_eval=args.n_eval)
+    text = json.dumps(_jsonable(out), indent=1)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    print(json.dumps(_jsonable(out.get("summary", out)), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -22,19 +22,30 @@ that box for advances in (x - x_hi, x - x_lo), so one pass over the (grasp, poin
 collision count at every step.
 
 A grasp is **rejected** with fewer than 15 points between the fingers, with points in the palm or the
-fingers, with the table in the way, or when the fingers ran into the object before enclosing it (the
-object is wider than the opening). Accepted grasps are **scored** (:class:`ScoreWeights`): points
-between the fingers, an overhead approach, room to spare in the opening, the object filling the pads'
-height (not grasping at an edge) and alignment with the box reward; the palm's distance to the
-object, the object's lateral offset between the fingers, the distance from the box's centre axis and
-every colliding point penalise. The raw score maps to a success probability through the calibration
-curve (``models/calibration/cluster.json``, :func:`load_calibration`); without one, the original's
-sigmoid centred at 50 (0.95 at 200) is used.
+fingers, with the table in the way, or when the object is wider than the opening: the fingers ran
+into it before enclosing 15 points, or (for a horizontal approach) it widens beyond the opening just
+past the fingertips, as at a corner of a large box. Candidates the fingers cannot enclose at the
+default opening (8.6 cm) are retried at the maximum (9 cm). Accepted grasps are **scored**
+(:class:`ScoreWeights`, on the original's scale: ~50 fair, 200+ very good):
+
+* rewards: points between the fingers (up to 100), an overhead approach, room to spare in the
+  opening, the object extending past the fingers on both sides across their width (not grasping at
+  an edge), alignment of the closing axis with the box (for elongated footprints);
+* penalties: the gap between the palm and the object, the object's lateral offset between the
+  fingers, the horizontal distance from the box's centre axis, an object that widens beyond the
+  opening just ahead of the fingertips (a tapering part squeezed out), and every colliding point.
+
+The raw score maps to a success probability through the calibration curve
+(``models/calibration/cluster.json``, :func:`load_calibration`; fitted by
+:func:`drake_grasp.cluster_calibration.run_cluster_calibration`); without one, the original's sigmoid
+centred at 50 (0.95 at 200) is used.
 
 Pure functions: :func:`plan_cluster_grasps`, :func:`score_on_cluster`, :func:`evaluate_on_cluster`,
 :func:`cluster_evaluator`. Drake system: :class:`ClusterGraspPlanner`. Pipeline API for the command
-line: :func:`plan_report`, :func:`run_cluster_pipeline`, :func:`evaluate_pipeline`,
-:func:`benchmark_planner`.
+line: :func:`plan_report`, :func:`plan_source`, :func:`run_cluster_pipeline`; drawing:
+:func:`drake_grasp.grasp_drawing.draw_grasps`; evaluations: :mod:`drake_grasp.cluster_calibration`
+(:func:`~drake_grasp.cluster_calibration.evaluate_pipeline`,
+:func:`~drake_grasp.cluster_calibration.benchmark_planner`).
 
 Conventions: world frame W (z up), grasp frame G (+x approach, +y closing, origin midway between
 the pads; DESIGN.md 3); poses are (N, 4, 4) arrays.
@@ -468,29 +479,29 @@ def _side_directions(o_B, ex, ey, n, params) -> np.ndarray:
 # The geometric test and the score (vectorised over grasps)
 
 
-def _gripper_boxes_G(opening: np.ndarray):
-    """Per-candidate boxes (palm, left, right) as lower/upper (K, 3, 3) [box, axis] arrays in G."""
-    K = len(opening)
-    lo = np.empty((K, 3, 3))
-    hi = np.empty((K, 3, 3))
-    # gripper_boxes(0) gives the shape; the fingers move out by opening / 2 along y.
-    for b, (_, l, h) in enumerate(pr2.gripper_boxes(0.0)):
-        lo[:, b], hi[:, b] = l, h
-    shift = opening / 2
-    lo[:, 1, 1] += shift
-    hi[:, 1, 1] += shift
-    lo[:, 2, 1] -= shift
-    hi[:, 2, 1] -= shift
-    return lo, hi
+def _check_symmetric_boxes() -> float:
+    """The palm's half width; the vectorised tests rely on boxes symmetric about y = 0 and z = 0."""
+    (_, lo_p, hi_p), (_, lo_l, hi_l), (_, lo_r, hi_r) = pr2.gripper_boxes(0.0)
+    assert np.allclose(lo_p[1:], -hi_p[1:]) and np.allclose(lo_l[2], -hi_l[2])
+    assert np.allclose([lo_r[1], hi_r[1]], [-hi_l[1], -lo_l[1]]) and np.isclose(hi_l[1] - lo_l[1], pr2.FINGER_THICKNESS)
+    assert np.isclose(hi_l[2], pr2.FINGER_HALF_Z) and np.allclose([lo_l[0], hi_l[0]], FINGER_X)
+    return float(hi_p[1])
 
 
-def _box_corners_G(opening: float) -> np.ndarray:
-    """(24, 3) corners of the three gripper boxes in G."""
-    out = []
-    for _, lo, hi in pr2.gripper_boxes(opening):
-        for i in range(8):
-            out.append([(lo, hi)[(i >> j) & 1][j] for j in range(3)])
-    return np.array(out)
+_PALM_HALF_Y = _check_symmetric_boxes()
+
+
+def _box_corners_G(opening: np.ndarray) -> np.ndarray:
+    """(K, 24, 3) corners of the three gripper boxes in G for each opening (K,)."""
+    bits = (np.arange(8)[:, None] >> np.arange(3)) & 1  # (8, 3): which bound per axis
+    corners, finger_sign = [], []
+    for name, lo, hi in pr2.gripper_boxes(0.0):
+        corners.append(np.where(bits == 1, hi, lo))
+        finger_sign += [{"left_finger": 1.0, "right_finger": -1.0}.get(name, 0.0)] * 8
+    base = np.concatenate(corners)  # (24, 3) at opening 0; the fingers move out by opening / 2
+    out = np.repeat(base[None], len(opening), axis=0)
+    out[:, :, 1] += np.asarray(finger_sign)[None, :] * (np.asarray(opening, float)[:, None] / 2)
+    return out
 
 
 def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, box_axes: np.ndarray,
@@ -520,7 +531,7 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     M = np.floor(np.maximum(cand.travel, 0.0) / step + 1e-9).astype(np.int64)
 
     # The table: the lowest gripper corner rises or sinks linearly with the advance.
-    corners = np.stack([_box_corners_G(o) for o in opening])  # (K, 24, 3)
+    corners = _box_corners_G(opening)  # (K, 24, 3)
     h_corner = np.einsum("kcj,kij,i->kc", corners, R, n) + (table.height_above(p0))[:, None]
     h0 = h_corner.min(axis=1)
     rate = x_G @ n
@@ -531,36 +542,45 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
 
     # (grasp, point) pairs inside the gripper's y-z cross-section (the advance keeps y and z).
     P = np.asarray(points, float)
-    ref = P.mean(axis=0) if len(P) else np.zeros(3)
-    Pc, pc = P - ref, p0 - ref  # small magnitudes for accuracy
-    # einsum, not BLAS: an inner dimension of 3 gains nothing from threads, which only contend.
-    Y = np.einsum("kj,nj->kn", y_G, Pc)
-    Y -= np.einsum("kj,kj->k", y_G, pc)[:, None]
-    Z = np.einsum("kj,nj->kn", z_G, Pc)
-    Z -= np.einsum("kj,kj->k", z_G, pc)[:, None]
-    lo, hi = _gripper_boxes_G(opening)
-    y_reach = np.maximum(hi[:, 0, 1], hi[:, 1, 1])  # palm or finger outer face
-    edge_window = pr2.FINGER_HALF_Z + w.edge_margin + 0.01  # how far along z_G the edge test looks
-    z_reach = np.maximum(np.max(hi[:, :, 2], axis=1), edge_window)
-    flat = np.flatnonzero((np.abs(Y) < y_reach[:, None]) & (np.abs(Z) < z_reach[:, None]))
     N = len(P)
+    ref = P.mean(axis=0) if N else np.zeros(3)
+    Pc, pc = P - ref, p0 - ref  # small magnitudes for accuracy
+
+    def project(axis):
+        """(K, N) coordinates of the points along each candidate's axis, from its start origin.
+        (einsum, not BLAS: an inner dimension of 3 gains nothing from threads, which only contend.)"""
+        A = np.einsum("kj,nj->kn", axis, Pc)
+        A -= np.einsum("kj,kj->k", axis, pc)[:, None]
+        return A
+
+    Y, Z = project(y_G), project(z_G)
+    half_open = opening / 2
+    y_reach = np.maximum(_PALM_HALF_Y, half_open + pr2.FINGER_THICKNESS)  # palm or finger outer face
+    edge_window = pr2.FINGER_HALF_Z + w.edge_margin + 0.01  # how far along z_G the edge test looks
+    mask = np.abs(Z) < max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
+    mask &= np.abs(Y) < y_reach[:, None]
+    flat = np.flatnonzero(mask)
     kk, nn = np.divmod(flat, max(N, 1))
     y, z = Y.ravel()[flat], Z.ravel()[flat]
-    x = np.einsum("ij,ij->i", Pc[nn] - pc[kk], x_G[kk])
+    x = project(x_G).ravel()[flat]
+    del Y, Z, mask
 
     # Collision counts at every step: a difference array over (grasp, step), palm and fingers apart.
+    # A point at depth x inside a box's cross-section is inside the box for advances in
+    # (x - x_hi, x - x_lo). The boxes are symmetric about the grasp plane (checked at import).
+    ay, az = np.abs(y), np.abs(z)
+    half = half_open[kk]
+    in_palm = (ay < _PALM_HALF_Y) & (az < PALM_HALF_Z)
+    in_finger = (ay > half) & (ay < half + pr2.FINGER_THICKNESS) & (az < pr2.FINGER_HALF_Z)
     width_steps = int(M.max()) + 2 if K else 2
     diff = np.zeros((2, K * width_steps), np.int64)
-    for b in range(3):
-        l, h = lo[kk, b], hi[kk, b]
-        inside = np.flatnonzero((y > l[:, 1]) & (y < h[:, 1]) & (z > l[:, 2]) & (z < h[:, 2]))
-        ki = kk[inside]
-        enter, leave = x[inside] - h[inside, 0], x[inside] - l[inside, 0]  # advance range inside the box
-        j_in = np.maximum(np.floor(enter / step + 1e-9).astype(np.int64) + 1, 0)
-        j_out = np.minimum(np.ceil(leave / step - 1e-9).astype(np.int64) - 1, M[ki])
+    for row, inside, (x_lo, x_hi) in ((0, in_palm, pr2.PALM_BOX_G[0]), (1, in_finger, FINGER_X)):
+        idx = np.flatnonzero(inside)
+        ki, xi = kk[idx], x[idx]
+        j_in = np.maximum(np.floor((xi - x_hi) / step + 1e-9).astype(np.int64) + 1, 0)
+        j_out = np.minimum(np.ceil((xi - x_lo) / step - 1e-9).astype(np.int64) - 1, M[ki])
         keep = j_out >= j_in
         ki, j_in, j_out = ki[keep], j_in[keep], j_out[keep]
-        row = 0 if b == 0 else 1
         diff[row] += np.bincount(ki * width_steps + j_in, minlength=K * width_steps)
         diff[row] -= np.bincount(ki * width_steps + j_out + 1, minlength=K * width_steps)
     counts = np.cumsum(diff.reshape(2, K, width_steps), axis=2)  # (2, K, steps)

@@ -269,10 +269,10 @@ def test_plan_report_reads_a_user_cloud(tmp_path, box):
                                                                  reverse=True)
     # A missing file, or one that is not a cloud, is a clear error.
     with pytest.raises(FileNotFoundError):
-        plan_report(tmp_path / "missing.ply")
+        plan_report(tmp_path / "missing.ply", calibration=CAL)
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(ValueError):
-        plan_report(tmp_path / "notes.txt")
+        plan_report(tmp_path / "notes.txt", calibration=CAL)
 
 
 def test_draw_grasps_builds_a_gripper_per_grasp(box):
