@@ -345,3 +345,10 @@ def test_max_neighbors_validation_and_exact_paths_report_zero_bounds():
                        (dict(symmetry_axis=(0, 0, 1)), "truncated")):
         out, bound = GraspRegressor(Xk, c, **kw)(Xq, method=method, return_bound=True)
         assert out.shape == bound.shape == (10,) and not bound.any()
+
+
+def test_fast_i0e_matches_scipy():
+    from scipy.special import i0e
+    from drake_grasp.core.symmetry import fast_i0e
+    x = np.concatenate([np.linspace(0.0, 80.0, 400001), np.geomspace(1e-9, 1e6, 20001)])
+    np.testing.assert_allclose(fast_i0e(x), i0e(x), rtol=1e-10, atol=0)

@@ -25,8 +25,16 @@ Two evaluation paths give the same numbers:
   cutoff can differ by up to ~2e-4; ``cutoff_sigmas=6`` (skipped N < e^-18) brings every
   query within 1e-6, at about 3x the pairs. See the tests.
 
+Optional cap (``max_neighbors=K``, off by default): each query keeps only its K nearest known
+grasps in the index space among those within the cutoff. That is the truncated result whenever
+at most K known grasps lie within the cutoff, and otherwise a result within a per-query bound
+(``return_bound=True``; see ``GraspRegressor._capped``). It bounds the kernel work per query
+for very dense known sets, at the price of that (reported) error.
+
 For a rotationally symmetric model (``symmetry_axis``), the regression is the limit of a
-regression against a densely rotated copy of the known set; see :mod:`.symmetry`.
+regression against a densely rotated copy of the known set; see :mod:`.symmetry`. Its
+truncated path keeps the (query, known) pairs whose best rotated copy has N >= e^-8 (exact
+closed form), so it is the dense path restricted to those pairs.
 """
 
 from __future__ import annotations
@@ -57,7 +65,7 @@ _DENSE_BLOCK = 1 << 22
 _SYM_BLOCK_MAX_KNOWN = 4096
 #: (query x known) pairs handled per block on the symmetric path: small enough for the work
 #: arrays to stay in cache.
-_SYM_BLOCK_PAIRS = 1 << 13
+_SYM_BLOCK_PAIRS = 1 << 15
 #: (query x known) coefficients computed per set of matrix products on the symmetric path.
 _SYM_MATMUL_PAIRS = 1 << 16
 

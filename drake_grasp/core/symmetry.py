@@ -46,15 +46,20 @@ with 0 <= first term <= I (no cancellation). The remaining integrand is smooth o
 vanishes at its ends; it is integrated by Gauss-Legendre in u = tan((delta - m) / 2) (no
 trigonometric function per node), on S clipped to where either branch can exceed
 exp(-_CLIP_LOG) times its peak, with a node count chosen per pair from an a-priori error model
-(calibrated so that the relative error of I stays below ~1e-9; the tests check 1e-7 against
-brute-force quadrature). Pairs are grouped by node count so each group is one vectorised
-(pairs x nodes) evaluation.
+(calibrated so that the relative error of I stays below ~1e-8; the tests check 1e-7 against
+brute-force quadrature). The Gauss-Legendre nodes come in pairs +-u, and on the unclipped
+arc N_a / N_b is even in u, so each node pair costs three exponentials. Pairs are grouped by
+node count so each group is one vectorised (nodes x pairs) evaluation.
+
+Pair coefficients are bilinear in per-grasp features (:func:`bilinear_features`), so a block
+of queries against a whole model-sized known set is six small matrix products; larger sets
+gather them per candidate pair (:func:`pair_terms`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import i0e
+from scipy.special import i0e, i1e
 
 #: Pairs processed per vectorised block: small enough for the work arrays to stay in cache.
 _PAIR_BLOCK = 4096
@@ -63,9 +68,9 @@ _PAIR_BLOCK = 4096
 _CLIP_LOG = 23.0
 #: Gauss-Legendre node counts of the arc correction, and the largest a-priori difficulty
 #: (:func:`_node_demand`) each count is used for. Calibrated (with a 5 % margin) so that the
-#: relative error of every pair integral stayed below 1e-8 on 50,000 pairs from can-, bowl-
-#: and random-like known sets with kappa = 3, 10 and 20 (the tests check 1e-7 against
-#: brute-force quadrature).
+#: relative error of every pair integral stayed below 1e-8 on 35,790 arc pairs from six can-,
+#: bowl- and random-like known sets with kappa = 3, 10 and 20 (the tests check 1e-7 against
+#: brute-force quadrature on other pairs).
 _GL_Z_TOL = 1e-9
 _GL_COUNTS = np.array([4, 6, 8, 10, 12, 16, 20, 24, 32, 48, 64, 96])
 _GL_DEMAND = 0.95 * np.array([0.224, 0.369, 0.684, 1.026, 3.107, 6.822, 10.629, 14.363,
@@ -73,7 +78,57 @@ _GL_DEMAND = 0.95 * np.array([0.224, 0.369, 0.684, 1.026, 3.107, 6.822, 10.629, 
 #: Positive halves of the Gauss-Legendre rules, built on first use.
 _GL_RULES: dict = {}
 #: Elements of one (pairs x nodes) work array of the arc correction.
-_NODE_BLOCK = 1 << 14
+_NODE_BLOCK = 1 << 15
+
+
+def _norm2(x, y):
+    """sqrt(x^2 + y^2) (np.hypot guards against overflow the coefficients here cannot reach,
+    at ten times the cost)."""
+    out = x * x
+    out += y * y
+    return np.sqrt(out, out=out)
+
+
+#: Table of i0e(x) = exp(-x) I0(x) and of _I0E_STEP d/dx i0e on [0, _I0E_MAX] for cubic Hermite
+#: interpolation (relative error < 1e-10, checked in the tests); scipy's i0e costs ~70 times a
+#: multiplication per element.
+_I0E_STEP = 1.0 / 128.0
+_I0E_MAX = 64.0
+_I0E_X = np.arange(0.0, _I0E_MAX + 2 * _I0E_STEP, _I0E_STEP)
+_I0E_F = i0e(_I0E_X)
+_I0E_D = _I0E_STEP * (i1e(_I0E_X) - _I0E_F)
+#: Asymptotic series of sqrt(2 pi x) i0e(x): sum_k ((2k - 1)!!)^2 / (k! 8^k) x^-k.
+_I0E_ASYM = np.array([1.0, 1 / 8, 9 / 128, 225 / 3072, 11025 / 98304, 893025 / 3932160,
+                      108056025 / 188743680])
+
+
+def fast_i0e(x: np.ndarray) -> np.ndarray:
+    """exp(-x) I0(x) for x >= 0: cubic Hermite table up to 64, asymptotic series beyond."""
+    u = x * (1.0 / _I0E_STEP)
+    np.minimum(u, _I0E_MAX / _I0E_STEP, out=u)
+    j = u.astype(np.intp)
+    s = u - j
+    s2 = s * s
+    s3 = s2 * s
+    h01 = 3.0 * s2 - 2.0 * s3  # Hermite basis: h00 = 1 - h01
+    h11 = s3 - s2
+    h10 = h11 - s2 + s  # s^3 - 2 s^2 + s
+    f0, f1 = _I0E_F[j], _I0E_F[j + 1]
+    out = f1 - f0
+    out *= h01
+    out += f0
+    out += h10 * _I0E_D[j]
+    out += h11 * _I0E_D[j + 1]
+    big = np.flatnonzero(x > _I0E_MAX)
+    if len(big):
+        xb = x[big]
+        inv = 1.0 / xb
+        acc = np.full(len(big), _I0E_ASYM[-1])
+        for a in _I0E_ASYM[-2::-1]:
+            acc *= inv
+            acc += a
+        out[big] = acc / np.sqrt(2.0 * np.pi * xb)
+    return out
 
 
 def axis_frame(axis) -> np.ndarray:
@@ -241,8 +296,8 @@ def _branches(k0, a, b, A2, B2, C2, kappa):
     Kb = k0 - gA
     ab_, bb_ = a + sB, b + sC
     aa_, ba_ = a - sB, b - sC
-    Ra = np.hypot(aa_, ba_)
-    Rb = np.hypot(ab_, bb_)
+    Ra = _norm2(aa_, ba_)
+    Rb = _norm2(ab_, bb_)
     return sgn, Ka, Kb, aa_, ba_, ab_, bb_, Ra, Rb
 
 
@@ -307,8 +362,8 @@ class PairIntegrals:
         ab_, bb_ = a + sB, b + sC
         aa_ = a - sB
         ba_ = b - sC
-        Ra = np.hypot(aa_, ba_)
-        Rb = np.hypot(ab_, bb_)
+        Ra = _norm2(aa_, ba_)
+        Rb = _norm2(ab_, bb_)
         gA = np.abs(A2)
         gA *= g
         top_a = k0 + gA
@@ -328,12 +383,12 @@ class PairIntegrals:
         offset = self.n
         self.n += len(lsup)
         base = np.exp(top_a)
-        base *= i0e(Ra)
+        base *= fast_i0e(Ra)
         base *= 2.0 * np.pi
         self.base.append(base)
         self.lsup.append(lsup)
         absA = np.abs(A2)
-        rw = np.hypot(B2, C2)
+        rw = _norm2(B2, C2)
         kink = absA < rw
         idx = None
         if not kink.all():
@@ -452,14 +507,14 @@ def _arc_sum(t, xk, wk, ca, pa, qa, cb, pb, qb, general):
 
     Work arrays are (nodes / 2, pairs): the inner loops run over the pairs, contiguously.
     """
-    u = xk[:, None] * t  # (n / 2, p)
-    r2 = u * u
+    x = xk[:, None]
+    r2 = (x * x) * (t * t)  # (n / 2, p)
     r2 += 1.0
     np.divide(2.0, r2, out=r2)  # 1 + cos(delta - m') = d delta / du
-    ru = r2 * u  # sin(delta - m')
+    xr = r2 * x  # ru / t
     Lb = r2 * pb
     Lb += cb
-    qr = ru * qb
+    qr = xr * (t * qb)
     e1 = Lb + qr
     Lb -= qr
     np.exp(e1, out=e1)
@@ -475,7 +530,7 @@ def _arc_sum(t, xk, wk, ca, pa, qa, cb, pb, qb, general):
     else:
         La = r2 * pa
         La += ca
-        np.multiply(ru, qa, out=qr)
+        np.multiply(xr, t * qa, out=qr)
         f1 = La + qr
         La -= qr
         np.exp(f1, out=f1)
