@@ -293,24 +293,29 @@ def test_symmetric_index_modes_agree():
 
 
 def test_symmetric_truncation_only_drops_pairs_below_the_cutoff():
-    # Truncated = dense restricted to the pairs whose best rotated copy has N >= e^-8: the
-    # difference is within the per-query bound (dropped integrals) / (kept integrals).
+    # Truncated = dense restricted to the pairs within the cutoff in the reduced embedding
+    # (whose distance lower-bounds sqrt(-2 log sup N)): every dropped pair has N < e^-8 under
+    # every rotation, and the difference is within (dropped integrals) / (kept integrals).
     from drake_grasp.core import bench, symmetry as sym
     Xk, c, Xq = bench.make_symmetric_data(539, 200, np.random.default_rng(25))
     reg = GraspRegressor(Xk, c, symmetry_axis=(0, 0, 1))
     trunc, dense = reg(Xq), reg(Xq, method="dense")
     R = sym.axis_frame((0, 0, 1))
-    Fk = sym.features(*sym.reduce_poses(Xk, R), 0.01)
-    Fq = sym.features(*sym.reduce_poses(Xq, R), 0.01)
+    rk, rq = sym.reduce_poses(Xk, R), sym.reduce_poses(Xq, R)
+    Fk, Fq = sym.features(*rk, 0.01), sym.features(*rq, 0.01)
+    ek, eq = sym.index_embedding(*rk, 0.01, 10.0), sym.index_embedding(*rq, 0.01, 10.0)
     i, j = np.repeat(np.arange(len(Xq)), len(Xk)), np.tile(np.arange(len(Xk)), len(Xq))
     integral, log_sup = sym.pair_integrals(*sym.pair_terms(Fq[:, i], Fk[:, j], 10.0), 10.0)
-    dropped = log_sup < -8.0
-    assert np.all(np.exp(log_sup[dropped]) < np.exp(-8.0))
+    dropped = ((eq[i] - ek[j]) ** 2).sum(axis=1) > 16.0
+    assert 0 < dropped.mean() < 1 and np.all(log_sup[dropped] < -8.0)
     bound = (np.bincount(i, np.where(dropped, integral, 0), len(Xq))
              / np.bincount(i, np.where(dropped, 0, integral), len(Xq)))
     err = np.abs(trunc - dense)
     assert np.all(err <= bound + 1e-12)
     assert err.max() > 0  # some pairs were dropped
+    assert reg.last_pairs == len(Xq) * len(Xk)  # the dense call
+    reg(Xq)
+    assert reg.last_pairs == np.count_nonzero(~dropped)
 
 
 # -- the optional max_neighbors cap ---------------------------------------------------------------

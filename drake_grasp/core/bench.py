@@ -305,21 +305,26 @@ def format_table(rows: list[dict]) -> str:
 
 
 def summarize(rows: list[dict]) -> str:
-    """Per layout and method: time at 10k known and the 1k -> 100k cost ratio (wall clock)."""
+    """Per layout and method: time at 10k known and the 1k -> 100k cost ratio, from the wall
+    clock and from the process CPU time (the latter is less disturbed by other processes)."""
     out = []
     for layout in dict.fromkeys(r["layout"] for r in rows):
         for method in dict.fromkeys(r["method"] for r in rows if r["layout"] == layout):
             if method == "dense":
                 continue
-            t = {r["n_known"]: r["median_s"] for r in rows
-                 if r["layout"] == layout and r["method"] == method}
+            sel = [r for r in rows if r["layout"] == layout and r["method"] == method]
+            wall = {r["n_known"]: r["median_s"] for r in sel}
+            cpu = {r["n_known"]: r.get("cpu_median_s", float("nan")) for r in sel}
             parts = [f"{layout}, {method}:"]
-            if 10000 in t:
-                parts.append(f"10k known {t[10000] * 1e3:.1f} ms (target <= 20 ms)")
-            if 1000 in t and 100000 in t:
-                parts.append(f"100k/1k cost ratio {t[100000] / t[1000]:.2f} (target <= 5)")
+            if 10000 in wall:
+                parts.append(f"10k known {wall[10000] * 1e3:.1f} ms wall / "
+                             f"{cpu[10000] * 1e3:.1f} ms CPU (target <= 20 ms);")
+            if 1000 in wall and 100000 in wall:
+                parts.append(f"100k/1k cost ratio {wall[100000] / wall[1000]:.1f} wall / "
+                             f"{cpu[100000] / cpu[1000]:.1f} CPU (target <= 5)")
             if len(parts) == 1:
-                parts += [f"{nk} known {v * 1e3:.1f} ms" for nk, v in t.items()]
+                parts += [f"{nk} known {v * 1e3:.1f} ms wall / {cpu[nk] * 1e3:.1f} ms CPU"
+                          for nk, v in wall.items()]
             out.append(" ".join(parts))
     return "\n".join(out)
 

@@ -33,8 +33,10 @@ for very dense known sets, at the price of that (reported) error.
 
 For a rotationally symmetric model (``symmetry_axis``), the regression is the limit of a
 regression against a densely rotated copy of the known set; see :mod:`.symmetry`. Its
-truncated path keeps the (query, known) pairs whose best rotated copy has N >= e^-8 (exact
-closed form), so it is the dense path restricted to those pairs.
+truncated path keeps the (query, known) pairs within the cutoff in the 4-D reduced embedding
+(:func:`.symmetry.index_embedding`, a lower bound on -2 log of the best rotated copy's N), so
+every skipped pair has N < e^-8 under every rotation; each kept pair is integrated over the
+whole circle, so the truncated path is the dense path restricted to those pairs.
 """
 
 from __future__ import annotations
@@ -437,13 +439,14 @@ class GraspRegressor:
         self._sym_z0 = float(self._sym_feat_s[1].mean())
         self._sym_feat_s[1] -= self._sym_z0
         self._sym_emb_s = np.ascontiguousarray(self._sym_emb[o])
+        self._sym_emb_sq = (self._sym_emb_s ** 2).sum(axis=1)
         self._sym_c_s = self.c_known[o]
         self._sym_bilinear = _sym.bilinear_features(self._sym_feat_s, self.kappa, "known")
 
     def _sym_candidates(self, eq):
         """(query, known) pairs, known in index order, whose embedding distance is within the
-        cutoff (plus a rounding margin: the exact supremum test follows)."""
-        c2 = self.cutoff_sigmas ** 2 * (1.0 + 1e-9) + 1e-9
+        cutoff."""
+        c2 = self.cutoff_sigmas ** 2
         if self._sym_mode() == "kdtree":
             res = cKDTree(eq, leafsize=self.leafsize).sparse_distance_matrix(
                 self._sym_tree, np.sqrt(c2), output_type="ndarray")
@@ -463,36 +466,42 @@ class GraspRegressor:
         rho_q, z_q, Rc_q = _sym.reduce_poses(Xq, self._R_MA)
         Fq = _sym.features(rho_q, z_q, Rc_q, self.sigma_p)
         Fq[1] -= self._sym_z0
-        # Truncation: pairs whose best rotated copy has N < exp(-cutoff^2 / 2) are skipped.
-        floor = None if method == "dense" else -0.5 * self.cutoff_sigmas ** 2
+        eq = _sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa)
         acc = _sym.PairIntegrals(self.kappa)
         ii, kk = [], []
         if method == "dense" or self._sym_mode() == "block":
             # The six pair coefficients of a block of queries against every known grasp are
-            # six small matrix products; the exact supremum test then selects the pairs.
+            # six small matrix products, and so is the embedding distance of the truncation.
             Qf = _sym.bilinear_features(Fq, self.kappa, "query")
+            c2 = self.cutoff_sigmas ** 2
             rows = max(1, _SYM_MATMUL_PAIRS // M)
             for s in range(0, n, rows):
                 nq = min(n, s + rows) - s
                 terms = [(Q[s:s + nq] @ K.T).ravel() for Q, K in zip(Qf, self._sym_bilinear)]
-                for b in range(0, nq * M, _SYM_BLOCK_PAIRS):
-                    sl = slice(b, b + _SYM_BLOCK_PAIRS)
-                    sel = acc.add(*(t[sl] for t in terms), floor=floor)
-                    flat = b + (np.arange(len(terms[0][sl])) if sel is None else sel)
-                    qi, ki = np.divmod(flat, M)
-                    qi += s
-                    ii.append(qi)
-                    kk.append(ki)
+                if method == "dense":  # every pair, whole circle: exact up to quadrature
+                    flat = np.arange(nq * M)
+                else:
+                    e = eq[s:s + nq]
+                    d2 = e @ self._sym_emb_s.T
+                    d2 *= -2.0
+                    d2 += (e * e).sum(axis=1)[:, None]
+                    d2 += self._sym_emb_sq
+                    flat = np.flatnonzero(d2.ravel() <= c2)
+                    terms = [t[flat] for t in terms]
+                for b in range(0, len(flat), _SYM_BLOCK_PAIRS):
+                    acc.add(*(t[b:b + _SYM_BLOCK_PAIRS] for t in terms))
+                qi, ki = np.divmod(flat, M)
+                qi += s
+                ii.append(qi)
+                kk.append(ki)
         else:
-            eq = _sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa)
             i, k = self._sym_candidates(eq)
             for s in range(0, len(i), _SYM_BLOCK_PAIRS):
                 ib, kb = i[s:s + _SYM_BLOCK_PAIRS], k[s:s + _SYM_BLOCK_PAIRS]
-                terms = _sym.pair_terms(np.take(Fq, ib, axis=1),
-                                        np.take(self._sym_feat_s, kb, axis=1), self.kappa)
-                sel = acc.add(*terms, floor=floor)
-                ii.append(ib if sel is None else ib[sel])
-                kk.append(kb if sel is None else kb[sel])
+                acc.add(*_sym.pair_terms(np.take(Fq, ib, axis=1),
+                                         np.take(self._sym_feat_s, kb, axis=1), self.kappa))
+                ii.append(ib)
+                kk.append(kb)
         integral, log_sup = acc.solve()
         self.last_pairs += len(integral)
         i = np.concatenate(ii) if ii else np.zeros(0, np.intp)

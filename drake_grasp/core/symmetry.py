@@ -334,25 +334,9 @@ class PairIntegrals:
         self.n = 0
         self.base, self.lsup, self.arc_pos, self.arc_par = [], [], [], []
 
-    def add(self, k0, a, b, A2, B2, C2, floor: float | None = None):
-        """Add pairs; with ``floor``, only those with ``log sup N >= floor``.
-
-        Returns the positions (within this call's arrays) of the pairs added (None when no
-        ``floor`` is given: all of them).
-        """
+    def add(self, k0, a, b, A2, B2, C2):
+        """Add pairs (arrays of :func:`pair_terms`)."""
         g = 0.25 * self.kappa
-        sel = None
-        if floor is not None:
-            # Cheap pre-test: log sup N <= k0 + |a| + |b| + g (|A2| + |B2| + |C2|).
-            ub = np.abs(A2)
-            ub += np.abs(B2)
-            ub += np.abs(C2)
-            ub *= g
-            ub += k0
-            ub += np.abs(a)
-            ub += np.abs(b)
-            sel = np.flatnonzero(ub >= floor)
-            k0, a, b, A2, B2, C2 = (x[sel] for x in (k0, a, b, A2, B2, C2))
         # Branch b (constant Kb = k0 - g|A2|, the larger one on S) has cosine and sine
         # coefficients (a, b) + s (B2, C2) with s = +g for A2 < 0 (S is where w > 0), else -g;
         # branch a (Ka = k0 + g|A2|) has (a, b) - s (B2, C2).
@@ -371,15 +355,8 @@ class PairIntegrals:
         top_b = k0 - gA
         top_b += Rb  # max of branch b
         lsup = np.maximum(top_a, top_b)
-        if floor is not None:
-            keep = np.flatnonzero(lsup >= floor)
-            if len(keep) < len(lsup):
-                sel = sel[keep]
-                A2, B2, C2, sgn, aa_, ba_, ab_, bb_, Ra, Rb, top_a, top_b, lsup = (
-                    x[keep] for x in (A2, B2, C2, sgn, aa_, ba_, ab_, bb_, Ra, Rb, top_a,
-                                      top_b, lsup))
         if len(lsup) == 0:
-            return sel
+            return
         offset = self.n
         self.n += len(lsup)
         base = np.exp(top_a)
@@ -394,7 +371,7 @@ class PairIntegrals:
         if not kink.all():
             idx = np.flatnonzero(kink)
             if len(idx) == 0:
-                return sel
+                return
             absA, rw, sgn, B2, C2, aa_, ba_, ab_, bb_, Ra, Rb, top_a, top_b, base = (
                 x[idx] for x in (absA, rw, sgn, B2, C2, aa_, ba_, ab_, bb_, Ra, Rb, top_a,
                                  top_b, base))
@@ -453,7 +430,6 @@ class PairIntegrals:
         cb -= Pb
         self.arc_pos.append(pos)
         self.arc_par.append((t, ca, Pa, Qa, cb, Pb, Qb, demand, clipped))
-        return sel
 
     def solve(self, nodes: int | None = None):
         """Returns (integral, log_sup) of every pair added, in order."""
