@@ -70,6 +70,8 @@ _SYM_BLOCK_MAX_KNOWN = 4096
 _SYM_BLOCK_PAIRS = 1 << 15
 #: (query x known) coefficients computed per set of matrix products on the symmetric path.
 _SYM_MATMUL_PAIRS = 1 << 16
+#: Queries per block on the symmetric path's grid and k-d tree modes.
+_SYM_QUERY_BLOCK = 256
 
 
 def _combine_terms(i, j, w_sum, w_max, c, n_query, tie_order=None):
@@ -445,12 +447,14 @@ class GraspRegressor:
 
     def _sym_candidates(self, eq):
         """(query, known) pairs, known in index order, whose embedding distance is within the
-        cutoff."""
+        cutoff, grouped by query."""
         c2 = self.cutoff_sigmas ** 2
         if self._sym_mode() == "kdtree":
             res = cKDTree(eq, leafsize=self.leafsize).sparse_distance_matrix(
                 self._sym_tree, np.sqrt(c2), output_type="ndarray")
-            return res["i"].astype(np.intp), res["j"].astype(np.intp)
+            i, k = res["i"].astype(np.intp), res["j"].astype(np.intp)
+            o = np.lexsort((k, i))  # grouped by query
+            return i[o], k[o]
         pts = np.zeros((len(eq), 3))
         pts[:, :2] = eq[:, :2] * self.sigma_p
         i, k = self._sym_grid.candidates(pts)
@@ -467,8 +471,7 @@ class GraspRegressor:
         Fq = _sym.features(rho_q, z_q, Rc_q, self.sigma_p)
         Fq[1] -= self._sym_z0
         eq = _sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa)
-        acc = _sym.PairIntegrals(self.kappa)
-        ii, kk = [], []
+        out = np.empty(n)
         if method == "dense" or self._sym_mode() == "block":
             # The six pair coefficients of a block of queries against every known grasp are
             # six small matrix products, and so is the embedding distance of the truncation.
@@ -488,24 +491,26 @@ class GraspRegressor:
                     d2 += self._sym_emb_sq
                     flat = np.flatnonzero(d2.ravel() <= c2)
                     terms = [t[flat] for t in terms]
-                for b in range(0, len(flat), _SYM_BLOCK_PAIRS):
-                    acc.add(*(t[b:b + _SYM_BLOCK_PAIRS] for t in terms))
                 qi, ki = np.divmod(flat, M)
-                qi += s
-                ii.append(qi)
-                kk.append(ki)
+                out[s:s + nq] = self._sym_solve(terms, qi, ki, nq)
         else:
             i, k = self._sym_candidates(eq)
-            for s in range(0, len(i), _SYM_BLOCK_PAIRS):
-                ib, kb = i[s:s + _SYM_BLOCK_PAIRS], k[s:s + _SYM_BLOCK_PAIRS]
-                acc.add(*_sym.pair_terms(np.take(Fq, ib, axis=1),
-                                         np.take(self._sym_feat_s, kb, axis=1), self.kappa))
-                ii.append(ib)
-                kk.append(kb)
+            edges = np.r_[np.arange(0, n, _SYM_QUERY_BLOCK), n]
+            starts = np.searchsorted(i, edges)
+            for s, e, p0, p1 in zip(edges[:-1], edges[1:], starts[:-1], starts[1:]):
+                ib, kb = i[p0:p1], k[p0:p1]
+                terms = _sym.pair_terms(np.take(Fq, ib, axis=1),
+                                        np.take(self._sym_feat_s, kb, axis=1), self.kappa)
+                out[s:e] = self._sym_solve(terms, ib - s, kb, e - s)
+        return out
+
+    def _sym_solve(self, terms, i, k, n):
+        """Eq. 2-3 for n queries from pair coefficients (i local query, k known index)."""
+        acc = _sym.PairIntegrals(self.kappa)
+        for b in range(0, len(i), _SYM_BLOCK_PAIRS):
+            acc.add(*(t[b:b + _SYM_BLOCK_PAIRS] for t in terms))
         integral, log_sup = acc.solve()
         self.last_pairs += len(integral)
-        i = np.concatenate(ii) if ii else np.zeros(0, np.intp)
-        k = np.concatenate(kk) if kk else np.zeros(0, np.intp)
         return _combine_terms(i, k, integral, np.exp(log_sup), self._sym_c_s, n,
                               tie_order=self._sym_order)
 
