@@ -259,6 +259,8 @@ class DatabaseGraspPlanner(LeafSystem):
             "representations", lambda: AbstractValue.Make(()), self._calc_representations)
 
     def _reps(self, context):
+        if not self.detections_input_port.HasValue(context):  # unconnected: nothing detected
+            return ()
         return tuple(representations(self.detections_input_port.Eval(context), explicit=self._explicit, top=self._top))
 
     def _calc_grasps(self, context, output):
@@ -447,8 +449,9 @@ def compare_regression_explicit(names: Sequence[str], *, holdout: float = 0.2, j
     Returns
     -------
     dict
-        Per model and pooled: mean absolute difference, Spearman rank correlation, and the per-grasp
-        times of both evaluators (ms).
+        Per model and pooled: mean absolute difference (``mae``), mean signed difference regression minus
+        explicit (``bias``), Spearman rank correlation, per model the MAE of a constant prediction (the
+        stored mean, ``baseline_mae``), and the per-grasp times of both evaluators (ms).
     """
     from scipy.stats import spearmanr
 
@@ -489,13 +492,17 @@ def compare_regression_explicit(names: Sequence[str], *, holdout: float = 0.2, j
             pool[key][0].append(a)
             pool[key][1].append(b)
             rho = spearmanr(a, b).statistic if np.std(a) > 0 and np.std(b) > 0 else float("nan")
-            row[key] = {"n": int(len(a)), "mae": round(float(np.mean(np.abs(a - b))), 4), "spearman": round(float(rho), 4)}
+            row[key] = {"n": int(len(a)), "mae": round(float(np.mean(np.abs(a - b))), 4), "spearman": round(float(rho), 4),
+                        "bias": round(float(np.mean(a - b)), 4),
+                        # what a constant (the stored grasps' mean confidence) would get
+                        "baseline_mae": round(float(np.mean(np.abs(b - g.confidence[train].mean()))), 4)}
         per[name] = row
     pooled = {}
     for key, (a, b) in pool.items():
         if a:
             a, b = np.concatenate(a), np.concatenate(b)
             pooled[key] = {"n": int(len(a)), "mae": round(float(np.mean(np.abs(a - b))), 4),
+                           "bias": round(float(np.mean(a - b)), 4),
                            "spearman": round(float(spearmanr(a, b).statistic), 4)}
     return {"models": per, "pooled": pooled,
             "regression_ms_per_grasp": round(1e3 * t_reg / max(n_reg, 1), 4),

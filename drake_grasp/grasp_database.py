@@ -2,7 +2,7 @@
 
 Layout (``models/database/``)::
 
-    <name>.npz       one model's grasps (a GraspSet file, see below), best first
+    <name>.npz       one model's grasps (a GraspSet file, see below), by decreasing robust quality
     manifest.json    what was built, with which configuration (deterministic: no timings)
     timings.json     wall-clock and CPU seconds of the last build of each model (informational)
 
@@ -357,7 +357,8 @@ def build_database(models: Sequence[str] | None = None, workers: int | None = No
 
 @dc.dataclass(frozen=True, eq=False)
 class ModelGrasps:
-    """One model's stored grasps (float64 copies of the file's columns), best first."""
+    """One model's stored grasps (float64 copies of the file's columns), by decreasing robust quality (the
+    order does not change when a new calibration relabels the confidences)."""
 
     model: str
     X_OG: np.ndarray  # (N, 4, 4)

@@ -258,6 +258,11 @@ class GraspQualityEvaluator:
         """
         X = np.asarray(X_OG, dtype=np.float64).reshape(-1, 4, 4)
         n = len(X)
+        if n == 0:
+            empty = np.zeros(0)
+            details = {"reason": np.zeros(0, np.int8), "epsilon": empty, "coverage": empty, "offset": empty,
+                       "span": empty, "opening": empty, "contacts": np.zeros((0, 2), int)}
+            return (empty, details) if return_details else empty
         P = self.params
         R, p = X[:, :3, :3], X[:, :3, 3]
         w_a = approach_opening(widths, n)

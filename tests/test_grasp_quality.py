@@ -110,3 +110,8 @@ def test_constants_match_the_execution_stack():
     assert gq.APPROACH_MARGIN == IkParams().opening_margin
     assert gq.PREGRASP_DISTANCE == IkParams().pregrasp_distance
     assert gq.combined_friction(1.0, 0.5) == pytest.approx(2 / 3)
+
+
+def test_empty_batch(cylinder):
+    assert cylinder.evaluate(np.zeros((0, 4, 4))).shape == (0,)
+    assert cylinder.robust(np.zeros((0, 4, 4))).shape == (0,)
