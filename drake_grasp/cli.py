@@ -203,7 +203,7 @@ def cmd_calibrate(args) -> int:
 # --- plan and run --------------------------------------------------------------------------------
 
 
-PLANNERS = ("cluster",)
+PLANNERS = ("cluster", "database")
 
 
 def _plan_source(args):
@@ -220,9 +220,18 @@ def cmd_plan(args) -> int:
     source = _plan_source(args)
     meshcat = _start_meshcat(args.meshcat)
     seed = 0 if args.seed is None else args.seed
-    from drake_grasp.cluster_planner import plan_report
+    if args.planner == "database":
+        from drake_grasp.database_planner import plan_report as database_plan_report
 
-    report = plan_report(source, seed=seed, meshcat=meshcat)
+        if isinstance(source, (str, Path)):
+            raise CliError("--planner database needs --object or --object-mesh (recognition of a saved "
+                           "cloud is `drake-grasp recognize --cloud`)")
+        report = database_plan_report(source, oracle=args.oracle, seed=seed)
+        report.pop("grasps", None)  # the GraspSet itself; top_grasps lists them
+    else:
+        from drake_grasp.cluster_planner import plan_report
+
+        report = plan_report(source, seed=seed, meshcat=meshcat)
     print(write_json(report, args.json))
     _log(f"{args.planner} planner: {report['n_grasps']} grasps"
          + (f" ({report['reason']})" if report.get("reason") else "")
@@ -237,14 +246,47 @@ def cmd_run(args) -> int:
     scenario = _scenario_from_args(args)
     meshcat = _start_meshcat(args.meshcat)
     seed = 0 if args.seed is None else args.seed
-    from drake_grasp.cluster_planner import run_cluster_pipeline
+    if args.planner == "database":
+        from drake_grasp.database_planner import run_database_pipeline
 
-    report = run_cluster_pipeline(scenario, seed=seed, meshcat=meshcat)
+        report = run_database_pipeline(scenario, oracle=args.oracle, seed=seed, meshcat=meshcat)
+        outcome = report["execution"]
+    else:
+        from drake_grasp.cluster_planner import run_cluster_pipeline
+
+        report = outcome = run_cluster_pipeline(scenario, seed=seed, meshcat=meshcat)
     print(write_json(report, args.json))
-    _log(f"{report['object']}: {'success' if report['success'] else 'failure'} ({report['reason']}), "
-         f"tried {report['tried']}, executed index {report['executed_index']}")
+    _log(f"{outcome['object']}: {'success' if outcome['success'] else 'failure'} ({outcome['reason']}), "
+         f"tried {outcome['tried']}, executed index {outcome['executed_index']}")
     _finish_meshcat(meshcat, args.html)
-    return 0 if report["success"] else 1
+    return 0 if outcome["success"] else 1
+
+
+# --- grasp database --------------------------------------------------------------------------------
+
+
+def cmd_db(args) -> int:
+    from drake_grasp import grasp_database
+    from drake_grasp.reports import write_json
+
+    if args.action == "build":
+        out = grasp_database.build_database(args.models, workers=args.workers, scheduler=args.scheduler,
+                                            force=args.force)
+        _log(f"built {len(out['built'])}, relabelled {len(out['relabelled'])}, "
+             f"up to date {len(out['skipped'])} (in {out['out_dir']})")
+        return 0
+    rows = grasp_database.database_status(args.models)
+    if args.json is not None:
+        text = write_json({"models": rows}, None if args.json == "-" else args.json)
+        if args.json == "-":
+            print(text)
+        return 0
+    print(f"{'model':<22} {'grasps':>6} {'hash':<14} up to date")
+    for r in rows:
+        print(f"{r['model']:<22} {r['grasps']:>6} {str(r['config_hash'])[:12]:<14} "
+              f"{'yes' if r['up_to_date'] else 'no (' + r['needs'] + ')'}")
+    print(f"{sum(r['up_to_date'] for r in rows)} of {len(rows)} up to date")
+    return 0
 
 
 # --- execute -----------------------------------------------------------------------------------
@@ -411,16 +453,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--meshcat", action="store_true", help="draw the grasps as grippers coloured by confidence")
     p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
+    p.add_argument("--oracle", action="store_true", help="database: the true model at its true pose, no recognition")
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("run", help="perceive, plan, and execute with the PR2, as one pipeline")
     p.add_argument("--planner", choices=PLANNERS, required=True)
+    p.add_argument("--oracle", action="store_true", help="database: the true model at its true pose, no recognition")
     _add_object_options(p, required=True)
     p.add_argument("--seed", type=int, help="stereo noise and IK seed (default 0)")
     p.add_argument("--meshcat", action="store_true", help="show and record the execution")
     p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save the recording as a page")
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("db", help="the offline grasp database (models/database)")
+    p.add_argument("action", choices=["build", "status"])
+    p.add_argument("--models", nargs="+", metavar="NAME", help="only these models (default: all)")
+    p.add_argument("--workers", type=int, help="build: local dask workers (default: all cores; 0: in process)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="build: an existing dask scheduler")
+    p.add_argument("--force", action="store_true", help="build: replan models that are up to date")
+    p.add_argument("--json", nargs="?", const="-", metavar="FILE", help="status: write JSON")
+    p.set_defaults(func=cmd_db)
 
     p = sub.add_parser("recognize", help="fit every database model to the object's cluster")
     _add_object_options(p)
