@@ -667,14 +667,17 @@ def random_grasps_near(cluster, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def benchmark_planner(names: Sequence[str] | None = None, seed: int = 0, *, n_eval: int = 1000,
-                      repeats: int = 5, work_dir: Path | None = None) -> dict:
+                      repeats: int = 7, work_dir: Path | None = None) -> dict:
     """Time the planner on rendered clusters of the test models and the explicit evaluation of
-    ``n_eval`` grasps per cluster (median of ``repeats`` runs each; wall time and CPU time).
+    ``n_eval`` grasps per cluster (``random_grasps_near``).
+
+    Each measurement is repeated ``repeats`` times after a warm-up; the median and the minimum of the
+    wall time and of the process CPU time are kept (on a shared machine the minimum is the least
+    disturbed by other processes). The load average is recorded with the results.
 
     Returns
     -------
-    dict: ``summary`` {median plan ms, median eval ms (fixed pose and with the advance search), per
-    cluster point counts} and ``rows`` per object.
+    dict: ``summary`` (medians over the clusters of each per-cluster statistic, in ms) and ``rows``.
     """
     from drake_grasp import object_models
     from drake_grasp.cluster_planner import evaluate_on_cluster, load_calibration, plan_cluster_grasps
@@ -683,32 +686,39 @@ def benchmark_planner(names: Sequence[str] | None = None, seed: int = 0, *, n_ev
     clusters = render_clusters(names, seed, work_dir)
     calibration = load_calibration(warn=False)
     rows = []
+    load_before = os.getloadavg()
 
-    def timed(fn):
+    def timed(fn) -> dict:
         wall, cpu = [], []
         fn()  # warm-up
         for _ in range(repeats):
             t0, c0 = time.perf_counter(), time.process_time()
             fn()
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.process_time() - c0)
-        return 1000 * float(np.median(wall)), 1000 * float(np.median(cpu))
+            wall.append(1000 * (time.perf_counter() - t0))
+            cpu.append(1000 * (time.process_time() - c0))
+        return {"wall_median": float(np.median(wall)), "wall_min": float(np.min(wall)),
+                "cpu_median": float(np.median(cpu)), "cpu_min": float(np.min(cpu))}
 
     for name, (cluster, table) in clusters.items():
         rng = np.random.default_rng([seed, len(rows)])
         X = random_grasps_near(cluster, n_eval, rng)
         plan = plan_cluster_grasps(cluster, table, calibration=calibration)
-        plan_ms = timed(lambda: plan_cluster_grasps(cluster, table, calibration=calibration))
-        eval_ms = timed(lambda: evaluate_on_cluster(X, cluster, table, calibration=calibration))
-        adv_ms = timed(lambda: evaluate_on_cluster(X, cluster, table, advance=True, calibration=calibration))
-        rows.append({"object": name, "n_points": cluster.n_points, "n_candidates": plan.n_candidates,
-                     "n_grasps": len(plan.grasps), "plan_ms": plan_ms[0], "plan_cpu_ms": plan_ms[1],
-                     "eval_ms": eval_ms[0], "eval_cpu_ms": eval_ms[1], "eval_advance_ms": adv_ms[0],
-                     "eval_advance_cpu_ms": adv_ms[1]})
-    med = {k: float(np.median([r[k] for r in rows])) for k in
-           ("plan_ms", "plan_cpu_ms", "eval_ms", "eval_cpu_ms", "eval_advance_ms", "eval_advance_cpu_ms", "n_points")}
-    summary = {"clusters": len(rows), "n_eval": n_eval, **{f"median_{k}": v for k, v in med.items()},
-               "max_plan_ms": float(max(r["plan_ms"] for r in rows)) if rows else None}
+        rows.append({
+            "object": name, "n_points": cluster.n_points, "n_candidates": plan.n_candidates,
+            "n_grasps": len(plan.grasps),
+            "plan_ms": timed(lambda: plan_cluster_grasps(cluster, table, calibration=calibration)),
+            "eval_ms": timed(lambda: evaluate_on_cluster(X, cluster, table, calibration=calibration)),
+            "eval_advance_ms": timed(lambda: evaluate_on_cluster(X, cluster, table, advance=True,
+                                                                 calibration=calibration)),
+        })
+    summary = {"clusters": len(rows), "n_eval": n_eval, "repeats": repeats,
+               "median_n_points": float(np.median([r["n_points"] for r in rows])) if rows else None,
+               "load_average_before": [round(v, 2) for v in load_before],
+               "load_average_after": [round(v, 2) for v in os.getloadavg()]}
+    for key in ("plan_ms", "eval_ms", "eval_advance_ms"):
+        for stat in ("wall_median", "wall_min", "cpu_median", "cpu_min"):
+            summary[f"{key}_{stat}"] = float(np.median([r[key][stat] for r in rows])) if rows else None
+    summary["max_plan_ms_wall_median"] = float(max(r["plan_ms"]["wall_median"] for r in rows)) if rows else None
     return _jsonable({"summary": summary, "rows": rows})
 
 

@@ -504,6 +504,62 @@ def _box_corners_G(opening: np.ndarray) -> np.ndarray:
     return out
 
 
+def _grouped(ufunc, k: np.ndarray, values: np.ndarray, K: int) -> np.ndarray:
+    """(K,) ``ufunc.reduce`` of ``values`` per group ``k`` (non-decreasing); 0 for empty groups."""
+    out = np.zeros(K)
+    if len(k):
+        starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+        out[k[starts]] = ufunc.reduceat(values, starts)
+    return out
+
+
+def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_reach: np.ndarray,
+                     z_reach: float, chunk: int = 64):
+    """(grasp, point) pairs inside each grasp's region of interest, with the points' G coordinates.
+
+    Parameters
+    ----------
+    Pc : (N, 3) points and pc : (K, 3) grasp origins, relative to one reference point.
+    R : (K, 3, 3) grasp rotations (columns x, y, z of G).
+    x_range : (lo, hi (K,)) depths kept; y_reach : (K,) and z_reach : half widths kept.
+
+    Returns
+    -------
+    kk, nn : (P,) grasp and point indices, grouped by grasp in increasing order (the grouped
+    reductions rely on it); x, y, z : (P,) coordinates in the grasp frame at the start pose.
+
+    This is the planner's hot loop: the (K, N) projections run over chunks of grasps small enough to
+    stay in cache, with einsum (BLAS gains nothing with an inner dimension of 3, and its threads only
+    contend).
+    """
+    N = len(Pc)
+    lo = x_range[0]
+    hi = np.broadcast_to(np.asarray(x_range[1], float), (len(pc),))
+    out = []
+    for start in range(0, len(pc), chunk):
+        sl = slice(start, start + chunk)
+        def project(i):
+            axis = R[sl, :, i]
+            A = np.einsum("kj,nj->kn", axis, Pc)
+            A -= np.einsum("kj,kj->k", axis, pc[sl])[:, None]
+            return A
+
+        Z = project(2)
+        mask = np.abs(Z) < z_reach
+        Y = project(1)
+        mask &= np.abs(Y) < y_reach[sl, None]
+        X = project(0)
+        mask &= X > lo
+        mask &= X < hi[sl, None]
+        flat = np.flatnonzero(mask)
+        k = np.repeat(np.arange(mask.shape[0]), np.count_nonzero(mask, axis=1))
+        out.append((k + start, flat - k * N, X.ravel()[flat], Y.ravel()[flat], Z.ravel()[flat]))
+    if not out:
+        e = np.zeros(0)
+        return e.astype(np.int64), e.astype(np.int64), e, e, e
+    return tuple(np.concatenate(c) for c in zip(*out))
+
+
 def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, box_axes: np.ndarray,
                       extents: np.ndarray, cand: _Candidates, opening: np.ndarray,
                       params: ClusterPlannerParams) -> dict:
@@ -546,24 +602,14 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     ref = P.mean(axis=0) if N else np.zeros(3)
     Pc, pc = P - ref, p0 - ref  # small magnitudes for accuracy
 
-    def project(axis):
-        """(K, N) coordinates of the points along each candidate's axis, from its start origin.
-        (einsum, not BLAS: an inner dimension of 3 gains nothing from threads, which only contend.)"""
-        A = np.einsum("kj,nj->kn", axis, Pc)
-        A -= np.einsum("kj,kj->k", axis, pc)[:, None]
-        return A
-
-    Y, Z = project(y_G), project(z_G)
     half_open = opening / 2
     y_reach = np.maximum(_PALM_HALF_Y, half_open + pr2.FINGER_THICKNESS)  # palm or finger outer face
     edge_window = pr2.FINGER_HALF_Z + w.edge_margin + 0.01  # how far along z_G the edge test looks
-    mask = np.abs(Z) < max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
-    mask &= np.abs(Y) < y_reach[:, None]
-    flat = np.flatnonzero(mask)
-    kk, nn = np.divmod(flat, max(N, 1))
-    y, z = Y.ravel()[flat], Z.ravel()[flat]
-    x = project(x_G).ravel()[flat]
-    del Y, Z, mask
+    z_reach = max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
+    # Depths that can matter: from the palm's back to the look-ahead past the fingertips, over the
+    # whole advance (the advance only decreases a point's depth).
+    x_range = (pr2.PALM_BOX_G[0][0], FINGER_X[1] + params.ahead_lookahead + M * step)
+    kk, nn, x, y, z = _pairs_in_region(Pc, pc, R, x_range, y_reach, z_reach)
 
     # Collision counts at every step: a difference array over (grasp, step), palm and fingers apart.
     # A point at depth x inside a box's cross-section is inside the box for advances in
@@ -603,29 +649,23 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
 
     # Points between the fingers at the final pose.
     xf = x - s[kk]
-    half = opening[kk] / 2
-    between = (xf >= FINGER_X[0]) & (xf <= FINGER_X[1]) & (np.abs(y) < half) & (np.abs(z) < pr2.FINGER_HALF_Z)
+    in_fingers_x = (xf >= FINGER_X[0]) & (xf <= FINGER_X[1])
+    inside_opening = ay < half
+    enclosed = in_fingers_x & inside_opening
+    between = enclosed & (az < pr2.FINGER_HALF_Z)
     kb, yb, zb, xb = kk[between], y[between], z[between], xf[between]
     n_between = np.bincount(kb, minlength=K)
-    y_min = np.full(K, np.inf)
-    y_max = np.full(K, -np.inf)
-    x_min = np.full(K, np.inf)
-    np.minimum.at(y_min, kb, yb)
-    np.maximum.at(y_max, kb, yb)
-    np.minimum.at(x_min, kb, xb)
     has = n_between > 0
-    y_min, y_max, x_min = (np.where(has, v, 0.0) for v in (y_min, y_max, x_min))
+    y_min, y_max, x_min = (_grouped(f, kb, v, K) for f, v in ((np.minimum, yb), (np.maximum, yb), (np.minimum, xb)))
     section = y_max - y_min
     # The object's extent along z_G on either side of G, in the slab the fingers close on.
-    slab = (xf >= FINGER_X[0]) & (xf <= FINGER_X[1]) & (np.abs(y) < half) & (np.abs(z) < edge_window)
-    z_lo = np.zeros(K)
-    z_hi = np.zeros(K)
-    np.minimum.at(z_lo, kk[slab], z[slab])
-    np.maximum.at(z_hi, kk[slab], z[slab])
+    slab = enclosed & (az < edge_window)
+    z_lo = np.minimum(_grouped(np.minimum, kk[slab], z[slab], K), 0.0)
+    z_hi = np.maximum(_grouped(np.maximum, kk[slab], z[slab], K), 0.0)
     edge_extent = np.minimum(z_hi, -z_lo)
     # Points just past the fingertips and outside the opening: the object widens beyond it ahead.
-    ahead = ((xf > FINGER_X[1]) & (xf <= FINGER_X[1] + params.ahead_lookahead) & (np.abs(z) < pr2.FINGER_HALF_Z)
-             & (np.abs(y) >= half))
+    ahead = ((xf > FINGER_X[1]) & (xf <= FINGER_X[1] + params.ahead_lookahead) & (az < pr2.FINGER_HALF_Z)
+             & ~inside_opening)
     widens = np.bincount(kk[ahead], minlength=K) >= params.ahead_min_points
     overhead = -(x_G @ n) >= math.cos(math.radians(params.overhead_angle_deg))
 
