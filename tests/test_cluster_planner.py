@@ -302,3 +302,29 @@ def test_draw_grasps_builds_a_gripper_per_grasp(box):
     m = FakeMeshcat()
     draw_grasps(m, grasps, prefix="g", max_grasps=3)
     assert m.deleted == ["g"] and len(m.objects) == 3 * len(parts)
+
+
+def test_planner_system_in_a_diagram_after_the_segmenter(box):
+    from pydrake.perception import BaseField, Fields, PointCloud
+    from pydrake.systems.framework import DiagramBuilder
+
+    from drake_grasp.segmentation import PointCloudSegmenter
+
+    spec = box[0]
+    points = tabletop_cloud([spec], noise=0.0015, seed=0)
+    cloud = PointCloud(len(points), Fields(BaseField.kXYZs))
+    cloud.mutable_xyzs()[:] = points.T
+    builder = DiagramBuilder()
+    segmenter = builder.AddSystem(PointCloudSegmenter())
+    planner = builder.AddSystem(ClusterGraspPlanner(calibration=CAL))
+    builder.Connect(segmenter.segmentation_output_port, planner.segmentation_input_port)
+    builder.ExportInput(segmenter.point_cloud_input_port, "point_cloud")
+    builder.ExportOutput(planner.grasps_output_port, "grasps")
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    diagram.GetInputPort("point_cloud").FixValue(context, cloud)
+    grasps = diagram.GetOutputPort("grasps").Eval(context)
+    # Drake's PointCloud holds float32, so the segmentation differs in the last digits only.
+    expected = plan_cluster_grasps(box[1], box[2], calibration=CAL).grasps
+    assert len(grasps) and set(grasps.source) == {"cluster"}
+    np.testing.assert_allclose(grasps.X[0], expected.X[0], atol=2e-3)
