@@ -15,9 +15,20 @@ For a detection (a database model at a fitted pose X_WO):
     ``sum_p w_p P(q(g_p))``. Ground truth (Sec. V-A: the true model at the true pose) and the reference
     for the regression-versus-explicit comparison.
 
-:class:`DatabaseGraspPlanner` is the Drake system; :func:`plan_report` and :func:`run_database_pipeline`
-back the command line (``drake-grasp plan|run --planner database [--oracle]``); :func:`physics_check`
-executes the best database grasps of every test object with the PR2 arm.
+:class:`DatabaseGraspPlanner` is the Drake system; :func:`physics_check` executes the best database grasps
+of every test object with the PR2 arm. Command line (wired in :mod:`drake_grasp.cli`)::
+
+    drake-grasp plan --planner database [--oracle] [--seed S]
+        -> report = plan_report(scenario, oracle=args.oracle, seed=args.seed)
+           grasps = report.pop("grasps")             # GraspSet (world frame, ranked); grasps.save(path)
+           print(json.dumps(report))                 # detection, n_grasps, top_grasps, timings
+    drake-grasp run --planner database [--oracle] [--seed S] [--meshcat]
+        -> run_database_pipeline(scenario, oracle=args.oracle, seed=args.seed, meshcat=meshcat)
+    drake-grasp bench database                       # (suggested) the physics check over the test set
+        -> physics_check()                           # {summary: {objects, lifted, failures}, rows}
+
+Without ``--oracle`` the recognizer (:func:`drake_grasp.recognition.recognize_report`: render, segment,
+recognise) supplies the detections.
 """
 
 from __future__ import annotations

@@ -29,7 +29,17 @@ planner parameters, :data:`DATABASE_VERSION` and the planner's version, and the 
 ``calibration`` digest match the current ones. A model whose hash matches but whose calibration changed
 is relabelled in place (its confidences recomputed from the stored qualities), not replanned.
 
-CLI (``drake-grasp db ...``) maps onto :func:`build_database` and :func:`database_status`.
+Command line (wired in :mod:`drake_grasp.cli`)::
+
+    drake-grasp db build [--models A B ...] [--workers N] [--scheduler tcp://HOST:PORT]
+        -> build_database(models=args.models or None, workers=args.workers, scheduler=args.scheduler,
+                          progress=True)            # returns {built, relabelled, skipped, timings, out_dir}
+    drake-grasp db status [--json]
+        -> database_status()                        # [{model, grasps, positive, config_hash, built_hash,
+                                                    #   up_to_date, needs}]
+
+``--workers 0`` plans in the calling process (no dask); without ``--workers`` a LocalCluster with one
+single-threaded worker per core is used.
 """
 
 from __future__ import annotations

@@ -44,6 +44,8 @@ from drake_grasp.core import perturb
 #: Fingertip pad in G (DESIGN.md 6: about 0.036 along x by 0.022 along z, centred on G).
 PAD_X_G = (robot.FINGER_X_G[1] - 0.036, robot.FINGER_X_G[1])
 PAD_HALF_Z = 0.011
+#: Thickness of the compliant pad layer; the rigid fingertip behind it starts there (generate_pr2_sdf.py).
+PAD_THICKNESS = 0.006
 #: The proximal finger (between the palm and the pad) is recessed this far behind the pad face.
 PROXIMAL_X_G = (robot.FINGER_X_G[0], PAD_X_G[0])
 PROXIMAL_RECESS = 0.002
@@ -83,6 +85,12 @@ class QualityParams:
     max_surface_points : cap on the number of those samples.
     friction : contact friction coefficient with the pads; None combines :data:`PAD_FRICTION` with the
         model's dynamic friction (Drake's discrete solver uses the dynamic coefficient).
+    hull_obstacle : the gripper's rigid links (palm, fingertips behind the pads, proximal fingers) collide
+        with the object's **convex hull**, the pads with the mesh itself. This is how the simulation
+        resolves these pairs: the pads are compliant-hydroelastic and meet the object's rigid-hydroelastic
+        mesh, every other gripper link is point contact, for which Drake represents a mesh by its convex
+        hull; so a finger inside a container (a rim pinch) is blocked in physics. Set False if the gripper's
+        links become hydroelastic too.
     """
 
     pad_grid: tuple[int, int] = (7, 4)
@@ -98,6 +106,7 @@ class QualityParams:
     surface_spacing: float = 0.003
     max_surface_points: int = 12000
     friction: float | None = None
+    hull_obstacle: bool = True
 
     def digest(self) -> str:
         """Stable hash of the parameters (for configuration hashes)."""
@@ -216,6 +225,19 @@ class GraspQualityEvaluator:
         n_points = int(np.clip(mesh.area / params.surface_spacing**2, 500, params.max_surface_points))
         points, _ = trimesh.sample.sample_surface(mesh, n_points, seed=seed)
         self.surface_points = np.vstack([np.asarray(points, np.float64), vertices])
+        # What the rigid links collide with: the convex hull (see QualityParams.hull_obstacle) or the mesh.
+        if params.hull_obstacle:
+            hull = mesh.convex_hull
+            self._hull_scene = o3d.t.geometry.RaycastingScene()
+            self._hull_scene.add_triangles(o3d.core.Tensor(np.asarray(hull.vertices, np.float32)),
+                                           o3d.core.Tensor(np.asarray(hull.faces, dtype=np.uint32)))
+            self._hull_normals = np.asarray(hull.face_normals, dtype=np.float64)
+            n_hull = int(np.clip(hull.area / params.surface_spacing**2, 300, params.max_surface_points))
+            hp, _ = trimesh.sample.sample_surface(hull, n_hull, seed=seed + 1)
+            self.link_points = np.vstack([np.asarray(hp, np.float64), np.asarray(hull.vertices, np.float64)])
+        else:
+            self._hull_scene, self._hull_normals = self._scene, self.face_normals
+            self.link_points = self.surface_points
         self._xz, self._y0, self._on_pad = _finger_rays(params)
         self._tangents = _friction_pyramid(params.cone_edges)
 
@@ -284,23 +306,35 @@ class GraspQualityEvaluator:
         o_O = np.einsum("nij,nsrj->nsri", R, o_G) + p[:, None, None, :]
         d_O = -sign[None, :, None] * R[:, :, 1][:, None, :]  # (n, 2, 3)
         d_O = np.broadcast_to(d_O[:, :, None, :], o_O.shape)
-        rays = np.concatenate([o_O, d_O], axis=-1).reshape(-1, 6).astype(np.float32)
-        cast = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)
-        t = cast["t_hit"].numpy().astype(np.float64).reshape(n, 2, n_side)
-        prim = cast["primitive_ids"].numpy().astype(np.int64).reshape(n, 2, n_side)
+        rays = np.concatenate([o_O, d_O], axis=-1).astype(np.float32)
+        t = np.full((n, 2, n_side), np.inf)
+        normals = np.zeros((n, 2, n_side, 3))
+        # Pad rays meet the mesh; the proximal finger is a rigid link and meets what links meet.
+        for scene, face_normals, sel in ((self._scene, self.face_normals, self._on_pad),
+                                         (self._hull_scene, self._hull_normals, ~self._on_pad)):
+            if not sel.any():
+                continue
+            cast = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays[:, :, sel].reshape(-1, 6))), nthreads=1)
+            ts = cast["t_hit"].numpy().astype(np.float64).reshape(n, 2, -1)
+            prim = cast["primitive_ids"].numpy().astype(np.int64).reshape(n, 2, -1)
+            hit = np.isfinite(ts)
+            ns = np.zeros(ts.shape + (3,))
+            ns[hit] = face_normals[prim[hit]]
+            t[:, :, sel], normals[:, :, sel] = ts, ns
         t_max = (w_a[:, None, None] + self._y0)
         valid = np.isfinite(t) & (t <= t_max)
-        normals = np.zeros((n, 2, n_side, 3))
-        normals[valid] = self.face_normals[prim[valid]]
+        normals[~valid] = 0.0
         facing = np.einsum("nsri,nsi->nsr", normals, d_O[:, :, 0, :])
         # A first hit on a back face means the ray started inside the object (the finger is in it), or
         # grazed a facet of a curved surface: the origin's occupancy tells them apart.
         back = valid & (facing >= 0)
         if back.any():
-            origins = o_O[back].astype(np.float32)
-            occ = self._scene.compute_occupancy(o3d.core.Tensor(origins), nthreads=1).numpy() > 0
             inside = np.zeros(n, dtype=bool)
-            inside[np.nonzero(back)[0][occ]] = True
+            for scene, sel in ((self._scene, self._on_pad), (self._hull_scene, ~self._on_pad)):
+                b = back & sel
+                if b.any():
+                    occ = scene.compute_occupancy(o3d.core.Tensor(o_O[b].astype(np.float32)), nthreads=1).numpy() > 0
+                    inside[np.nonzero(b)[0][occ]] = True
             reason[(reason == OK) & inside] = COLLISION
         valid &= facing < 0
         # Each finger stops at its first contact: travel measured from its pad face.
@@ -407,24 +441,36 @@ class GraspQualityEvaluator:
         idx = np.flatnonzero(todo)
         if len(idx) == 0:
             return out
-        pts = self.surface_points.astype(np.float32)
         palm = np.array(robot.PALM_BOX_G, float)
         back = P.pregrasp_distance
         fx, fz = robot.FINGER_X_G, robot.FINGER_HALF_Z
         tol = 5e-4  # points on the pad face plane itself are the object between the fingers
-        step = max(1, chunk_elements // max(1, len(pts)))
-        for start in range(0, len(idx), step):
-            g = idx[start:start + step]
-            Rg = R[g].astype(np.float32)
-            q = np.matmul(pts, Rg) - np.matmul(p[g, None, :].astype(np.float32), Rg)
-            x, y, z = q[..., 0], q[..., 1], q[..., 2]
-            in_palm = ((x >= palm[0, 0] - back) & (x <= palm[0, 1] + P.palm_clearance)
+        # (points, part of the finger checked: inner offset from the pad face, x range) -- the pads and
+        # everything else meet the mesh; the rigid links also meet the convex hull (hull_obstacle).
+        sets = [(self.surface_points, [(tol, fx)])]
+        if P.hull_obstacle:
+            sets.append((self.link_points, [(PAD_THICKNESS, PAD_X_G), (PROXIMAL_RECESS, PROXIMAL_X_G)]))
+        for points, finger_parts in sets:
+            pts = points.astype(np.float32)
+            step = max(1, chunk_elements // max(1, len(pts)))
+            for start in range(0, len(idx), step):
+                g = idx[start:start + step]
+                g = g[~out[g]]
+                if len(g) == 0:
+                    continue
+                Rg = R[g].astype(np.float32)
+                q = np.matmul(pts, Rg) - np.matmul(p[g, None, :].astype(np.float32), Rg)
+                x, y, z = q[..., 0], q[..., 1], q[..., 2]
+                hit = ((x >= palm[0, 0] - back) & (x <= palm[0, 1] + P.palm_clearance)
                        & (np.abs(y) <= palm[1, 1]) & (np.abs(z) <= palm[2, 1]))
-            h = (w_a[g] / 2)[:, None]
-            ay = np.abs(y)
-            in_finger = ((x >= fx[0] - back) & (x <= fx[1]) & (ay >= h + tol)
-                         & (ay <= h + robot.FINGER_THICKNESS) & (np.abs(z) <= fz))
-            out[g] = (in_palm | in_finger).any(axis=1)
+                h = (w_a[g] / 2)[:, None]
+                ay = np.abs(y)
+                for inner, (x0, x1) in finger_parts:
+                    # The sweep trails behind the finger; the fingertip's trail is inside the proximal part's.
+                    x_lo = x0 - back if x0 == fx[0] else x0
+                    hit |= ((x >= x_lo) & (x <= x1) & (ay >= h + inner)
+                            & (ay <= h + robot.FINGER_THICKNESS) & (np.abs(z) <= fz))
+                out[g] = hit.any(axis=1)
         # A box entirely inside a thick solid holds no surface point: test the box centres too.
         rest = np.flatnonzero(todo & ~out)
         if len(rest):
@@ -432,7 +478,7 @@ class GraspQualityEvaluator:
             for lo, hi in self._boxes(w_a[rest]):
                 centres.append(np.einsum("nij,nj->ni", R[rest], (lo + hi) / 2) + p[rest])
             c = np.stack(centres, axis=1).reshape(-1, 3).astype(np.float32)
-            occ = self._scene.compute_occupancy(o3d.core.Tensor(c), nthreads=1).numpy().reshape(len(rest), -1)
+            occ = self._hull_scene.compute_occupancy(o3d.core.Tensor(c), nthreads=1).numpy().reshape(len(rest), -1)
             out[rest] = occ.any(axis=1)
         return out
 
