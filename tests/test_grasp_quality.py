@@ -115,3 +115,20 @@ def test_constants_match_the_execution_stack():
 def test_empty_batch(cylinder):
     assert cylinder.evaluate(np.zeros((0, 4, 4))).shape == (0,)
     assert cylinder.robust(np.zeros((0, 4, 4))).shape == (0,)
+
+
+def test_rim_pinch_is_blocked_by_the_convex_hull_the_physics_uses():
+    # A thin-walled tube (open container): pinch its wall from above, one finger inside.
+    tube = trimesh.creation.annulus(r_min=0.046, r_max=0.05, height=0.1)
+    tube.apply_translation([0.0, 0.0, 0.05])
+    X = np.eye(4)
+    X[:3, 0] = [0.0, 0.0, -1.0]  # top-down
+    X[:3, 1] = [1.0, 0.0, 0.0]  # closing across the wall (radial)
+    X[:3, 2] = np.cross(X[:3, 0], X[:3, 1])
+    X[:3, 3] = [0.048, 0.0, 0.065]  # pads 1.7-5.3 cm below the rim, the palm just above it
+    exact = gq.GraspQualityEvaluator(tube, params=gq.QualityParams(hull_obstacle=False))
+    q, d = exact.evaluate(X[None], 0.034, return_details=True)
+    assert q[0] > 0 and d["span"][0] == pytest.approx(0.004, abs=1.5e-3)  # a faceted 4 mm wall
+    hull = gq.GraspQualityEvaluator(tube)  # default: rigid links meet the convex hull
+    q, d = hull.evaluate(X[None], 0.034, return_details=True)
+    assert q[0] == 0 and d["reason"][0] == gq.COLLISION
