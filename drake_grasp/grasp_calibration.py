@@ -480,20 +480,20 @@ def fit_curve(quality, success) -> GraspCalibration:
     q, y = q[m], y[m]
 
     def nll(theta):
-        a = 1.0 / (1.0 + np.exp(-theta[0]))
-        s, k = np.exp(theta[1]), np.exp(theta[2])
+        a, s, k = theta[0], np.exp(theta[1]), np.exp(theta[2])
         p = np.clip(a * (1 - np.exp(-np.power(q / s, k))), 1e-9, 1 - 1e-9)
         return -np.sum(y * np.log(p) + (1 - y) * np.log(1 - p))
 
+    # Bounded: a success rate that is flat over q > 0 would otherwise drive s to 0 (a step at q = 0).
+    bounds = [(0.05, 0.999), (np.log(1e-4), np.log(1.0)), (np.log(0.3), np.log(6.0))]
     best = None
-    for s0 in np.quantile(q, [0.1, 0.3, 0.6]):
+    for s0 in np.quantile(q, [0.05, 0.3, 0.6]):
         for k0 in (0.7, 1.5, 3.0):
-            r = minimize(nll, [2.0, np.log(s0), np.log(k0)], method="Nelder-Mead",
-                         options={"xatol": 1e-6, "fatol": 1e-8, "maxiter": 4000})
+            x0 = [min(0.99, max(0.1, y.mean())), float(np.clip(np.log(s0), *bounds[1])), np.log(k0)]
+            r = minimize(nll, x0, method="L-BFGS-B", bounds=bounds)
             if best is None or r.fun < best.fun:
                 best = r
-    a = 1.0 / (1.0 + np.exp(-best.x[0]))
-    return GraspCalibration(float(a), float(np.exp(best.x[1])), float(np.exp(best.x[2])), "fit")
+    return GraspCalibration(float(best.x[0]), float(np.exp(best.x[1])), float(np.exp(best.x[2])), "fit")
 
 
 def binned(quality, success, n_bins: int = 10, n_boot: int = 2000, seed: int = 0) -> list[dict]:

@@ -1,0 +1,74 @@
+"""Quality -> success calibration (drake_grasp.grasp_calibration): the curve, the fit, the physics."""
+
+import json
+
+import numpy as np
+import pytest
+
+from drake_grasp import grasp_calibration as gc
+from drake_grasp.core import PERTURBATION_WEIGHTS
+
+
+def test_curve_is_zero_at_zero_and_bounded():
+    cal = gc.GraspCalibration(0.9, 0.03, 2.0)
+    q = np.array([-1.0, 0.0, 0.01, 0.03, 1.0])
+    p = cal.probability(q)
+    assert p[0] == p[1] == 0.0
+    assert np.all(np.diff(p) >= 0) and p[-1] == pytest.approx(0.9)
+    assert p[3] == pytest.approx(0.9 * (1 - np.exp(-1)))
+    q7 = np.array([[0.03, 0, 0.03, 0.03, 0.03, 0.03, 0.03]])
+    assert gc.robust_probability(q7, cal)[0] == pytest.approx(cal.probability(q7[0]) @ PERTURBATION_WEIGHTS)
+
+
+def test_fit_recovers_a_known_curve():
+    rng = np.random.default_rng(0)
+    truth = gc.GraspCalibration(0.93, 0.02, 1.5)
+    q = rng.uniform(0.0, 0.1, 2000)
+    y = rng.uniform(size=q.size) < truth.probability(q)
+    fit = gc.fit_curve(q, y)
+    grid = np.linspace(0.001, 0.1, 50)
+    assert np.max(np.abs(fit.probability(grid) - truth.probability(grid))) < 0.06
+
+
+def test_bins_have_bootstrap_intervals():
+    rng = np.random.default_rng(1)
+    q = np.r_[np.zeros(20), rng.uniform(0.01, 0.1, 200)]
+    y = np.r_[np.zeros(20, bool), rng.uniform(size=200) < 0.8]
+    bins = gc.binned(q, y, n_bins=4, n_boot=500)
+    assert len(bins) == 5 and bins[0]["q_high"] == 0 and bins[0]["success_rate"] == 0
+    assert sum(b["n"] for b in bins) == 220
+    for b in bins:
+        assert b["ci95"][0] <= b["success_rate"] <= b["ci95"][1]
+
+
+def test_missing_or_broken_file_gives_the_provisional_curve(tmp_path):
+    assert gc.load_grasp_calibration(tmp_path / "none.json") is gc.PROVISIONAL
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    assert gc.load_grasp_calibration(bad) is gc.PROVISIONAL
+    good = tmp_path / "grasps.json"
+    good.write_text(json.dumps({"parameters": {"a": 0.8, "s": 0.01, "k": 1.0}}))
+    cal = gc.load_grasp_calibration(good)
+    assert (cal.a, cal.s, cal.k) == (0.8, 0.01, 1.0)
+
+
+def test_floating_gripper_model_comes_from_the_arm():
+    text = gc.floating_gripper_sdf(gc.CALIBRATION_GRIPPER)
+    for name in ("r_gripper_palm_link", "r_gripper_l_finger_link", "l_pad_collision", "grasp_frame",
+                 "compliant_hydroelastic", "fg_rz"):
+        assert name in text
+    assert "r_shoulder_pan_link" not in text
+
+
+def side_grasp(z, along=0.0):
+    X = np.eye(4)
+    X[:3, 3] = [along, 0.0, z]  # approach +x_O towards the axis, closing along y_O
+    return X
+
+
+@pytest.mark.slow  # two physics runs, ~8 s on an idle core
+def test_floating_gripper_lifts_a_can_and_misses_beside_it():
+    lifted = gc.simulate_grasp("can_soup", side_grasp(0.05), 0.08, params=gc.CALIBRATION_GRIPPER)
+    assert lifted["success"] and lifted["held"] and lifted["lift_height"] > 0.1
+    missed = gc.simulate_grasp("can_soup", side_grasp(0.05, along=-0.12), 0.08, params=gc.CALIBRATION_GRIPPER)
+    assert not missed["success"] and missed["reason"] == "missed"
