@@ -18,8 +18,9 @@ MODELS = ["can_tuna", "mug_small"]
 
 
 def digests(folder):
+    # The build's products; timings vary run to run and .lock is the manifest's lock file.
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())
-            if p.name != gdb.TIMINGS}
+            if p.name != gdb.TIMINGS and p.name != ".lock"}
 
 
 def test_two_worker_cluster_is_byte_identical_to_one_process(tmp_path):
