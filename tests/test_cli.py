@@ -148,3 +148,17 @@ def test_recognize_saved_cloud(tmp_path, capsys):
 def test_recognize_missing_cloud(tmp_path, capsys):
     assert main(["recognize", "--cloud", str(tmp_path / "none.ply")]) == 2
     assert "cloud file not found" in capsys.readouterr().err
+
+
+def test_db_status_lists_every_model(capsys):
+    assert main(["db", "status", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["models"]
+    assert len(rows) == len(load_database())
+    assert {"model", "grasps", "config_hash", "up_to_date"} <= set(rows[0])
+
+
+def test_database_planner_needs_an_object_not_a_cloud(tmp_path, capsys):
+    cloud = tmp_path / "c.ply"
+    cloud.write_text("ply\n")
+    assert main(["plan", "--planner", "database", "--cloud", str(cloud)]) == 2
+    assert "--planner database needs --object" in capsys.readouterr().err
