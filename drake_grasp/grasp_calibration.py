@@ -15,14 +15,16 @@ The original executed 490 GraspIt!-planned grasps on the real PR2 and mapped Gra
   :mod:`drake_grasp.execution` (object's lowest point >= 5 cm above the table and both fingers on it).
   Execution is exact (no pose error): the execution errors are Eq. 4's business;
 * results are appended one JSON line per grasp to a work file, so an interrupted run resumes;
-* the quality axis is binned, the success fraction per bin gets a 95% bootstrap interval, and the curve
-  ``P(q) = a (1 - exp(-(q / s)^k))`` (``P(0) = 0``: a grasp the metric rejects is a failure) is
-  fitted by maximum likelihood. ``models/calibration/grasps.json`` records the parameters, the raw data
+* the quality axis is binned, the success fraction per bin gets a 95% bootstrap interval, and the logistic
+  ``P(q) = a / (1 + exp(-(q - m) / s))`` over q > 0 is fitted by maximum likelihood; ``P(q <= 0) = 0`` by
+  definition (a grasp the metric rejects counts as a failure: a miss must score 0, and Eq. 4 relies on it to
+  prefer grasps whose perturbations stay valid; the measured success rate of rejected grasps is reported
+  alongside). ``models/calibration/grasps.json`` records the parameters, the raw data
   and how they were made; ``models/calibration/grasps.png`` is the plot.
 
-Until that file exists :data:`PROVISIONAL` is used: the same curve with ``a = 0.95, s = 0.04, k = 1.5``,
-chosen by hand (the ceiling is the original curve's 0.95) so that the metric's typical good grasps (quality 0.05-0.1) map to 0.6-0.93 and
-marginal ones (< 0.02) below 0.3. It is a placeholder, not a measurement.
+Until that file exists :data:`PROVISIONAL` is used: the same curve with ``a = 0.95, m = 0.03, s = 0.01``,
+chosen by hand (the ceiling is the original curve's 0.95) so that the metric's typical good grasps (quality
+0.05-0.1) map to 0.84-0.95 and marginal ones (< 0.01) below 0.12. It is a placeholder, not a measurement.
 """
 
 from __future__ import annotations
@@ -49,35 +51,36 @@ CALIBRATION_VERSION = 1
 
 @dc.dataclass(frozen=True)
 class GraspCalibration:
-    """Quality -> probability of success, ``P(q) = a (1 - exp(-(q / s)^k))`` for q > 0, 0 at q <= 0.
+    """Quality -> probability of success, ``P(q) = a / (1 + exp(-(q - m) / s))`` for q > 0, 0 at q <= 0.
 
     Attributes
     ----------
-    a, s, k : the curve's ceiling, quality scale and shape.
+    a, m, s : the logistic's ceiling, midpoint and scale (quality units; m may be negative).
     source : where the parameters come from (a file path, or "provisional").
     """
 
     a: float
+    m: float
     s: float
-    k: float
     source: str = ""
 
     def probability(self, quality) -> np.ndarray:
         """P(success) for qualities (any shape), in [0, a]."""
         q = np.asarray(quality, dtype=np.float64)
-        p = self.a * (1.0 - np.exp(-np.power(np.maximum(q, 0.0) / self.s, self.k)))
+        p = self.a / (1.0 + np.exp(-(q - self.m) / self.s))
         return np.where(q > 0, p, 0.0)
 
     __call__ = probability
 
     def digest(self) -> str:
         """Hash of the parameters (enters the database's confidence hash)."""
-        text = json.dumps({"a": round(self.a, 9), "s": round(self.s, 9), "k": round(self.k, 9)}, sort_keys=True)
+        text = json.dumps({"kind": "logistic", "a": round(self.a, 9), "m": round(self.m, 9), "s": round(self.s, 9)},
+                          sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 #: Hand-chosen placeholder until the physics calibration exists (see the module notes).
-PROVISIONAL = GraspCalibration(0.95, 0.04, 1.5, "provisional")
+PROVISIONAL = GraspCalibration(0.95, 0.03, 0.01, "provisional")
 
 
 def calibration_path() -> Path:
@@ -93,7 +96,7 @@ def calibration_path() -> Path:
 def _load_cached(path: str, stamp: int) -> GraspCalibration:
     data = json.loads(Path(path).read_text())
     p = data["parameters"]
-    return GraspCalibration(float(p["a"]), float(p["s"]), float(p["k"]), str(path))
+    return GraspCalibration(float(p["a"]), float(p["m"]), float(p["s"]), str(path))
 
 
 def load_grasp_calibration(path: Path | None = None) -> GraspCalibration:
@@ -471,7 +474,8 @@ def default_work_file(tag: str) -> Path:
 
 
 def fit_curve(quality, success) -> GraspCalibration:
-    """Maximum-likelihood fit of ``P(q) = a (1 - exp(-(q / s)^k))`` to outcomes of grasps with q > 0."""
+    """Maximum-likelihood fit of the logistic ``P(q) = a / (1 + exp(-(q - m) / s))`` to the outcomes of the
+    grasps with q > 0 (bounded: ``a`` in [0.05, 0.999], ``m`` in [-0.2, 0.3], ``s`` in [1e-4, 0.2])."""
     from scipy.optimize import minimize
 
     q = np.asarray(quality, float)
@@ -480,20 +484,19 @@ def fit_curve(quality, success) -> GraspCalibration:
     q, y = q[m], y[m]
 
     def nll(theta):
-        a, s, k = theta[0], np.exp(theta[1]), np.exp(theta[2])
-        p = np.clip(a * (1 - np.exp(-np.power(q / s, k))), 1e-9, 1 - 1e-9)
+        a, mid, s = theta[0], theta[1], np.exp(theta[2])
+        p = np.clip(a / (1.0 + np.exp(-(q - mid) / s)), 1e-9, 1 - 1e-9)
         return -np.sum(y * np.log(p) + (1 - y) * np.log(1 - p))
 
-    # Bounded: a success rate that is flat over q > 0 would otherwise drive s to 0 (a step at q = 0).
-    bounds = [(0.05, 0.999), (np.log(1e-4), np.log(1.0)), (np.log(0.3), np.log(6.0))]
+    bounds = [(0.05, 0.999), (-0.2, 0.3), (np.log(1e-4), np.log(0.2))]
     best = None
-    for s0 in np.quantile(q, [0.05, 0.3, 0.6]):
-        for k0 in (0.7, 1.5, 3.0):
-            x0 = [min(0.99, max(0.1, y.mean())), float(np.clip(np.log(s0), *bounds[1])), np.log(k0)]
+    for m0 in np.quantile(q, [0.1, 0.5]).tolist() + [-0.02]:
+        for s0 in (0.003, 0.01, 0.03):
+            x0 = [min(0.99, max(0.1, y.mean())), float(np.clip(m0, -0.2, 0.3)), np.log(s0)]
             r = minimize(nll, x0, method="L-BFGS-B", bounds=bounds)
             if best is None or r.fun < best.fun:
                 best = r
-    return GraspCalibration(float(best.x[0]), float(np.exp(best.x[1])), float(np.exp(best.x[2])), "fit")
+    return GraspCalibration(float(best.x[0]), float(best.x[1]), float(np.exp(best.x[2])), "fit")
 
 
 def binned(quality, success, n_bins: int = 10, n_boot: int = 2000, seed: int = 0) -> list[dict]:
@@ -526,17 +529,26 @@ def plot_calibration(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     bins = result["bins"]
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    x = np.array([b["q_mean"] for b in bins])
-    r = np.array([b["success_rate"] for b in bins])
-    lo = np.array([b["ci95"][0] for b in bins])
-    hi = np.array([b["ci95"][1] for b in bins])
-    ax.errorbar(x, r, yerr=[r - lo, hi - r], fmt="o-", color="tab:blue", capsize=3,
-                label="simulated execution (95% bootstrap CI)")
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for group, colour, label in ((True, "tab:red", "q = 0, rejected by the metric (95% bootstrap CI)"),
+                                 (False, "tab:blue", "q > 0 (95% bootstrap CI)")):
+        sel = [b for b in bins if (b["q_high"] <= 0) == group]
+        if not sel:
+            continue
+        x = np.array([b["q_mean"] for b in sel])
+        r = np.array([b["success_rate"] for b in sel])
+        lo = np.array([b["ci95"][0] for b in sel])
+        hi = np.array([b["ci95"][1] for b in sel])
+        ax.errorbar(x, r, yerr=[r - lo, hi - r], fmt="o" if group else "o-", color=colour, capsize=3,
+                    label="simulated success, " + label)
     p = result["parameters"]
-    cal = GraspCalibration(p["a"], p["s"], p["k"])
-    qq = np.linspace(0, max(x.max(), 1e-3) * 1.1, 300)
-    ax.plot(qq, cal.probability(qq), "k-", label=f"P = {p['a']:.2f} (1 - exp(-(q/{p['s']:.3f})^{p['k']:.2f}))")
+    cal = GraspCalibration(p["a"], p["m"], p["s"])
+    q_max = max(b["q_high"] for b in bins)
+    qq = np.linspace(0, max(q_max, 1e-3) * 1.05, 300)[1:]
+    sign = "-" if p["m"] >= 0 else "+"
+    ax.plot(qq, cal.probability(qq), "k-",
+            label=f"fit: P = {p['a']:.3f} / (1 + exp(-(q {sign} {abs(p['m']):.4f}) / {p['s']:.4f})), q > 0")
+    ax.plot([0], [0], "ks", label="model: P(0) = 0 by definition")
     ax.set_xlabel("grasp quality q (Ferrari-Canny epsilon with penalties)")
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.02)
@@ -567,7 +579,7 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
     Returns
     -------
     dict
-        What ``grasps.json`` holds: ``kind``, ``parameters`` {a, s, k}, ``bins``, ``raw``, ``method``, ...
+        What ``grasps.json`` holds: ``kind``, ``parameters`` {a, m, s}, ``bins``, ``raw``, ``method``, ...
     """
     from tqdm import tqdm
 
@@ -615,9 +627,9 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
     y = np.array([bool(r["success"]) for r in raw])
     cal = fit_curve(q, y)
     result = {
-        "kind": "a * (1 - exp(-(q / s)^k)) for q > 0, 0 for q <= 0",
+        "kind": "logistic: a / (1 + exp(-(q - m) / s)) for q > 0, 0 for q <= 0",
         "version": CALIBRATION_VERSION,
-        "parameters": {"a": cal.a, "s": cal.s, "k": cal.k},
+        "parameters": {"a": cal.a, "m": cal.m, "s": cal.s},
         "n_grasps": len(raw),
         "success_rate": float(y.mean()),
         "success_rate_q0": float(y[q <= 0].mean()) if (q <= 0).any() else None,
@@ -631,7 +643,7 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
                          "with the grip-force limit, lift 12 cm, move 25 cm to the side, hold; exact "
                          "execution (perturbations are Eq. 4's part); timing and step in gripper_params",
             "success": "object's lowest point >= 5 cm above the table and both fingers on it at the end",
-            "fit": "maximum likelihood over the grasps with q > 0 (Nelder-Mead, several starts)",
+            "fit": "maximum likelihood over the grasps with q > 0 (L-BFGS-B, bounded, several starts)",
             "bootstrap": "2000 resamples per bin, 2.5/97.5 percentiles",
             "gripper_params": dc.asdict(params),
             "quality_params_digest": QualityParams().digest(),

@@ -201,7 +201,7 @@ def _manifest_header(params: PlannerParams, calibration: GraspCalibration) -> di
         "format_version": DATABASE_VERSION, "planner_version": PLANNER_VERSION,
         "planner_params": params.to_dict(), "planner_digest": params.digest(),
         "calibration": {"source": Path(calibration.source).name if calibration.source else "",
-                        "a": calibration.a, "s": calibration.s, "k": calibration.k,
+                        "a": calibration.a, "m": calibration.m, "s": calibration.s,
                         "digest": calibration.digest()},
     }
 

@@ -194,6 +194,7 @@ def antipodal_pairs(mesh: trimesh.Trimesh, scene, rng: np.random.Generator, para
         t = cast["t_hit"].numpy().astype(np.float64)
         prim = cast["primitive_ids"].numpy().astype(np.int64)
         hit = alive & np.isfinite(t) & (travelled + t <= P.max_span)
+        t = np.where(hit, t, 0.0)  # no arithmetic on the misses' infinite distances
         normal = np.zeros_like(d)
         normal[hit] = face_normals[prim[hit]]
         exiting = hit & ((normal * d).sum(1) > 0)

@@ -55,7 +55,7 @@ def test_resume_status_and_relabel(tmp_path):
     assert not any(r["up_to_date"] for r in gdb.database_status(MODELS, out_dir=out, params=other))
     # A new calibration relabels (confidences only) without replanning.
     before = gdb.load_model_grasps("can_tuna", out)
-    cal = GraspCalibration(0.5, 0.02, 1.0, "test")
+    cal = GraspCalibration(0.5, 0.02, 0.01, "test")
     assert gdb.database_status(MODELS, out_dir=out, params=SMALL, calibration=cal)[0]["needs"] == "relabel"
     result = gdb.build_database(MODELS, workers=0, params=SMALL, out_dir=out, progress=False, calibration=cal)
     assert result["relabelled"] == MODELS and result["built"] == []

@@ -10,19 +10,19 @@ from drake_grasp.core import PERTURBATION_WEIGHTS
 
 
 def test_curve_is_zero_at_zero_and_bounded():
-    cal = gc.GraspCalibration(0.9, 0.03, 2.0)
+    cal = gc.GraspCalibration(0.9, 0.03, 0.01)
     q = np.array([-1.0, 0.0, 0.01, 0.03, 1.0])
     p = cal.probability(q)
     assert p[0] == p[1] == 0.0
     assert np.all(np.diff(p) >= 0) and p[-1] == pytest.approx(0.9)
-    assert p[3] == pytest.approx(0.9 * (1 - np.exp(-1)))
+    assert p[3] == pytest.approx(0.45)
     q7 = np.array([[0.03, 0, 0.03, 0.03, 0.03, 0.03, 0.03]])
     assert gc.robust_probability(q7, cal)[0] == pytest.approx(cal.probability(q7[0]) @ PERTURBATION_WEIGHTS)
 
 
 def test_fit_recovers_a_known_curve():
     rng = np.random.default_rng(0)
-    truth = gc.GraspCalibration(0.93, 0.02, 1.5)
+    truth = gc.GraspCalibration(0.93, 0.03, 0.008)
     q = rng.uniform(0.0, 0.1, 2000)
     y = rng.uniform(size=q.size) < truth.probability(q)
     fit = gc.fit_curve(q, y)
@@ -47,9 +47,9 @@ def test_missing_or_broken_file_gives_the_provisional_curve(tmp_path):
     bad.write_text("{")
     assert gc.load_grasp_calibration(bad) is gc.PROVISIONAL
     good = tmp_path / "grasps.json"
-    good.write_text(json.dumps({"parameters": {"a": 0.8, "s": 0.01, "k": 1.0}}))
+    good.write_text(json.dumps({"parameters": {"a": 0.8, "m": 0.01, "s": 0.005}}))
     cal = gc.load_grasp_calibration(good)
-    assert (cal.a, cal.s, cal.k) == (0.8, 0.01, 1.0)
+    assert (cal.a, cal.m, cal.s) == (0.8, 0.01, 0.005)
 
 
 def test_floating_gripper_model_comes_from_the_arm():
