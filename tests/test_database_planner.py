@@ -139,3 +139,16 @@ def test_plan_report_with_the_oracle():
     assert report["detection"]["mode"] == "oracle"
     assert report["n_grasps"] > 0 and len(report["top_grasps"]) == 5
     assert all("ground_truth" in r for r in report["top_grasps"])
+
+
+def test_pipeline_without_grasps_reports_like_an_execution():
+    # box_large is wider than the gripper's opening in every direction: nothing to execute.
+    from drake_grasp.scenario import ObjectPlacement, load_scenario
+
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model="box_large", x=0.64, y=-0.05, yaw=0.4)]
+    out = dp.run_database_pipeline(scenario, oracle=True)
+    ex = out["execution"]
+    assert (ex["object"], ex["success"], ex["reason"], ex["tried"], ex["executed_index"]) == (
+        "box_large", False, "no grasp proposed", 0, -1)
+    assert out["planner"]["n_grasps"] == 0 and out["executed_grasp"] is None
