@@ -44,6 +44,7 @@ def test_wheel_has_the_model_database(wheel):
     ).stdout.split()
     if not committed:  # not a git checkout: compare against the folder
         committed = [str(p.relative_to(ROOT)) for p in (ROOT / "models").rglob("*") if p.is_file()]
-    expected = {"drake_grasp/" + f for f in committed}
+    # Dot files (.gitignore) are repository housekeeping, not model data.
+    expected = {"drake_grasp/" + f for f in committed if not f.rsplit("/", 1)[-1].startswith(".")}
     assert "drake_grasp/models/objects/manifest.json" in expected
     assert expected <= wheel, sorted(expected - wheel)[:10]
