@@ -507,10 +507,16 @@ def run_cluster_calibration(
         "planner_parameters": dc.asdict(ClusterPlannerParams()),
         "planner_key": key,
         "git_commit": _git_commit(),
+        "git_commit_note": ("the commit this file was written at; the execution rows are keyed by planner_key "
+                            "(planner parameters and SCORE_VERSION), which any score change alters"),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "platform": platform.platform(),
         "wall_time_s_this_run": round(elapsed, 1),
+        "analyse_only": analyse_only,
+        "scene_wall_s_total": round(sum(r.get("wall_s", 0.0) for r in rows), 1),
+        "workers": workers,
         "n_jobs": len(jobs),
+        "n_scenes_done": len(rows),
     }
     doc = calibration_document(result, rows, made)
     json_path = out / "cluster.json"
