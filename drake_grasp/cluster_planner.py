@@ -513,8 +513,13 @@ def _grouped(ufunc, k: np.ndarray, values: np.ndarray, K: int) -> np.ndarray:
     return out
 
 
+#: OpenBLAS runs a matrix product single-threaded below this many multiply-adds (M * N * K); the
+#: projections are chunked under it, since on a shared machine threads contend and slow it down.
+_BLAS_SINGLE_THREAD_MNK = 262144
+
+
 def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_reach: np.ndarray,
-                     z_reach: float, chunk: int = 64):
+                     z_reach: float):
     """(grasp, point) pairs inside each grasp's region of interest, with the points' G coordinates.
 
     Parameters
@@ -525,23 +530,28 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
 
     Returns
     -------
-    kk, nn : (P,) grasp and point indices, grouped by grasp in increasing order (the grouped
-    reductions rely on it); x, y, z : (P,) coordinates in the grasp frame at the start pose.
+    kk : (P,) grasp indices, in increasing order (the grouped reductions rely on it);
+    x, y, z : (P,) the points' coordinates in the grasp frame at the start pose.
 
-    This is the planner's hot loop: the (K, N) projections run over chunks of grasps small enough to
-    stay in cache, with einsum (BLAS gains nothing with an inner dimension of 3, and its threads only
-    contend).
+    This is the planner's hot loop: (k, 3) x (3, N) products per axis, in chunks of grasps small
+    enough for single-threaded BLAS and for the (k, N) temporaries to stay in cache.
     """
     N = len(Pc)
+    K = len(pc)
+    PT = np.ascontiguousarray(Pc.T)
     lo = x_range[0]
-    hi = np.broadcast_to(np.asarray(x_range[1], float), (len(pc),))
+    hi = np.broadcast_to(np.asarray(x_range[1], float), (K,))
+    offsets = np.einsum("kji,kj->ki", R, pc)  # (K, 3): each origin's coordinates along G's axes
+    # One C-contiguous (K, 3) array per axis: numpy hands only contiguous operands to BLAS.
+    axes = [np.ascontiguousarray(R[:, :, i]) for i in range(3)]
+    chunk = int(max(1, min(256, _BLAS_SINGLE_THREAD_MNK // max(3 * N, 1))))
     out = []
-    for start in range(0, len(pc), chunk):
+    for start in range(0, K, chunk):
         sl = slice(start, start + chunk)
+
         def project(i):
-            axis = R[sl, :, i]
-            A = np.einsum("kj,nj->kn", axis, Pc)
-            A -= np.einsum("kj,kj->k", axis, pc[sl])[:, None]
+            A = axes[i][sl] @ PT
+            A -= offsets[sl, i][:, None]
             return A
 
         Z = project(2)
@@ -553,10 +563,10 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
         mask &= X < hi[sl, None]
         flat = np.flatnonzero(mask)
         k = np.repeat(np.arange(mask.shape[0]), np.count_nonzero(mask, axis=1))
-        out.append((k + start, flat - k * N, X.ravel()[flat], Y.ravel()[flat], Z.ravel()[flat]))
+        out.append((k + start, X.ravel()[flat], Y.ravel()[flat], Z.ravel()[flat]))
     if not out:
         e = np.zeros(0)
-        return e.astype(np.int64), e.astype(np.int64), e, e, e
+        return e.astype(np.int64), e, e, e
     return tuple(np.concatenate(c) for c in zip(*out))
 
 
@@ -588,7 +598,8 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
 
     # The table: the lowest gripper corner rises or sinks linearly with the advance.
     corners = _box_corners_G(opening)  # (K, 24, 3)
-    h_corner = np.einsum("kcj,kij,i->kc", corners, R, n) + (table.height_above(p0))[:, None]
+    h_corner = corners @ (R.transpose(0, 2, 1) @ n)[:, :, None]  # (K, 24, 1): heights above p0
+    h_corner = h_corner[:, :, 0] + (table.height_above(p0))[:, None]
     h0 = h_corner.min(axis=1)
     rate = x_G @ n
     table_start = h0 < params.table_clearance - 1e-12
@@ -609,7 +620,7 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     # Depths that can matter: from the palm's back to the look-ahead past the fingertips, over the
     # whole advance (the advance only decreases a point's depth).
     x_range = (pr2.PALM_BOX_G[0][0], FINGER_X[1] + params.ahead_lookahead + M * step)
-    kk, nn, x, y, z = _pairs_in_region(Pc, pc, R, x_range, y_reach, z_reach)
+    kk, x, y, z = _pairs_in_region(Pc, pc, R, x_range, y_reach, z_reach)
 
     # Collision counts at every step: a difference array over (grasp, step), palm and fingers apart.
     # A point at depth x inside a box's cross-section is inside the box for advances in
@@ -647,9 +658,11 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     s = j_eval * step
     n_colliding = total[np.arange(K), j_eval]
 
-    # Points between the fingers at the final pose.
+    # Points between the fingers at the final pose: only pairs ahead of the palm face matter now.
     xf = x - s[kk]
-    in_fingers_x = (xf >= FINGER_X[0]) & (xf <= FINGER_X[1])
+    ahead_of_palm = np.flatnonzero(xf >= FINGER_X[0])
+    kk, xf, y, z, ay, az, half = (v[ahead_of_palm] for v in (kk, xf, y, z, ay, az, half))
+    in_fingers_x = xf <= FINGER_X[1]
     inside_opening = ay < half
     enclosed = in_fingers_x & inside_opening
     between = enclosed & (az < pr2.FINGER_HALF_Z)
