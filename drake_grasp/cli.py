@@ -197,6 +197,24 @@ def cmd_calibrate(args) -> int:
         )
         print(write_json({k: str(v) if isinstance(v, Path) else v for k, v in out.items()}, None))
         return 0
+    if args.what == "cluster":
+        from drake_grasp.cluster_calibration import run_cluster_calibration
+
+        out = run_cluster_calibration(scenes_per_object=args.scenes_per_object, seed=args.seed,
+                                      workers=args.workers, scheduler=args.scheduler,
+                                      executions_per_scene=args.executions_per_scene,
+                                      analyse_only=args.analyse_only)
+        print(write_json(out, None))
+        return 0
+    if args.what == "grasps":
+        from drake_grasp.grasp_calibration import run_grasp_calibration
+
+        if args.grasps < 20:
+            raise CliError("--grasps must be at least 20 (ten quality bins need a few grasps each)")
+        out = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler,
+                                    seed=args.seed)
+        print(write_json({k: out[k] for k in ("parameters", "n_grasps", "success_rate", "success_rate_q0")}, None))
+        return 0
     raise CliError(f"unknown calibration {args.what!r}")
 
 
@@ -356,6 +374,31 @@ def cmd_bench(args) -> int:
                                       json_path=Path(args.json) if args.json else None)
         print(write_json(result["summary"], None))
         return 0
+    if args.what in ("cluster", "cluster-pipeline"):
+        from drake_grasp import cluster_calibration
+
+        if args.what == "cluster":
+            result = cluster_calibration.benchmark_planner(args.objects, seed=args.seed)
+        else:
+            result = cluster_calibration.evaluate_pipeline(args.objects, seed=args.seed, workers=args.workers)
+        if args.json:
+            write_json(result, args.json)
+        print(write_json(result["summary"], None))
+        return 0
+    if args.what in ("database", "database-physics"):
+        from drake_grasp import database_planner
+        from drake_grasp.object_models import test_set
+
+        if args.what == "database":
+            result = database_planner.compare_regression_explicit(args.objects or test_set(), seed=args.seed)
+            summary = {k: result[k] for k in ("pooled", "regression_ms_per_grasp", "explicit_ms_per_grasp")}
+        else:
+            result = database_planner.physics_check(args.objects, seed=args.seed)
+            summary = result["summary"]
+        if args.json:
+            write_json(result, args.json)
+        print(write_json(summary, None))
+        return 0
     raise CliError(f"unknown benchmark {args.what!r}")
 
 
@@ -487,11 +530,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_recognize)
 
     p = sub.add_parser("calibrate", help="physics/recognition calibrations (long)")
-    p.add_argument("what", choices=["recognition"], help="recognition: score -> P(correct) (Fig. 3)")
+    p.add_argument("what", choices=["recognition", "cluster", "grasps"],
+                   help="recognition: score -> P(correct) (Fig. 3); cluster: cluster planner score -> "
+                        "P(success) from PR2 executions; grasps: database grasp quality -> P(success) (Fig. 5)")
     p.add_argument("--clouds-per-object", type=int, default=13, help="recognition: clouds per training model")
     p.add_argument("--rerecognize", action="store_true", help="recognition: redo recognition on saved clusters")
     p.add_argument("--database-only", action="store_true",
                    help="recognition: fit on the database condition alone (default: database and novel pooled)")
+    p.add_argument("--scenes-per-object", type=int, default=2, help="cluster: random poses per training model")
+    p.add_argument("--executions-per-scene", type=int, default=3, help="cluster: grasps executed per scene")
+    p.add_argument("--analyse-only", action="store_true",
+                   help="cluster: refit from the executions already made (e.g. after an interrupted run)")
+    p.add_argument("--grasps", type=int, default=440, help="grasps: executions (default 440; the paper: 490)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="local dask workers (default 1: in process)")
     p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing dask scheduler")
@@ -509,14 +559,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_execute)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["core", "scene", "execute", "recognition"],
+    p.add_argument("what", choices=["core", "scene", "execute", "recognition", "cluster", "cluster-pipeline",
+                                    "database", "database-physics"],
                    help="core: regression speed; scene: render and segment the test objects; "
                         "execute: a simple grasp of each test object with the PR2 in physics; "
-                        "recognition: top-1/top-5 accuracy, novel-condition siblings, speed, memory")
+                        "recognition: top-1/top-5 accuracy, novel-condition siblings, speed, memory; "
+                        "cluster: planning and explicit evaluation times; cluster-pipeline: perceive, plan "
+                        "and execute each test object with the cluster planner; database: regression versus "
+                        "explicit evaluation (agreement, times); database-physics: the best database grasp "
+                        "of each test object (true model and pose) executed by the PR2")
     p.add_argument("--poses", type=int, help="scene, recognition: random poses per object (default 3, 4)")
-    p.add_argument("--objects", nargs="+", metavar="NAME", help="scene, execute: models (default: the test set)")
+    p.add_argument("--objects", nargs="+", metavar="NAME", help="models (default: the test set)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1, help="recognition: local dask workers")
+    p.add_argument("--workers", type=int, default=1, help="recognition, cluster-pipeline: local dask workers")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.set_defaults(func=cmd_bench)
 

@@ -474,7 +474,9 @@ def run_cluster_calibration(
         raise ValueError("scenes_per_object and executions_per_scene must be at least 1")
     work = Path(work_dir) if work_dir is not None else default_work_dir()
     key = planner_key()
-    results_path = work / f"rows-seed{seed}-{key}-e{executions_per_scene}.jsonl"
+    from drake_grasp.robot import model_digest
+
+    results_path = work / f"rows-seed{seed}-{key}-pr2{model_digest()}-e{executions_per_scene}.jsonl"
     jobs = make_jobs(names, scenes_per_object, seed)
     jobs = [jobs[i] for i in np.random.default_rng(seed).permutation(len(jobs))]
     start = time.perf_counter()
@@ -506,9 +508,11 @@ def run_cluster_calibration(
         "success": "execution.judge_outcome: object lifted >= 5 cm, moved to the side and held at the end",
         "planner_parameters": dc.asdict(ClusterPlannerParams()),
         "planner_key": key,
+        "robot_model_digest": model_digest(),
         "git_commit": _git_commit(),
         "git_commit_note": ("the commit this file was written at; the execution rows are keyed by planner_key "
-                            "(planner parameters and SCORE_VERSION), which any score change alters"),
+                            "(planner parameters and SCORE_VERSION), which any score change alters, and by the PR2 model files' "
+                            "digest (robot.model_digest)"),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "platform": platform.platform(),
         "wall_time_s_this_run": round(elapsed, 1),
@@ -598,11 +602,13 @@ def evaluate_pipeline(names: Sequence[str] | None = None, seed: int = 0, *, work
     dict: ``summary`` {objects, grasped, failures [{object, reason, detail}], median plan_s} and ``rows``.
     """
     from drake_grasp import object_models
+    from drake_grasp.robot import model_digest
 
     names = list(names) if names is not None else object_models.test_set()
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "cluster_evaluation"
     jobs = make_jobs(names, 1, seed)
-    rows = run_jobs(jobs, work / f"pipeline-seed{seed}-{planner_key()}-t{max_tries}.jsonl", pipeline_job,
+    rows = run_jobs(jobs, work / f"pipeline-seed{seed}-{planner_key()}-pr2{model_digest()}-t{max_tries}.jsonl",
+                    pipeline_job,
                     workers=workers, scheduler=scheduler, progress=progress, desc="pipeline",
                     max_tries=max_tries)
     failures = []
@@ -672,10 +678,26 @@ def random_grasps_near(cluster, n: int, rng: np.random.Generator) -> np.ndarray:
     return X
 
 
+def grasps_near_plan(X_planned: np.ndarray, n: int, rng: np.random.Generator, *, sigma_p: float = 0.005,
+                     sigma_deg: float = 8.0) -> np.ndarray:
+    """(n, 4, 4) planned grasps (drawn with replacement) moved by N(0, sigma_p) per axis and turned by
+    N(0, sigma_deg) about a random axis: plausible proposals of another representation, most of which
+    survive the evaluation's cheap rejection test (unlike :func:`random_grasps_near`)."""
+    from scipy.spatial.transform import Rotation
+
+    X = np.asarray(X_planned, float)[rng.integers(0, len(X_planned), n)].copy()
+    turn = Rotation.from_rotvec(rng.normal(0.0, np.deg2rad(sigma_deg), (n, 3)))
+    X[:, :3, :3] = turn.as_matrix() @ X[:, :3, :3]
+    X[:, :3, 3] += rng.normal(0.0, sigma_p, (n, 3))
+    return X
+
+
 def benchmark_planner(names: Sequence[str] | None = None, seed: int = 0, *, n_eval: int = 1000,
                       repeats: int = 7, work_dir: Path | None = None) -> dict:
     """Time the planner on rendered clusters of the test models and the explicit evaluation of
-    ``n_eval`` grasps per cluster (``random_grasps_near``).
+    ``n_eval`` grasps per cluster: random grasps around the cluster (:func:`random_grasps_near`, most
+    of them in collision), and planned grasps moved a little (:func:`grasps_near_plan`, most of them
+    plausible, the harder case).
 
     Each measurement is repeated ``repeats`` times after a warm-up; the median and the minimum of the
     wall time and of the process CPU time are kept (on a shared machine the minimum is the least
@@ -709,6 +731,7 @@ def benchmark_planner(names: Sequence[str] | None = None, seed: int = 0, *, n_ev
         rng = np.random.default_rng([seed, len(rows)])
         X = random_grasps_near(cluster, n_eval, rng)
         plan = plan_cluster_grasps(cluster, table, calibration=calibration)
+        X_near = grasps_near_plan(plan.grasps.X, n_eval, rng) if len(plan.grasps) else X
         rows.append({
             "object": name, "n_points": cluster.n_points, "n_candidates": plan.n_candidates,
             "n_grasps": len(plan.grasps),
@@ -716,12 +739,14 @@ def benchmark_planner(names: Sequence[str] | None = None, seed: int = 0, *, n_ev
             "eval_ms": timed(lambda: evaluate_on_cluster(X, cluster, table, calibration=calibration)),
             "eval_advance_ms": timed(lambda: evaluate_on_cluster(X, cluster, table, advance=True,
                                                                  calibration=calibration)),
+            "eval_near_plan_ms": timed(lambda: evaluate_on_cluster(X_near, cluster, table, calibration=calibration)),
+            "near_plan_accepted": int((evaluate_on_cluster(X_near, cluster, table, calibration=calibration) > 0).sum()),
         })
     summary = {"clusters": len(rows), "n_eval": n_eval, "repeats": repeats,
                "median_n_points": float(np.median([r["n_points"] for r in rows])) if rows else None,
                "load_average_before": [round(v, 2) for v in load_before],
                "load_average_after": [round(v, 2) for v in os.getloadavg()]}
-    for key in ("plan_ms", "eval_ms", "eval_advance_ms"):
+    for key in ("plan_ms", "eval_ms", "eval_advance_ms", "eval_near_plan_ms"):
         for stat in ("wall_median", "wall_min", "cpu_median", "cpu_min"):
             summary[f"{key}_{stat}"] = float(np.median([r[key][stat] for r in rows])) if rows else None
     summary["max_plan_ms_wall_median"] = float(max(r["plan_ms"]["wall_median"] for r in rows)) if rows else None

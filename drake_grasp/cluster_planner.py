@@ -545,24 +545,32 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
     # One C-contiguous (K, 3) array per axis: numpy hands only contiguous operands to BLAS.
     axes = [np.ascontiguousarray(R[:, :, i]) for i in range(3)]
     chunk = int(max(1, min(256, _BLAS_SINGLE_THREAD_MNK // max(3 * N, 1))))
+    # Buffers reused by every chunk: fresh (chunk, N) arrays are large enough to be mapped and page-faulted
+    # anew on each allocation, which cost more than the products themselves.
+    buf = np.empty((3, min(chunk, K), N))
+    mask = np.empty((min(chunk, K), N), bool)
+    tmp = np.empty((min(chunk, K), N), bool)
     out = []
     for start in range(0, K, chunk):
         sl = slice(start, start + chunk)
+        k_n = len(axes[0][sl])
+        X, Y, Z = (b[:k_n] for b in buf)
+        m, t = mask[:k_n], tmp[:k_n]
 
-        def project(i):
-            A = axes[i][sl] @ PT
-            A -= offsets[sl, i][:, None]
-            return A
+        def project(i, into):
+            np.matmul(axes[i][sl], PT, out=into)
+            into -= offsets[sl, i][:, None]
+            return into
 
-        Z = project(2)
-        mask = np.abs(Z) < z_reach
-        Y = project(1)
-        mask &= np.abs(Y) < y_reach[sl, None]
-        X = project(0)
-        mask &= X > lo
-        mask &= X < hi[sl, None]
-        flat = np.flatnonzero(mask)
-        k = np.repeat(np.arange(mask.shape[0]), np.count_nonzero(mask, axis=1))
+        project(2, Z)
+        np.less(np.abs(Z, out=X), z_reach, out=m)  # X is scratch until its own projection
+        project(1, Y)
+        m &= np.less(np.abs(Y, out=X), y_reach[sl, None], out=t)
+        project(0, X)
+        m &= np.greater(X, lo, out=t)
+        m &= np.less(X, hi[sl, None], out=t)
+        flat = np.flatnonzero(m)
+        k = np.repeat(np.arange(k_n), np.count_nonzero(m, axis=1))
         out.append((k + start, X.ravel()[flat], Y.ravel()[flat], Z.ravel()[flat]))
     if not out:
         e = np.zeros(0)
@@ -911,15 +919,91 @@ def score_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=None, 
                        res["section_width"], res["n_between"], res["n_colliding"], advanced, res["terms"])
 
 
+#: Margin (m) by which :func:`_surely_rejected` shrinks the gripper boxes (and grows the region between
+#: the fingers): far above float32 rounding of centimetre-scale coordinates (~1e-8 m), so its verdicts
+#: always agree with the exact test.
+_PREFILTER_MARGIN = 1e-6
+
+
+def _surely_rejected(points: np.ndarray, R: np.ndarray, p: np.ndarray, opening: np.ndarray, travel: float,
+                     params: ClusterPlannerParams, stride: int = 8) -> np.ndarray:
+    """(K,) bool: grasps the exact score is certain to reject, found by a cheaper conservative test.
+
+    A grasp starting at pose (R, p) with the given opening is rejected if more than
+    ``max_colliding_points`` cluster points are inside the palm or a finger at the start, or if fewer
+    than ``min_points_between`` lie where the fingers could close on them (between the fingertips at
+    the widest opening, anywhere along the ``travel`` the advance may cover). Both are counted on
+    float32 dense products with :data:`_PREFILTER_MARGIN` in the safe direction, first on every
+    ``stride``-th point for the collisions (colliding grasps hold many points), then on all points for
+    the grasps still undecided.
+    """
+    K, N = len(p), len(points)
+    out = np.zeros(K, bool)
+    if K == 0 or N == 0:
+        return out
+    m = _PREFILTER_MARGIN
+    (px_lo, px_hi), _, _ = pr2.PALM_BOX_G
+    fx_lo, fx_hi = FINGER_X
+    widest = max(params.openings) / 2 + m
+    ref = points.mean(axis=0)
+    Pc = (points - ref).astype(np.float32)
+    offsets = np.einsum("kji,kj->ki", R, p - ref).astype(np.float32)
+    axes = [np.ascontiguousarray(R[:, :, i], dtype=np.float32) for i in range(3)]
+    half = (np.asarray(opening, float) / 2).astype(np.float32)
+    stages = ((Pc[::stride], False), (Pc, True)) if stride > 1 else ((Pc, True),)
+    for subset, count_between in stages:
+        todo = np.flatnonzero(~out)
+        PT = np.ascontiguousarray(subset.T)
+        chunk = int(max(1, min(512, _BLAS_SINGLE_THREAD_MNK // max(3 * len(subset), 1))))
+        for start in range(0, len(todo), chunk):
+            g = todo[start:start + chunk]
+            X = axes[0][g] @ PT - offsets[g, 0][:, None]
+            Y = np.abs(axes[1][g] @ PT - offsets[g, 1][:, None])
+            Z = np.abs(axes[2][g] @ PT - offsets[g, 2][:, None])
+            in_palm = (Z < PALM_HALF_Z - m) & (Y < _PALM_HALF_Y - m) & (X > px_lo + m) & (X < px_hi - m)
+            hg = half[g][:, None]
+            in_finger = ((Z < pr2.FINGER_HALF_Z - m) & (Y > hg + m) & (Y < hg + (pr2.FINGER_THICKNESS - m))
+                         & (X > fx_lo + m) & (X < fx_hi - m))
+            reject = np.count_nonzero(in_palm | in_finger, axis=1) > params.max_colliding_points
+            if count_between:
+                between = (Z < pr2.FINGER_HALF_Z + m) & (Y < widest) & (X > fx_lo - m) & (X < fx_hi + travel + m)
+                reject |= np.count_nonzero(between, axis=1) < params.min_points_between
+            out[g] = reject
+    return out
+
+
 def evaluate_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=None, advance: bool = False,
                         params: ClusterPlannerParams = ClusterPlannerParams(),
                         calibration: ScoreCalibration | None = None) -> np.ndarray:
     """C(s | g, r_c): the calibrated confidence of each grasp on the cluster (0 where rejected).
 
-    Parameters and checks as :func:`score_on_cluster`; returns an (N,) array.
+    Parameters and checks as :func:`score_on_cluster`; returns an (N,) array, equal to its
+    ``confidence``. Grasps with cluster points inside the gripper at the start pose are set to 0 by a
+    cheaper conservative test first (:func:`_surely_rejected`: points in the gripper at the start pose, or
+    too few between the fingers); only the rest are scored.
     """
-    return score_on_cluster(X_WG, cluster, table, widths=widths, advance=advance, params=params,
-                            calibration=calibration).confidence
+    X = np.asarray(X_WG, float)
+    if X.ndim == 2:
+        X = X[None]
+    if X.ndim != 3 or X.shape[1:] != (4, 4) or cluster is None or len(X) == 0:
+        return score_on_cluster(X, cluster, table, widths=widths, advance=advance, params=params,
+                                calibration=calibration).confidence
+    N = len(X)
+    R, p = X[:, :3, :3], X[:, :3, 3]
+    p_start = p - params.evaluation_backoff * R[:, :, 0] if advance else p
+    if widths is None:
+        wid, opening = None, np.full(N, min(params.openings))
+    else:
+        wid = np.broadcast_to(np.asarray(widths, float), (N,))
+        opening = np.clip(wid + params.opening_margin, min(params.openings), max(params.openings))
+    pts = np.asarray(cluster.points, float)
+    travel = 2 * params.evaluation_backoff if advance else 0.0
+    todo = np.flatnonzero(~_surely_rejected(pts, R, p_start, opening, travel, params))
+    confidence = np.zeros(N)
+    if len(todo):
+        confidence[todo] = score_on_cluster(X[todo], cluster, table, widths=None if wid is None else wid[todo],
+                                            advance=advance, params=params, calibration=calibration).confidence
+    return confidence
 
 
 def cluster_evaluator(cluster: Cluster, table: TablePlane, *, advance: bool = False,

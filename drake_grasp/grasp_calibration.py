@@ -586,7 +586,9 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
     from drake_grasp.grasp_quality import QualityParams
 
     items = calibration_grasps(models, n_grasps, n_bins, seed=seed)
-    tag = hashlib.sha256(json.dumps({"ids": [i["id"] for i in items], "params": dc.asdict(params),
+    # Keyed by the grasps themselves (not only their ids: a rebuilt database reuses "model:index"), the
+    # gripper parameters and the PR2 model files, so a resumed run never mixes in stale executions.
+    tag = hashlib.sha256(json.dumps({"grasps": items, "params": dc.asdict(params), "robot": pr2_model.model_digest(),
                                      "version": CALIBRATION_VERSION}, sort_keys=True).encode()).hexdigest()[:12]
     work = Path(work_file) if work_file is not None else default_work_file(tag)
     done = {}
@@ -647,6 +649,7 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
             "bootstrap": "2000 resamples per bin, 2.5/97.5 percentiles",
             "gripper_params": dc.asdict(params),
             "quality_params_digest": QualityParams().digest(),
+            "robot_model_digest": pr2_model.model_digest(),
         },
         "raw": [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()} for r in raw],
     }

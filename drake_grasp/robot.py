@@ -16,6 +16,7 @@ Conventions
 from __future__ import annotations
 
 import dataclasses as dc
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -95,6 +96,15 @@ def arm_sdf_path() -> Path:
 
 def base_sdf_path() -> Path:
     return model_dir() / "pr2_base.sdf"
+
+
+def model_digest() -> str:
+    """Short hash of the PR2 model files: results of physics runs (calibrations) are keyed by it, so a
+    change of the robot's geometry or contact model never reuses executions made with the old one."""
+    h = hashlib.sha256()
+    for path in (base_sdf_path(), arm_sdf_path()):
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def torso_pose(torso_height: float) -> RigidTransform:

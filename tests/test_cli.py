@@ -162,3 +162,43 @@ def test_database_planner_needs_an_object_not_a_cloud(tmp_path, capsys):
     cloud.write_text("ply\n")
     assert main(["plan", "--planner", "database", "--cloud", str(cloud)]) == 2
     assert "--planner database needs --object" in capsys.readouterr().err
+
+
+def test_calibrate_cluster_and_grasps_reach_their_runners(monkeypatch, capsys):
+    """The long calibrations are wired to their library functions with the options given (the runs
+    themselves write models/calibration and are not repeated in the test suite)."""
+    from drake_grasp import cluster_calibration, grasp_calibration
+
+    seen = {}
+    monkeypatch.setattr(cluster_calibration, "run_cluster_calibration",
+                        lambda **kw: seen.setdefault("cluster", kw) and {"json": "j", "png": "p", "summary": {}})
+    monkeypatch.setattr(grasp_calibration, "run_grasp_calibration",
+                        lambda **kw: seen.setdefault("grasps", kw) and {"parameters": {}, "n_grasps": 1,
+                                                                        "success_rate": 1.0, "success_rate_q0": None})
+    assert main(["calibrate", "cluster", "--scenes-per-object", "1", "--executions-per-scene", "2",
+                 "--workers", "2", "--seed", "5", "--analyse-only"]) == 0
+    assert seen["cluster"] == {"scenes_per_object": 1, "seed": 5, "workers": 2, "scheduler": None,
+                               "executions_per_scene": 2, "analyse_only": True}
+    assert main(["calibrate", "grasps", "--grasps", "400", "--scheduler", "tcp://h:1"]) == 0
+    assert seen["grasps"] == {"n_grasps": 400, "workers": 1, "scheduler": "tcp://h:1", "seed": 0}
+
+
+def test_calibrate_grasps_refuses_too_few(capsys):
+    assert main(["calibrate", "grasps", "--grasps", "5"]) == 2
+    assert "at least 20" in capsys.readouterr().err
+
+
+def test_bench_cluster_times_planning_and_evaluation(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "cluster", "--objects", "can_soup", "--json", str(out)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["clusters"] == 1 and summary["n_eval"] == 1000
+    for key in ("plan_ms_cpu_median", "eval_ms_cpu_median", "eval_near_plan_ms_cpu_median"):
+        assert summary[key] > 0
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["object"] == "can_soup" and row["n_grasps"] > 0 and row["near_plan_accepted"] > 0
+
+
+def test_bench_unknown_object_is_a_clear_error(capsys):
+    assert main(["bench", "database", "--objects", "no_such_model"]) == 2
+    assert "no_such_model" in capsys.readouterr().err

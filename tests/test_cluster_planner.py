@@ -194,6 +194,40 @@ def test_evaluation_of_many_grasps_is_vectorised(cylinder):
     np.testing.assert_allclose(one, c[::97])
 
 
+@pytest.mark.parametrize("advance", [False, True])
+@pytest.mark.parametrize("widths", [None, 0.05])
+def test_prefiltered_evaluation_equals_the_full_score(box, cylinder, advance, widths):
+    """evaluate_on_cluster skips grasps its conservative test finds certainly rejected; its answers must
+    equal score_on_cluster's on random grasps and on near-boundary ones (planned grasps moved by
+    sub-millimetre to centimetre steps along each axis, where points sit on the gripper's faces)."""
+    from drake_grasp.cluster_calibration import random_grasps_near
+    from drake_grasp.cluster_planner import _surely_rejected
+
+    rng = np.random.default_rng(3)
+    for spec, cluster, table, _ in (box, cylinder):
+        planned = plan_cluster_grasps(cluster, table, calibration=CAL).grasps.X
+        shifts = np.array([-0.01, -0.004, -0.0005, 0.0005, 0.004, 0.01])
+        moved = []
+        for axis in range(3):
+            Xs = np.repeat(planned, len(shifts), axis=0)
+            Xs[:, :3, 3] += (np.tile(shifts, len(planned))[:, None] * Xs[:, :3, axis])
+            moved.append(Xs)
+        X = np.concatenate([random_grasps_near(cluster, 400, rng), planned, *moved])
+        fast = evaluate_on_cluster(X, cluster, table, widths=widths, advance=advance, calibration=CAL)
+        full = score_on_cluster(X, cluster, table, widths=widths, advance=advance, calibration=CAL).confidence
+        np.testing.assert_array_equal(fast, full)
+        assert (full > 0).sum() >= len(planned) // 2  # accepted grasps are in the comparison
+        # The prefilter does decide many (else the test would not exercise it), and only rejected ones.
+        P = ClusterPlannerParams()
+        w = min(P.openings) if widths is None else widths + P.opening_margin
+        opening = np.full(len(X), np.clip(w, min(P.openings), max(P.openings)))
+        back = 0.02 if advance else 0.0
+        start = X[:, :3, 3] - back * X[:, :3, 0]
+        skipped = _surely_rejected(np.asarray(cluster.points), X[:, :3, :3], start, opening, 2 * back, P)
+        assert skipped.sum() > 0.3 * len(X)
+        assert np.all(full[skipped] == 0)
+
+
 def test_planning_is_deterministic(box):
     spec, cluster, table, _ = box
     a = plan_cluster_grasps(cluster, table, calibration=CAL)
