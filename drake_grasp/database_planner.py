@@ -24,8 +24,10 @@ of every test object with the PR2 arm. Command line (wired in :mod:`drake_grasp.
            print(json.dumps(report))                 # detection, n_grasps, top_grasps, timings
     drake-grasp run --planner database [--oracle] [--seed S] [--meshcat]
         -> run_database_pipeline(scenario, oracle=args.oracle, seed=args.seed, meshcat=meshcat)
-    drake-grasp bench database                       # (suggested) the physics check over the test set
+    drake-grasp bench database-physics               # the physics check over the test set
         -> physics_check()                           # {summary: {objects, lifted, failures}, rows}
+    drake-grasp bench database                       # regression versus explicit evaluation
+        -> compare_regression_explicit(test_set())   # {pooled: {heldout, jittered}, ..._ms_per_grasp}
 
 Without ``--oracle`` the recognizer (:func:`drake_grasp.recognition.recognize_report`: render, segment,
 recognise) supplies the detections.

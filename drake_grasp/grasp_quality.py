@@ -85,12 +85,12 @@ class QualityParams:
     max_surface_points : cap on the number of those samples.
     friction : contact friction coefficient with the pads; None combines :data:`PAD_FRICTION` with the
         model's dynamic friction (Drake's discrete solver uses the dynamic coefficient).
-    hull_obstacle : the gripper's rigid links (palm, fingertips behind the pads, proximal fingers) collide
-        with the object's **convex hull**, the pads with the mesh itself. This is how the simulation
-        resolves these pairs: the pads are compliant-hydroelastic and meet the object's rigid-hydroelastic
-        mesh, every other gripper link is point contact, for which Drake represents a mesh by its convex
-        hull; so a finger inside a container (a rim pinch) is blocked in physics. Set False if the gripper's
-        links become hydroelastic too.
+    hull_obstacle : let the gripper's links other than the pads (palm, fingertips behind the pads,
+        proximal fingers) collide with the object's **convex hull** instead of its mesh. This is what
+        Drake's point contact does with a mesh, so it is the right model for a gripper whose links are
+        point contact (a finger inside a container, as in a rim pinch, is then blocked). The PR2 model's
+        gripper links are compliant hydroelastic (models/pr2/generate_pr2_sdf.py) and meet the object's
+        true surface, hence the default False.
     """
 
     pad_grid: tuple[int, int] = (7, 4)
@@ -106,7 +106,7 @@ class QualityParams:
     surface_spacing: float = 0.003
     max_surface_points: int = 12000
     friction: float | None = None
-    hull_obstacle: bool = True
+    hull_obstacle: bool = False
 
     def digest(self) -> str:
         """Stable hash of the parameters (for configuration hashes)."""

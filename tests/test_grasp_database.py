@@ -77,3 +77,14 @@ def test_npz_bytes_are_deterministic():
 def test_missing_model_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="db build --models can_soup"):
         gdb.load_model_grasps("can_soup", tmp_path)
+
+
+@pytest.mark.slow  # one model with the default planner, ~15 s on an idle core
+def test_rebuilding_a_committed_model_reproduces_its_file(tmp_path):
+    """The committed database is generated data: `drake-grasp db build` remakes it byte for byte."""
+    name = "can_soup"
+    gdb.build_database([name], workers=0, out_dir=tmp_path, progress=False)
+    committed = gdb.database_dir() / f"{name}.npz"
+    assert (tmp_path / f"{name}.npz").read_bytes() == committed.read_bytes()
+    entry = json.loads((tmp_path / "manifest.json").read_text())["models"][name]
+    assert entry == json.loads((gdb.database_dir() / "manifest.json").read_text())["models"][name]

@@ -117,7 +117,7 @@ def test_empty_batch(cylinder):
     assert cylinder.robust(np.zeros((0, 4, 4))).shape == (0,)
 
 
-def test_rim_pinch_is_blocked_by_the_convex_hull_the_physics_uses():
+def test_rim_pinch_scores_on_the_mesh_and_is_blocked_by_a_convex_hull():
     # A thin-walled tube (open container): pinch its wall from above, one finger inside.
     tube = trimesh.creation.annulus(r_min=0.046, r_max=0.05, height=0.1)
     tube.apply_translation([0.0, 0.0, 0.05])
@@ -129,6 +129,8 @@ def test_rim_pinch_is_blocked_by_the_convex_hull_the_physics_uses():
     exact = gq.GraspQualityEvaluator(tube, params=gq.QualityParams(hull_obstacle=False))
     q, d = exact.evaluate(X[None], 0.034, return_details=True)
     assert q[0] > 0 and d["span"][0] == pytest.approx(0.004, abs=1.5e-3)  # a faceted 4 mm wall
-    hull = gq.GraspQualityEvaluator(tube)  # default: rigid links meet the convex hull
+    assert not gq.QualityParams().hull_obstacle  # the PR2's gripper links are hydroelastic: the mesh counts
+    # Point-contact links would meet the convex hull (how Drake resolves point contact with a mesh).
+    hull = gq.GraspQualityEvaluator(tube, params=gq.QualityParams(hull_obstacle=True))
     q, d = hull.evaluate(X[None], 0.034, return_details=True)
     assert q[0] == 0 and d["reason"][0] == gq.COLLISION

@@ -72,3 +72,31 @@ def test_floating_gripper_lifts_a_can_and_misses_beside_it():
     assert lifted["success"] and lifted["held"] and lifted["lift_height"] > 0.1
     missed = gc.simulate_grasp("can_soup", side_grasp(0.05, along=-0.12), 0.08, params=gc.CALIBRATION_GRIPPER)
     assert not missed["success"] and missed["reason"] == "missed"
+
+
+def rim_pinch(model_name: str):
+    """(X_OG, width): a top-down pinch of an open container's rim, one finger inside, closing radially."""
+    from drake_grasp.object_models import get_model
+
+    mesh = get_model(model_name).load_mesh()
+    v = np.asarray(mesh.vertices)
+    top = v[:, 2].max()
+    rim = v[v[:, 2] > top - 0.002]
+    r_out = np.hypot(rim[:, 0], rim[:, 1]).max()
+    r_in = np.hypot(rim[:, 0], rim[:, 1]).min()
+    X = np.eye(4)
+    X[:3, 0] = [0.0, 0.0, -1.0]  # approach down
+    X[:3, 1] = [1.0, 0.0, 0.0]  # close across the wall
+    X[:3, 2] = np.cross(X[:3, 0], X[:3, 1])
+    X[:3, 3] = [(r_out + r_in) / 2, 0.0, top - 0.015]
+    return X, r_out - r_in
+
+
+@pytest.mark.slow  # one physics run, ~3 s on an idle core
+def test_floating_gripper_lifts_a_bowl_by_its_rim():
+    # The inner finger enters the bowl: the gripper links are hydroelastic and meet the bowl's true
+    # surface (with point contact they would meet its convex hull, which fills the bowl).
+    X, wall = rim_pinch("bowl_small")
+    assert wall < 0.02
+    out = gc.simulate_grasp("bowl_small", X, wall, params=gc.CALIBRATION_GRIPPER)
+    assert out["success"] and out["held"], out

@@ -15,8 +15,12 @@ Modelling choices (why, briefly):
   DESIGN.md 6): at q = 0 the arm points straight ahead along +x.
 * Masses are the DESIGN.md values; inertias are those of solid boxes/cylinders filling the link's
   bounding volume, which is all a simplified model needs.
-* Collision geometry is boxes and cylinders (point contact) except the fingertip pads, which are
-  compliant hydroelastic boxes with high friction so grasps get a pressure-distributed patch.
+* Collision geometry is boxes and cylinders (point contact) except the gripper. The fingertip pads
+  are soft compliant hydroelastic boxes with high friction, so grasps get a pressure-distributed
+  patch. The palm, the fingertips behind the pads and the proximal fingers are stiff compliant
+  hydroelastic boxes: Drake resolves point contact against a mesh through the mesh's convex hull,
+  which fills a bowl or a mug, so with point contact the inner finger of a rim pinch could never enter
+  the container; hydroelastic contact meets the object's true (rigid hydroelastic) surface.
 * The four-bar gripper is two prismatic fingers whose joint coordinate is the distance of the pad's
   inner face from the grasp-frame x-z plane (half the opening). The right finger is coupled to the
   left one in :mod:`drake_grasp.robot` (a coupler constraint), so one actuator closes the gripper.
@@ -80,6 +84,9 @@ PAD_MODULUS = 2.0e6  # Pa
 PAD_DISSIPATION = 3.0  # s/m
 PAD_MU = 1.0
 LINK_MU = 0.5
+# Gripper link contact material: much stiffer than the pads (the links are hard plastic and metal), soft
+# enough for a 2 ms step.
+GRIPPER_LINK_MODULUS = 2.0e7  # Pa
 
 WHITE = (0.85, 0.85, 0.85, 1.0)
 GREY = (0.45, 0.47, 0.5, 1.0)
@@ -117,9 +124,11 @@ _CYL_RPY = {"x": (0, math.pi / 2, 0), "y": (math.pi / 2, 0, 0), "z": (0, 0, 0)}
 class Shape:
     """A box or cylinder at a pose in its link, used for the visual and (optionally) the collision."""
 
-    def __init__(self, name, kind, size, xyz, rgba, collide=True, axis="z", pad=False, visual=True):
+    def __init__(self, name, kind, size, xyz, rgba, collide=True, axis="z", pad=False, visual=True,
+                 hydroelastic=False):
         self.name, self.kind, self.size, self.xyz = name, kind, size, xyz
         self.rgba, self.collide, self.axis, self.pad, self.visual = rgba, collide, axis, pad, visual
+        self.hydroelastic = hydroelastic  # stiff compliant hydroelastic (gripper links); pads are soft
 
     def geometry(self) -> str:
         if self.kind == "box":
@@ -148,6 +157,17 @@ class Shape:
                     f"<drake:hunt_crossley_dissipation>{_f(PAD_DISSIPATION)}</drake:hunt_crossley_dissipation>"
                     f"<drake:mu_dynamic>{_f(PAD_MU)}</drake:mu_dynamic>"
                     f"<drake:mu_static>{_f(PAD_MU)}</drake:mu_static>"
+                    "</drake:proximity_properties>"
+                )
+            elif self.hydroelastic:
+                props = (
+                    "<drake:proximity_properties>"
+                    "<drake:compliant_hydroelastic/>"
+                    f"<drake:hydroelastic_modulus>{GRIPPER_LINK_MODULUS:.6g}</drake:hydroelastic_modulus>"
+                    "<drake:mesh_resolution_hint>0.005</drake:mesh_resolution_hint>"
+                    f"<drake:hunt_crossley_dissipation>{_f(PAD_DISSIPATION)}</drake:hunt_crossley_dissipation>"
+                    f"<drake:mu_dynamic>{_f(LINK_MU)}</drake:mu_dynamic>"
+                    f"<drake:mu_static>{_f(LINK_MU)}</drake:mu_static>"
                     "</drake:proximity_properties>"
                 )
             else:
@@ -238,7 +258,7 @@ def arm_links() -> list[str]:
     for name, mass, com, moments, shapes in spec:
         links.append(link_sdf(name, mass, com, moments, shapes, pose=origin[name]))
 
-    palm_shape = box_from_ranges("palm", PALM[0], PALM[1], (-PALM[2], PALM[2]), DARK)
+    palm_shape = box_from_ranges("palm", PALM[0], PALM[1], (-PALM[2], PALM[2]), DARK, hydroelastic=True)
     sx, sy = PALM[0][1] - PALM[0][0], PALM[1][1] - PALM[1][0]
     links.append(link_sdf("r_gripper_palm_link", 0.58, (0.089, 0, 0),
                           box_inertia(0.58, sx, sy, 2 * PALM[2]), [palm_shape],
@@ -255,10 +275,10 @@ def arm_links() -> list[str]:
             box_from_ranges(f"{side}_pad", PAD_X, yr(0.0, PAD_THICKNESS), (-PAD_HALF_Z, PAD_HALF_Z),
                             RED, pad=True),
             box_from_ranges(f"{side}_fingertip", PAD_X, yr(PAD_THICKNESS, FINGER_THICKNESS),
-                            (-FINGER_HALF_Z, FINGER_HALF_Z), DARK),
+                            (-FINGER_HALF_Z, FINGER_HALF_Z), DARK, hydroelastic=True),
             # Recessed 2 mm so objects meet the pads first.
             box_from_ranges(f"{side}_finger", PROXIMAL_X, yr(0.002, FINGER_THICKNESS),
-                            (-FINGER_HALF_Z, FINGER_HALF_Z), DARK),
+                            (-FINGER_HALF_Z, FINGER_HALF_Z), DARK, hydroelastic=True),
         ]
         mass = 0.17 + 0.044
         length = PAD_X[1] - PROXIMAL_X[0]
