@@ -285,16 +285,17 @@ def test_leaf_system_ports(box):
     assert "empty cloud" in system.plan_output_port.Eval(context).reason
 
 
-def test_plan_report_reads_a_user_cloud(tmp_path, box):
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_plan_report_reads_a_user_cloud(tmp_path, box, suffix):
     import open3d as o3d
 
     spec = box[0]
     cloud = tabletop_cloud([spec], noise=0.0015, seed=0)
-    path = tmp_path / "scan.ply"
+    path = tmp_path / f"scan{suffix}"
     o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud)))
     report = plan_report(path, seed=0, max_grasps=10, calibration=CAL)
     json.dumps(report)  # JSON-ready
-    assert report["source"] == "cloud" and report["object"] == "scan.ply"
+    assert report["source"] == "cloud" and report["object"] == f"scan{suffix}"
     assert report["n_grasps"] > 0 and len(report["grasps"]) == 10 and report["reason"] == ""
     g = report["grasps"][0]
     assert np.isclose(np.linalg.norm(g["quaternion_wxyz"]), 1.0)
