@@ -5,7 +5,8 @@ Layout (``models/database/``)::
     <name>.npz       one model's grasps (a GraspSet file, see below), by decreasing robust quality
     manifest.json    what was built, with which configuration (deterministic: no timings)
     timings.json     wall-clock and CPU seconds of the last build of each model (informational)
-    physics_check.json  the last :func:`drake_grasp.database_planner.physics_check` (informational)
+    physics_check.json  the last :func:`drake_grasp.database_planner.physics_check` (informational; written by
+                     ``drake-grasp bench database-physics --json models/database/physics_check.json``)
 
 Each ``<name>.npz`` is a :class:`~drake_grasp.core.GraspSet` file (``GraspSet.load`` reads it) with extra
 columns, all float32 except ``source``:
