@@ -992,7 +992,7 @@ def evaluate_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=Non
     R, p = X[:, :3, :3], X[:, :3, 3]
     p_start = p - params.evaluation_backoff * R[:, :, 0] if advance else p
     if widths is None:
-        wid, opening = None, np.full(N, min(params.openings))
+        wid, opening = None, np.full(N, params.openings[0])  # where _score_with_openings starts
     else:
         wid = np.broadcast_to(np.asarray(widths, float), (N,))
         opening = np.clip(wid + params.opening_margin, min(params.openings), max(params.openings))

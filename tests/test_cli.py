@@ -169,12 +169,23 @@ def test_calibrate_cluster_and_grasps_reach_their_runners(monkeypatch, capsys):
     themselves write models/calibration and are not repeated in the test suite)."""
     from drake_grasp import cluster_calibration, grasp_calibration
 
+    import inspect
+
     seen = {}
+
+    def stand_in(key, real, result):
+        def run(*args, **kw):
+            inspect.signature(real).bind(*args, **kw)  # the CLI calls the real function's parameters
+            seen[key] = kw
+            return result
+        return run
+
     monkeypatch.setattr(cluster_calibration, "run_cluster_calibration",
-                        lambda **kw: seen.setdefault("cluster", kw) and {"json": "j", "png": "p", "summary": {}})
+                        stand_in("cluster", cluster_calibration.run_cluster_calibration,
+                                 {"json": "j", "png": "p", "summary": {}}))
     monkeypatch.setattr(grasp_calibration, "run_grasp_calibration",
-                        lambda **kw: seen.setdefault("grasps", kw) and {"parameters": {}, "n_grasps": 1,
-                                                                        "success_rate": 1.0, "success_rate_q0": None})
+                        stand_in("grasps", grasp_calibration.run_grasp_calibration,
+                                 {"parameters": {}, "n_grasps": 1, "success_rate": 1.0, "success_rate_q0": None}))
     assert main(["calibrate", "cluster", "--scenes-per-object", "1", "--executions-per-scene", "2",
                  "--workers", "2", "--seed", "5", "--analyse-only"]) == 0
     assert seen["cluster"] == {"scenes_per_object": 1, "seed": 5, "workers": 2, "scheduler": None,

@@ -194,9 +194,17 @@ def test_evaluation_of_many_grasps_is_vectorised(cylinder):
     np.testing.assert_allclose(one, c[::97])
 
 
+@pytest.fixture(scope="module")
+def wide_cylinder():
+    # 8.4 cm: the default 8.6 cm opening leaves no room, so grasps are retried at the 9 cm maximum.
+    spec = ShapeSpec("cylinder", 0.64, 0.0, (0.084, 0.084, 0.10))
+    return (spec, *_segment(spec, seed=2))
+
+
 @pytest.mark.parametrize("advance", [False, True])
-@pytest.mark.parametrize("widths", [None, 0.05])
-def test_prefiltered_evaluation_equals_the_full_score(box, cylinder, advance, widths):
+@pytest.mark.parametrize("widths", [None, 0.05, 0.08])
+@pytest.mark.parametrize("max_colliding", [0, 3])
+def test_prefiltered_evaluation_equals_the_full_score(box, cylinder, wide_cylinder, advance, widths, max_colliding):
     """evaluate_on_cluster skips grasps its conservative test finds certainly rejected; its answers must
     equal score_on_cluster's on random grasps and on near-boundary ones (planned grasps moved by
     sub-millimetre to centimetre steps along each axis, where points sit on the gripper's faces)."""
@@ -204,8 +212,9 @@ def test_prefiltered_evaluation_equals_the_full_score(box, cylinder, advance, wi
     from drake_grasp.cluster_planner import _surely_rejected
 
     rng = np.random.default_rng(3)
-    for spec, cluster, table, _ in (box, cylinder):
-        planned = plan_cluster_grasps(cluster, table, calibration=CAL).grasps.X
+    P = ClusterPlannerParams(max_colliding_points=max_colliding)
+    for spec, cluster, table, _ in (box, cylinder, wide_cylinder):
+        planned = plan_cluster_grasps(cluster, table, params=P, calibration=CAL).grasps.X
         shifts = np.array([-0.01, -0.004, -0.0005, 0.0005, 0.004, 0.01])
         moved = []
         for axis in range(3):
@@ -213,19 +222,37 @@ def test_prefiltered_evaluation_equals_the_full_score(box, cylinder, advance, wi
             Xs[:, :3, 3] += (np.tile(shifts, len(planned))[:, None] * Xs[:, :3, axis])
             moved.append(Xs)
         X = np.concatenate([random_grasps_near(cluster, 400, rng), planned, *moved])
-        fast = evaluate_on_cluster(X, cluster, table, widths=widths, advance=advance, calibration=CAL)
-        full = score_on_cluster(X, cluster, table, widths=widths, advance=advance, calibration=CAL).confidence
+        fast = evaluate_on_cluster(X, cluster, table, widths=widths, advance=advance, params=P, calibration=CAL)
+        full = score_on_cluster(X, cluster, table, widths=widths, advance=advance, params=P,
+                                calibration=CAL).confidence
         np.testing.assert_array_equal(fast, full)
         assert (full > 0).sum() >= len(planned) // 2  # accepted grasps are in the comparison
         # The prefilter does decide many (else the test would not exercise it), and only rejected ones.
-        P = ClusterPlannerParams()
-        w = min(P.openings) if widths is None else widths + P.opening_margin
+        w = P.openings[0] if widths is None else widths + P.opening_margin
         opening = np.full(len(X), np.clip(w, min(P.openings), max(P.openings)))
         back = 0.02 if advance else 0.0
         start = X[:, :3, 3] - back * X[:, :3, 0]
         skipped = _surely_rejected(np.asarray(cluster.points), X[:, :3, :3], start, opening, 2 * back, P)
-        assert skipped.sum() > 0.3 * len(X)
+        assert skipped.sum() > 0.2 * len(X)
         assert np.all(full[skipped] == 0)
+
+
+def test_prefilter_margins_keep_points_just_outside_the_gripper(box):
+    """Points 0.5 um outside a finger's inner face and ahead of the palm face do not collide in the exact
+    score; the prefilter must not count them either (its margins point inwards)."""
+    from drake_grasp.cluster_planner import PALM_FACE_X
+
+    spec, cluster, table, _ = box
+    X = plan_cluster_grasps(cluster, table, calibration=CAL).grasps.X[:1]
+    half = 0.086 / 2
+    tiny = 5e-7
+    local = np.array([[-0.03, half - tiny, 0.0], [-0.03, -(half - tiny), 0.0], [0.0, half - tiny, 0.005],
+                      [PALM_FACE_X + tiny, 0.0, 0.0], [PALM_FACE_X + tiny, 0.01, -0.01]])
+    extra = local @ X[0, :3, :3].T + X[0, :3, 3]
+    grown = Cluster(np.vstack([cluster.points, extra]), cluster.centroid, cluster.X_WB, cluster.extents)
+    full = score_on_cluster(X, grown, table, calibration=CAL)
+    assert full.confidence[0] > 0 and full.n_colliding[0] == 0
+    assert evaluate_on_cluster(X, grown, table, calibration=CAL)[0] == full.confidence[0]
 
 
 def test_planning_is_deterministic(box):
