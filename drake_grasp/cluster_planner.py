@@ -545,32 +545,24 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
     # One C-contiguous (K, 3) array per axis: numpy hands only contiguous operands to BLAS.
     axes = [np.ascontiguousarray(R[:, :, i]) for i in range(3)]
     chunk = int(max(1, min(256, _BLAS_SINGLE_THREAD_MNK // max(3 * N, 1))))
-    # Buffers reused by every chunk: fresh (chunk, N) arrays are large enough to be mapped and page-faulted
-    # anew on each allocation, which cost more than the products themselves.
-    buf = np.empty((3, min(chunk, K), N))
-    mask = np.empty((min(chunk, K), N), bool)
-    tmp = np.empty((min(chunk, K), N), bool)
     out = []
     for start in range(0, K, chunk):
         sl = slice(start, start + chunk)
-        k_n = len(axes[0][sl])
-        X, Y, Z = (b[:k_n] for b in buf)
-        m, t = mask[:k_n], tmp[:k_n]
 
-        def project(i, into):
-            np.matmul(axes[i][sl], PT, out=into)
-            into -= offsets[sl, i][:, None]
-            return into
+        def project(i):
+            A = axes[i][sl] @ PT
+            A -= offsets[sl, i][:, None]
+            return A
 
-        project(2, Z)
-        np.less(np.abs(Z, out=X), z_reach, out=m)  # X is scratch until its own projection
-        project(1, Y)
-        m &= np.less(np.abs(Y, out=X), y_reach[sl, None], out=t)
-        project(0, X)
-        m &= np.greater(X, lo, out=t)
-        m &= np.less(X, hi[sl, None], out=t)
-        flat = np.flatnonzero(m)
-        k = np.repeat(np.arange(k_n), np.count_nonzero(m, axis=1))
+        Z = project(2)
+        mask = np.abs(Z) < z_reach
+        Y = project(1)
+        mask &= np.abs(Y) < y_reach[sl, None]
+        X = project(0)
+        mask &= X > lo
+        mask &= X < hi[sl, None]
+        flat = np.flatnonzero(mask)
+        k = np.repeat(np.arange(mask.shape[0]), np.count_nonzero(mask, axis=1))
         out.append((k + start, X.ravel()[flat], Y.ravel()[flat], Z.ravel()[flat]))
     if not out:
         e = np.zeros(0)
