@@ -519,19 +519,27 @@ _BLAS_SINGLE_THREAD_MNK = 262144
 
 
 def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_reach: np.ndarray,
-                     z_reach: float):
-    """(grasp, point) pairs inside each grasp's region of interest, with the points' G coordinates.
+                     z_reach: float, half_open: np.ndarray, x_front: float, x_ahead: float, z_ahead: float):
+    """(grasp, point) pairs inside each grasp's region of interest, in the three groups the score uses.
 
     Parameters
     ----------
     Pc : (N, 3) points and pc : (K, 3) grasp origins, relative to one reference point.
     R : (K, 3, 3) grasp rotations (columns x, y, z of G).
     x_range : (lo, hi (K,)) depths kept; y_reach : (K,) and z_reach : half widths kept.
+    half_open : (K,) half openings (the fingers' inner faces).
+    x_front : smallest depth of the ``front`` group; x_ahead, z_ahead : its pairs outside the opening
+        (|y| >= half_open) are only those deeper than ``x_ahead`` within ``z_ahead`` of the grasp plane.
 
     Returns
     -------
-    kk : (P,) grasp indices, in increasing order (the grouped reductions rely on it);
-    x, y, z : (P,) the points' coordinates in the grasp frame at the start pose.
+    palm : (k, x) of the pairs in the palm's y-z cross-section;
+    finger : (k, x) of the pairs in a finger's y-z cross-section;
+    front : (k, x, y, z) of the pairs at depth >= ``x_front`` inside the opening, or outside it past
+        ``x_ahead`` (where the score looks for an object widening beyond the fingertips);
+    with k (P,) grasp indices in increasing order (the grouped reductions rely on it) and x, y, z the
+    points' coordinates in the grasp frame at the start pose. A box's cross-section test is made on the
+    dense (grasp, point) arrays, so the collision groups carry only what the advance needs.
 
     This is the planner's hot loop: (k, 3) x (3, N) products per axis, in chunks of grasps small
     enough for single-threaded BLAS and for the (k, N) temporaries to stay in cache.
@@ -545,7 +553,11 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
     # One C-contiguous (K, 3) array per axis: numpy hands only contiguous operands to BLAS.
     axes = [np.ascontiguousarray(R[:, :, i]) for i in range(3)]
     chunk = int(max(1, min(256, _BLAS_SINGLE_THREAD_MNK // max(3 * N, 1))))
-    out = []
+    palm, finger, front = [], [], []
+
+    def rows_of(mask, start):
+        return np.repeat(np.arange(start, start + mask.shape[0]), np.count_nonzero(mask, axis=1))
+
     for start in range(0, K, chunk):
         sl = slice(start, start + chunk)
 
@@ -555,19 +567,32 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
             return A
 
         Z = project(2)
-        mask = np.abs(Z) < z_reach
+        az = np.abs(Z)
+        mask = az < z_reach
         Y = project(1)
-        mask &= np.abs(Y) < y_reach[sl, None]
+        ay = np.abs(Y)
+        mask &= ay < y_reach[sl, None]
         X = project(0)
         mask &= X > lo
         mask &= X < hi[sl, None]
+        h = half_open[sl, None]
+        in_palm = mask & (ay < _PALM_HALF_Y) & (az < PALM_HALF_Z)
+        in_finger = mask & (ay > h) & (ay < h + pr2.FINGER_THICKNESS) & (az < pr2.FINGER_HALF_Z)
+        mask &= X >= x_front
+        mask &= (ay < h) | ((az < z_ahead) & (X > x_ahead))
+        for group, inside in ((palm, in_palm), (finger, in_finger)):
+            flat = np.flatnonzero(inside)
+            group.append((rows_of(inside, start), X.ravel()[flat]))
         flat = np.flatnonzero(mask)
-        k = np.repeat(np.arange(mask.shape[0]), np.count_nonzero(mask, axis=1))
-        out.append((k + start, X.ravel()[flat], Y.ravel()[flat], Z.ravel()[flat]))
-    if not out:
-        e = np.zeros(0)
-        return e.astype(np.int64), e, e, e
-    return tuple(np.concatenate(c) for c in zip(*out))
+        front.append((rows_of(mask, start), X.ravel()[flat], Y.ravel()[flat], Z.ravel()[flat]))
+
+    def joined(parts, n):
+        if not parts:
+            e = np.zeros(0)
+            return (e.astype(np.int64),) + (e,) * (n - 1)
+        return tuple(np.concatenate(c) for c in zip(*parts))
+
+    return joined(palm, 2), joined(finger, 2), joined(front, 4)
 
 
 def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, box_axes: np.ndarray,
@@ -620,20 +645,17 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     # Depths that can matter: from the palm's back to the look-ahead past the fingertips, over the
     # whole advance (the advance only decreases a point's depth).
     x_range = (pr2.PALM_BOX_G[0][0], FINGER_X[1] + params.ahead_lookahead + M * step)
-    kk, x, y, z = _pairs_in_region(Pc, pc, R, x_range, y_reach, z_reach)
+    # Pairs ahead of the palm face at the start (only they can be ahead of it after the advance), and of
+    # those outside the opening only the ones the widening test below looks at.
+    (kp, xp), (kf, xfn), (kk, x, y, z) = _pairs_in_region(Pc, pc, R, x_range, y_reach, z_reach, half_open,
+                                                          FINGER_X[0], FINGER_X[1], pr2.FINGER_HALF_Z)
 
     # Collision counts at every step: a difference array over (grasp, step), palm and fingers apart.
     # A point at depth x inside a box's cross-section is inside the box for advances in
     # (x - x_hi, x - x_lo). The boxes are symmetric about the grasp plane (checked at import).
-    ay, az = np.abs(y), np.abs(z)
-    half = half_open[kk]
-    in_palm = (ay < _PALM_HALF_Y) & (az < PALM_HALF_Z)
-    in_finger = (ay > half) & (ay < half + pr2.FINGER_THICKNESS) & (az < pr2.FINGER_HALF_Z)
     width_steps = int(M.max()) + 2 if K else 2
     diff = np.zeros((2, K * width_steps), np.int64)
-    for row, inside, (x_lo, x_hi) in ((0, in_palm, pr2.PALM_BOX_G[0]), (1, in_finger, FINGER_X)):
-        idx = np.flatnonzero(inside)
-        ki, xi = kk[idx], x[idx]
+    for row, (ki, xi), (x_lo, x_hi) in ((0, (kp, xp), pr2.PALM_BOX_G[0]), (1, (kf, xfn), FINGER_X)):
         j_in = np.maximum(np.floor((xi - x_hi) / step + 1e-9).astype(np.int64) + 1, 0)
         j_out = np.minimum(np.ceil((xi - x_lo) / step - 1e-9).astype(np.int64) - 1, M[ki])
         keep = j_out >= j_in
@@ -660,8 +682,9 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
 
     # Points between the fingers at the final pose: only pairs ahead of the palm face matter now.
     xf = x - s[kk]
-    ahead_of_palm = np.flatnonzero(xf >= FINGER_X[0])
-    kk, xf, y, z, ay, az, half = (v[ahead_of_palm] for v in (kk, xf, y, z, ay, az, half))
+    ahead_of_palm = np.flatnonzero(xf >= FINGER_X[0]) if M.any() else slice(None)
+    kk, xf, y, z = (v[ahead_of_palm] for v in (kk, xf, y, z))
+    ay, az, half = np.abs(y), np.abs(z), half_open[kk]
     in_fingers_x = xf <= FINGER_X[1]
     inside_opening = ay < half
     enclosed = in_fingers_x & inside_opening
