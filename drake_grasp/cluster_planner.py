@@ -519,7 +519,8 @@ _BLAS_SINGLE_THREAD_MNK = 262144
 
 
 def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_reach: np.ndarray,
-                     z_reach: float, half_open: np.ndarray, x_front: float, x_ahead: float, z_ahead: float):
+                     z_reach: float, half_open: np.ndarray, x_front: float, x_inside: np.ndarray,
+                     x_ahead: float, z_ahead: float):
     """(grasp, point) pairs inside each grasp's region of interest, in the three groups the score uses.
 
     Parameters
@@ -528,15 +529,17 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
     R : (K, 3, 3) grasp rotations (columns x, y, z of G).
     x_range : (lo, hi (K,)) depths kept; y_reach : (K,) and z_reach : half widths kept.
     half_open : (K,) half openings (the fingers' inner faces).
-    x_front : smallest depth of the ``front`` group; x_ahead, z_ahead : its pairs outside the opening
-        (|y| >= half_open) are only those deeper than ``x_ahead`` within ``z_ahead`` of the grasp plane.
+    x_front : smallest depth of the ``front`` group. Its pairs are those inside the opening
+        (|y| < half_open) no deeper than ``x_inside`` (K,), and those deeper than ``x_ahead`` within
+        ``z_ahead`` of the grasp plane.
 
     Returns
     -------
     palm : (k, x) of the pairs in the palm's y-z cross-section;
     finger : (k, x) of the pairs in a finger's y-z cross-section;
-    front : (k, x, y, z) of the pairs at depth >= ``x_front`` inside the opening, or outside it past
-        ``x_ahead`` (where the score looks for an object widening beyond the fingertips);
+    front : (k, x, y, z) of the pairs at depth >= ``x_front`` inside the opening up to ``x_inside``
+        (between the fingers at some step of the advance), or past ``x_ahead`` (where the score looks
+        for an object widening beyond the fingertips);
     with k (P,) grasp indices in increasing order (the grouped reductions rely on it) and x, y, z the
     points' coordinates in the grasp frame at the start pose. A box's cross-section test is made on the
     dense (grasp, point) arrays, so the collision groups carry only what the advance needs.
@@ -579,7 +582,7 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
         in_palm = mask & (ay < _PALM_HALF_Y) & (az < PALM_HALF_Z)
         in_finger = mask & (ay > h) & (ay < h + pr2.FINGER_THICKNESS) & (az < pr2.FINGER_HALF_Z)
         mask &= X >= x_front
-        mask &= (ay < h) | ((az < z_ahead) & (X > x_ahead))
+        mask &= ((ay < h) & (X <= x_inside[sl, None])) | ((az < z_ahead) & (X > x_ahead))
         for group, inside in ((palm, in_palm), (finger, in_finger)):
             flat = np.flatnonzero(inside)
             group.append((rows_of(inside, start), X.ravel()[flat]))
@@ -648,7 +651,8 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     # Pairs ahead of the palm face at the start (only they can be ahead of it after the advance), and of
     # those outside the opening only the ones the widening test below looks at.
     (kp, xp), (kf, xfn), (kk, x, y, z) = _pairs_in_region(Pc, pc, R, x_range, y_reach, z_reach, half_open,
-                                                          FINGER_X[0], FINGER_X[1], pr2.FINGER_HALF_Z)
+                                                          FINGER_X[0], FINGER_X[1] + M * step + 1e-9, FINGER_X[1],
+                                                          pr2.FINGER_HALF_Z)
 
     # Collision counts at every step: a difference array over (grasp, step), palm and fingers apart.
     # A point at depth x inside a box's cross-section is inside the box for advances in
