@@ -232,12 +232,19 @@ def _plan_source(args):
     return _scenario_from_args(args)
 
 
+def _seed(args, source) -> int:
+    """--seed if given, else a scenario's own seed (a scenario file keeps its noise), else 0."""
+    if args.seed is not None:
+        return int(args.seed)
+    return int(getattr(source, "seed", 0) or 0)
+
+
 def cmd_plan(args) -> int:
     from drake_grasp.reports import write_json
 
     source = _plan_source(args)
     meshcat = _start_meshcat(args.meshcat)
-    seed = 0 if args.seed is None else args.seed
+    seed = _seed(args, source)
     if args.planner == "database":
         from drake_grasp.database_planner import plan_report as database_plan_report
 
@@ -263,7 +270,7 @@ def cmd_run(args) -> int:
 
     scenario = _scenario_from_args(args)
     meshcat = _start_meshcat(args.meshcat)
-    seed = 0 if args.seed is None else args.seed
+    seed = _seed(args, scenario)
     if args.planner == "database":
         from drake_grasp.database_planner import run_database_pipeline
 
@@ -492,7 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner", choices=PLANNERS, required=True)
     _add_object_options(p)
     p.add_argument("--cloud", metavar="FILE.ply", help="your own tabletop cloud (PLY or PCD, world frame, z up)")
-    p.add_argument("--seed", type=int, help="stereo-noise seed (default 0)")
+    p.add_argument("--scenario", metavar="FILE.yaml", help="a scenario file (the first object is planned for)")
+    p.add_argument("--seed", type=int, help="stereo-noise seed (default: the scenario's, else 0)")
     p.add_argument("--meshcat", action="store_true", help="draw the grasps as grippers coloured by confidence")
     p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
@@ -502,8 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="perceive, plan, and execute with the PR2, as one pipeline")
     p.add_argument("--planner", choices=PLANNERS, required=True)
     p.add_argument("--oracle", action="store_true", help="database: the true model at its true pose, no recognition")
-    _add_object_options(p, required=True)
-    p.add_argument("--seed", type=int, help="stereo noise and IK seed (default 0)")
+    _add_object_options(p)
+    p.add_argument("--scenario", metavar="FILE.yaml", help="a scenario file (its first object is grasped)")
+    p.add_argument("--seed", type=int, help="stereo noise and IK seed (default: the scenario's, else 0)")
     p.add_argument("--meshcat", action="store_true", help="show and record the execution")
     p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save the recording as a page")
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")

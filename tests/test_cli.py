@@ -213,3 +213,21 @@ def test_bench_cluster_times_planning_and_evaluation(tmp_path, capsys):
 def test_bench_unknown_object_is_a_clear_error(capsys):
     assert main(["bench", "database", "--objects", "no_such_model"]) == 2
     assert "no_such_model" in capsys.readouterr().err
+
+
+def test_plan_keeps_a_scenario_files_seed(tmp_path, capsys):
+    path = tmp_path / "scene.yaml"
+    path.write_text("objects:\n  - {model: can_soup, x: 0.65, y: 0.0}\nseed: 7\n")
+
+    def cloud_size(*extra):
+        main(["plan", "--planner", "cluster", "--scenario", str(path), *extra])
+        return json.loads(capsys.readouterr().out)["n_cloud_points"]
+
+    own = cloud_size()
+    assert own == cloud_size("--seed", "7")  # the file's seed is used when --seed is not given
+    assert own != cloud_size("--seed", "0")  # and --seed overrides it (other stereo noise)
+
+
+def test_run_needs_an_object_or_a_scenario(capsys):
+    assert main(["run", "--planner", "cluster"]) == 2
+    assert "--scenario" in capsys.readouterr().err
