@@ -101,6 +101,20 @@ def make_jobs(names: Sequence[str], scenes_per_object: int, seed: int = 0) -> li
     return jobs
 
 
+def execution_key() -> str:
+    """Identity of how grasps are executed (the PR2 model files, the executive's timing, the IK filter's
+    parameters, the grip force and the default scenario): physics result files are keyed by it too, so a
+    change there never reuses executions made before it."""
+    from drake_grasp import robot
+    from drake_grasp.executive import ExecutionTiming
+    from drake_grasp.ik_filter import IkParams
+    from drake_grasp.scenario import load_scenario
+
+    text = json.dumps([robot.model_digest(), dc.asdict(ExecutionTiming()), dc.asdict(IkParams()),
+                       robot.DEFAULT_GRIP_FORCE, dc.asdict(load_scenario())], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
 def planner_key(params=None) -> str:
     """Identity of the planner's parameters and score version (result files are keyed by it)."""
     from drake_grasp.cluster_planner import SCORE_VERSION, ClusterPlannerParams
@@ -474,9 +488,7 @@ def run_cluster_calibration(
         raise ValueError("scenes_per_object and executions_per_scene must be at least 1")
     work = Path(work_dir) if work_dir is not None else default_work_dir()
     key = planner_key()
-    from drake_grasp.robot import model_digest
-
-    results_path = work / f"rows-seed{seed}-{key}-pr2{model_digest()}-e{executions_per_scene}.jsonl"
+    results_path = work / f"rows-seed{seed}-{key}-x{execution_key()}-e{executions_per_scene}.jsonl"
     jobs = make_jobs(names, scenes_per_object, seed)
     jobs = [jobs[i] for i in np.random.default_rng(seed).permutation(len(jobs))]
     start = time.perf_counter()
@@ -508,11 +520,11 @@ def run_cluster_calibration(
         "success": "execution.judge_outcome: object lifted >= 5 cm, moved to the side and held at the end",
         "planner_parameters": dc.asdict(ClusterPlannerParams()),
         "planner_key": key,
-        "robot_model_digest": model_digest(),
+        "execution_key": execution_key(),
         "git_commit": _git_commit(),
         "git_commit_note": ("the commit this file was written at; the execution rows are keyed by planner_key "
-                            "(planner parameters and SCORE_VERSION), which any score change alters, and by the PR2 model files' "
-                            "digest (robot.model_digest)"),
+                            "(planner parameters and SCORE_VERSION), which any score change alters, and by execution_key (PR2 "
+                            "model files, executive timing, IK parameters, grip force, default scenario)"),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "platform": platform.platform(),
         "wall_time_s_this_run": round(elapsed, 1),
@@ -602,12 +614,10 @@ def evaluate_pipeline(names: Sequence[str] | None = None, seed: int = 0, *, work
     dict: ``summary`` {objects, grasped, failures [{object, reason, detail}], median plan_s} and ``rows``.
     """
     from drake_grasp import object_models
-    from drake_grasp.robot import model_digest
-
     names = list(names) if names is not None else object_models.test_set()
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "cluster_evaluation"
     jobs = make_jobs(names, 1, seed)
-    rows = run_jobs(jobs, work / f"pipeline-seed{seed}-{planner_key()}-pr2{model_digest()}-t{max_tries}.jsonl",
+    rows = run_jobs(jobs, work / f"pipeline-seed{seed}-{planner_key()}-x{execution_key()}-t{max_tries}.jsonl",
                     pipeline_job,
                     workers=workers, scheduler=scheduler, progress=progress, desc="pipeline",
                     max_tries=max_tries)

@@ -129,3 +129,16 @@ def test_cluster_pipeline_grasps_a_can_in_physics():
     assert report["success"], report["reason"]
     assert report["executed_grasp"] is not None and report["planner"]["n_grasps"] > 0
     assert report["timings"]["plan_s"] < 1.0
+
+
+def test_execution_key_follows_how_grasps_are_executed(monkeypatch):
+    from drake_grasp import robot
+    from drake_grasp.cluster_calibration import execution_key
+
+    before = execution_key()
+    assert before == execution_key()
+    monkeypatch.setattr(robot, "DEFAULT_GRIP_FORCE", robot.DEFAULT_GRIP_FORCE + 1.0)
+    assert execution_key() != before
+    monkeypatch.undo()
+    monkeypatch.setattr(robot, "model_digest", lambda: "another-robot")
+    assert execution_key() != before
