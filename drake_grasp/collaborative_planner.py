@@ -1,0 +1,116 @@
+"""The collaborative grasp planner and the paper's naive baseline, as plain functions (paper Sec. II, V).
+
+:func:`plan_collaborative` treats the segmented cluster and each detection of the recognizer as one
+representation of the object. Every representation proposes grasps (the cluster planner's, each
+detected model's precomputed grasps at its fitted pose) and evaluates every pooled proposal
+(:func:`drake_grasp.cluster_planner.cluster_evaluator`, and regression over the model's grasps,
+:class:`drake_grasp.database_planner.ModelEvaluator`). The representation weights follow from the
+detection probabilities (Eq. 5, 6), and the consensus is their weighted sum (Eq. 1). The combiner's
+post-processing (:func:`drake_grasp.core.combine`) drops grasps below 0.3, merges near-duplicates and
+keeps the best 100.
+
+:func:`plan_naive` is the baseline of Sec. V-A: trust the top detection, return that model's
+precomputed grasps whose success probability exceeds 0.9, with that probability as their confidence.
+
+Both take the detections as :class:`drake_grasp.recognition.Detection` objects (or a
+``RecognitionResult``), so the same functions serve the database and the novel-object condition
+(recognition with the true model excluded) and the oracle (:func:`drake_grasp.database_planner.oracle_detection`).
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import time
+
+import numpy as np
+
+from drake_grasp import database_planner
+from drake_grasp.cluster_planner import (ClusterPlan, ClusterPlannerParams, ScoreCalibration, cluster_evaluator,
+                                         plan_cluster_grasps)
+from drake_grasp.core import GraspSet, combine, naive_select, representation_weights
+from drake_grasp.segmentation import Cluster, TablePlane
+
+#: The paper's naive planner keeps the top model's grasps above this success probability.
+NAIVE_THRESHOLD = 0.9
+
+
+@dc.dataclass(frozen=True, eq=False)
+class CollaborativePlan:
+    """Output of :func:`plan_collaborative`.
+
+    Attributes
+    ----------
+    grasps : GraspSet
+        Ranked by the consensus confidence C(s|g, o) (Eq. 1); ``source`` names the representation that
+        proposed each grasp ("cluster" or a model name). Empty when no grasp reaches the threshold.
+    representations : tuple of str
+        "cluster", then the model of each detection used, in the order of the columns below.
+    weights : ndarray (R,)
+        C(r|o) of each representation (Eq. 5, 6); they sum to 1.
+    components : ndarray (N, R)
+        C(s|g, r) of each returned grasp under each representation (NaN where a representation's
+        weight was too small to evaluate it).
+    cluster_plan : ClusterPlan
+        The cluster planner's own result (its proposals, rejections, reason).
+    n_proposals : int
+        Proposals pooled before thresholding and merging.
+    reason : str
+        Why there is no grasp ("" when there is one).
+    plan_s : float
+        Wall time (s).
+    """
+
+    grasps: GraspSet
+    representations: tuple[str, ...]
+    weights: np.ndarray
+    components: np.ndarray
+    cluster_plan: ClusterPlan
+    n_proposals: int
+    reason: str = ""
+    plan_s: float = 0.0
+
+
+def plan_collaborative(cluster: Cluster, table: TablePlane, detections=(), *, top_detections: int | None = None,
+                       explicit: bool = False, cluster_params: ClusterPlannerParams = ClusterPlannerParams(),
+                       cluster_calibration: ScoreCalibration | None = None, **combine_options) -> CollaborativePlan:
+    """Grasps that the cluster and the detections agree on (Eq. 1, 5, 6).
+
+    Parameters
+    ----------
+    cluster, table : the segmented object and the table plane.
+    detections : the recognizer's detections (best first), or none.
+    top_detections : use at most this many detections (default: all given).
+    explicit : evaluate on the detected models with the explicit quality metric instead of regression
+        (slow; the ground-truth path).
+    cluster_params, cluster_calibration : for the cluster planner and its evaluator.
+    combine_options : passed to :func:`drake_grasp.core.combine` (``min_confidence``, ``max_grasps``, ...).
+
+    Returns
+    -------
+    CollaborativePlan
+    """
+    start = time.perf_counter()
+    plan = plan_cluster_grasps(cluster, table, params=cluster_params, calibration=cluster_calibration)
+    reps = database_planner.representations(detections, explicit=explicit, top=top_detections)
+    w_cluster, w_detect = representation_weights([r.probability for r in reps])
+    proposals = [plan.grasps] + [r.proposals for r in reps]
+    evaluators = [cluster_evaluator(cluster, table, params=cluster_params, calibration=cluster_calibration)]
+    evaluators += [r.evaluator for r in reps]
+    result = combine(proposals, evaluators, [w_cluster, *w_detect], return_components=True, **combine_options)
+    n_proposals = int(sum(len(p) for p, used in zip(proposals, result.evaluated) if used))
+    reason = ""
+    if not len(result.grasps):
+        reason = ("no proposals: " + (plan.reason or "the cluster planner found none") if n_proposals == 0
+                  else f"none of {n_proposals} proposals reached the confidence threshold")
+    return CollaborativePlan(result.grasps, ("cluster", *(r.model for r in reps)), np.asarray(result.weights),
+                             result.components, plan, n_proposals, reason, time.perf_counter() - start)
+
+
+def plan_naive(detections, threshold: float = NAIVE_THRESHOLD) -> GraspSet:
+    """The naive planner: the top detection's precomputed grasps (world frame) with success probability
+    above ``threshold``, sorted, each with that probability as its confidence. Empty without a detection
+    (or when its model has no database entry)."""
+    reps = database_planner.representations(detections, top=1)
+    if not reps:
+        return GraspSet.empty()
+    return naive_select(reps[0].proposals, threshold)

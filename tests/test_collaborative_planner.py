@@ -1,0 +1,74 @@
+"""The collaborative planner (Eq. 1, 5, 6 over the cluster and the detections) and the naive baseline."""
+
+import dataclasses as dc
+
+import numpy as np
+import pytest
+
+from drake_grasp import database_planner
+from drake_grasp.cluster_planner import FALLBACK_CALIBRATION, cluster_evaluator
+from drake_grasp.collaborative_planner import plan_collaborative, plan_naive
+from drake_grasp.core import GraspSet
+from drake_grasp.scenario import ObjectPlacement, load_scenario
+from drake_grasp.scene import build_scene, observe
+
+CAL = FALLBACK_CALIBRATION
+
+
+@pytest.fixture(scope="module")
+def mug():
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model="mug_tall", x=0.66, y=-0.04, yaw=0.5)]
+    obs, _ = observe(build_scene(scenario))
+    seg = obs.segmentation
+    X_WO = obs.true_poses[0].GetAsMatrix4()
+    return seg.clusters[0], seg.table, X_WO
+
+
+def test_consensus_is_the_weighted_sum_of_the_representations(mug):
+    cluster, table, X_WO = mug
+    right = database_planner.oracle_detection("mug_tall", X_WO)
+    wrong = dc.replace(database_planner.oracle_detection("vase_cylinder", X_WO), probability=0.4)
+    right = dc.replace(right, probability=0.6)
+    plan = plan_collaborative(cluster, table, [right, wrong], cluster_calibration=CAL)
+    assert plan.representations == ("cluster", "mug_tall", "vase_cylinder")
+    np.testing.assert_allclose(plan.weights, [0.4, 0.36, 0.24])  # Eq. 5, 6 with P = (0.6, 0.4)
+    assert len(plan.grasps) > 0 and plan.reason == ""
+    c = plan.grasps.confidence
+    assert np.all(np.diff(c) <= 0) and c.min() >= 0.3
+    # Eq. 1, recomputed from the representations' own evaluators.
+    X = plan.grasps.X
+    evaluators = [cluster_evaluator(cluster, table, calibration=CAL)]
+    evaluators += [r.evaluator for r in database_planner.representations([right, wrong])]
+    own = np.stack([f(X) for f in evaluators], axis=1)
+    np.testing.assert_allclose(plan.components, own, atol=1e-12)
+    np.testing.assert_allclose(c, own @ plan.weights, atol=1e-12)
+    assert set(plan.grasps.source) <= {"cluster", "mug_tall", "vase_cylinder"}
+
+
+def test_without_detections_the_cluster_decides(mug):
+    cluster, table, _ = mug
+    plan = plan_collaborative(cluster, table, [], cluster_calibration=CAL)
+    assert plan.representations == ("cluster",) and np.allclose(plan.weights, [1.0])
+    assert len(plan.grasps) > 0 and set(plan.grasps.source) == {"cluster"}
+    np.testing.assert_allclose(plan.grasps.confidence,
+                               cluster_evaluator(cluster, table, calibration=CAL)(plan.grasps.X), atol=1e-12)
+
+
+def test_nothing_above_the_threshold_is_an_empty_set_with_the_reason(mug):
+    cluster, table, _ = mug
+    plan = plan_collaborative(cluster, table, [], cluster_calibration=CAL, min_confidence=1.01)
+    assert len(plan.grasps) == 0 and isinstance(plan.grasps, GraspSet)
+    assert "reached the confidence threshold" in plan.reason
+
+
+def test_naive_planner_trusts_the_top_detection(mug):
+    _, _, X_WO = mug
+    wrong = dc.replace(database_planner.oracle_detection("bottle_wine", X_WO), probability=0.7)
+    right = dc.replace(database_planner.oracle_detection("mug_tall", X_WO), probability=0.6)
+    naive = plan_naive([wrong, right])
+    stored = database_planner.model_grasps("bottle_wine")
+    assert len(naive) == int((stored.confidence > 0.9).sum()) > 0
+    assert set(naive.source) == {"bottle_wine"} and np.all(naive.confidence > 0.9)
+    assert np.all(np.diff(naive.confidence) <= 0)
+    assert len(plan_naive([])) == 0
