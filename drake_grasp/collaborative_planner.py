@@ -23,12 +23,14 @@ import dataclasses as dc
 import time
 
 import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from drake_grasp import database_planner
 from drake_grasp.cluster_planner import (ClusterPlan, ClusterPlannerParams, ScoreCalibration, cluster_evaluator,
-                                         plan_cluster_grasps)
+                                         load_calibration, plan_cluster_grasps)
 from drake_grasp.core import GraspSet, combine, naive_select, representation_weights
-from drake_grasp.segmentation import Cluster, TablePlane
+from drake_grasp.segmentation import Cluster, SegmentationResult, TablePlane
 
 #: The paper's naive planner keeps the top model's grasps above this success probability.
 NAIVE_THRESHOLD = 0.9
@@ -68,6 +70,11 @@ class CollaborativePlan:
     n_proposals: int
     reason: str = ""
     plan_s: float = 0.0
+
+    @staticmethod
+    def empty(reason: str) -> "CollaborativePlan":
+        return CollaborativePlan(GraspSet.empty(), (), np.zeros(0), np.zeros((0, 0)), ClusterPlan.empty(reason), 0,
+                                 reason)
 
 
 def plan_collaborative(cluster: Cluster, table: TablePlane, detections=(), *, top_detections: int | None = None,
@@ -114,3 +121,72 @@ def plan_naive(detections, threshold: float = NAIVE_THRESHOLD) -> GraspSet:
     if not reps:
         return GraspSet.empty()
     return naive_select(reps[0].proposals, threshold)
+
+
+def plan_segmentation_collaborative(segmentation: SegmentationResult, detections=(), *, cluster_index: int = 0,
+                                    **options) -> CollaborativePlan:
+    """:func:`plan_collaborative` on one cluster of a segmentation (default 0, the largest, the one the
+    :class:`~drake_grasp.recognition.ObjectRecognizer` recognises); an empty plan with the reason when
+    there is no such cluster."""
+    if not segmentation.clusters or segmentation.table is None:
+        return CollaborativePlan.empty(f"no cluster ({segmentation.reason or 'no table'})")
+    if not 0 <= cluster_index < len(segmentation.clusters):
+        return CollaborativePlan.empty(f"cluster {cluster_index} requested, segmentation has "
+                                       f"{len(segmentation.clusters)}")
+    return plan_collaborative(segmentation.clusters[cluster_index], segmentation.table, detections, **options)
+
+
+class CollaborativeGraspPlanner(LeafSystem):
+    """The collaborative combiner of DESIGN.md 2: grasps the cluster and the detections agree on.
+
+    .. pydrake_system::
+
+        name: CollaborativeGraspPlanner
+        input_ports:
+        - segmentation
+        - detections
+        output_ports:
+        - grasps
+        - plan
+
+    ``segmentation`` is a :class:`~drake_grasp.segmentation.SegmentationResult`, ``detections`` the
+    :class:`~drake_grasp.recognition.RecognitionResult` of the same cluster (``cluster_index``); an
+    unconnected ``detections`` port means no detection (the cluster alone). ``grasps`` is the ranked
+    :class:`~drake_grasp.core.GraspSet`, ``plan`` the :class:`CollaborativePlan` with the weights and
+    per-representation confidences. Keyword options go to :func:`plan_collaborative`.
+    """
+
+    def __init__(self, *, cluster_index: int = 0, cluster_calibration: ScoreCalibration | None = None, **options):
+        super().__init__()
+        from drake_grasp.recognition import RecognitionResult
+
+        self._cluster_index = int(cluster_index)
+        self._options = dict(options, cluster_calibration=cluster_calibration if cluster_calibration is not None
+                             else load_calibration())
+        self.segmentation_input_port = self.DeclareAbstractInputPort(
+            "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected")))
+        self.detections_input_port = self.DeclareAbstractInputPort(
+            "detections", AbstractValue.Make(RecognitionResult((), -1, "not connected")))
+        empty = CollaborativePlan.empty("not evaluated")
+        self._plan_cache = self.DeclareCacheEntry(
+            "plan_cache", ValueProducer(allocate=lambda: AbstractValue.Make(empty), calc=self._calc_plan_cache),
+            prerequisites_of_calc={self.input_port_ticket(self.segmentation_input_port.get_index()),
+                                   self.input_port_ticket(self.detections_input_port.get_index())})
+        self.grasps_output_port = self.DeclareAbstractOutputPort(
+            "grasps", lambda: AbstractValue.Make(GraspSet.empty()), self._calc_grasps,
+            prerequisites_of_calc={self._plan_cache.ticket()})
+        self.plan_output_port = self.DeclareAbstractOutputPort(
+            "plan", lambda: AbstractValue.Make(empty), self._calc_plan, prerequisites_of_calc={self._plan_cache.ticket()})
+
+    def _calc_plan_cache(self, context, value):
+        segmentation = self.segmentation_input_port.Eval(context)
+        detections = (self.detections_input_port.Eval(context) if self.detections_input_port.HasValue(context)
+                      else ())
+        value.set_value(plan_segmentation_collaborative(segmentation, detections, cluster_index=self._cluster_index,
+                                                        **self._options))
+
+    def _calc_grasps(self, context, output):
+        output.set_value(self._plan_cache.Eval(context).grasps)
+
+    def _calc_plan(self, context, output):
+        output.set_value(self._plan_cache.Eval(context))

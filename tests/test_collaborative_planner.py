@@ -22,11 +22,11 @@ def mug():
     obs, _ = observe(build_scene(scenario))
     seg = obs.segmentation
     X_WO = obs.true_poses[0].GetAsMatrix4()
-    return seg.clusters[0], seg.table, X_WO
+    return seg.clusters[0], seg.table, X_WO, obs.points
 
 
 def test_consensus_is_the_weighted_sum_of_the_representations(mug):
-    cluster, table, X_WO = mug
+    cluster, table, X_WO, _ = mug
     right = database_planner.oracle_detection("mug_tall", X_WO)
     wrong = dc.replace(database_planner.oracle_detection("vase_cylinder", X_WO), probability=0.4)
     right = dc.replace(right, probability=0.6)
@@ -47,7 +47,7 @@ def test_consensus_is_the_weighted_sum_of_the_representations(mug):
 
 
 def test_without_detections_the_cluster_decides(mug):
-    cluster, table, _ = mug
+    cluster, table, _, _ = mug
     plan = plan_collaborative(cluster, table, [], cluster_calibration=CAL)
     assert plan.representations == ("cluster",) and np.allclose(plan.weights, [1.0])
     assert len(plan.grasps) > 0 and set(plan.grasps.source) == {"cluster"}
@@ -56,14 +56,14 @@ def test_without_detections_the_cluster_decides(mug):
 
 
 def test_nothing_above_the_threshold_is_an_empty_set_with_the_reason(mug):
-    cluster, table, _ = mug
+    cluster, table, _, _ = mug
     plan = plan_collaborative(cluster, table, [], cluster_calibration=CAL, min_confidence=1.01)
     assert len(plan.grasps) == 0 and isinstance(plan.grasps, GraspSet)
     assert "reached the confidence threshold" in plan.reason
 
 
 def test_naive_planner_trusts_the_top_detection(mug):
-    _, _, X_WO = mug
+    _, _, X_WO, _ = mug
     wrong = dc.replace(database_planner.oracle_detection("bottle_wine", X_WO), probability=0.7)
     right = dc.replace(database_planner.oracle_detection("mug_tall", X_WO), probability=0.6)
     naive = plan_naive([wrong, right])
@@ -72,3 +72,44 @@ def test_naive_planner_trusts_the_top_detection(mug):
     assert set(naive.source) == {"bottle_wine"} and np.all(naive.confidence > 0.9)
     assert np.all(np.diff(naive.confidence) <= 0)
     assert len(plan_naive([])) == 0
+
+
+def test_planner_system_after_the_segmenter_with_and_without_detections(mug):
+    from pydrake.common.value import AbstractValue
+    from pydrake.perception import BaseField, Fields, PointCloud
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantValueSource
+
+    from drake_grasp.collaborative_planner import CollaborativeGraspPlanner, plan_segmentation_collaborative
+    from drake_grasp.recognition import RecognitionResult
+    from drake_grasp.segmentation import PointCloudSegmenter, SegmentationResult
+
+    _, _, X_WO, points = mug
+    detection = dc.replace(database_planner.oracle_detection("mug_tall", X_WO), probability=0.7)
+    cloud = PointCloud(len(points), Fields(BaseField.kXYZs))
+    cloud.mutable_xyzs()[:] = points.T
+
+    def build(with_detections):
+        builder = DiagramBuilder()
+        segmenter = builder.AddSystem(PointCloudSegmenter())
+        planner = builder.AddSystem(CollaborativeGraspPlanner(cluster_calibration=CAL))
+        builder.Connect(segmenter.segmentation_output_port, planner.segmentation_input_port)
+        if with_detections:
+            source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(RecognitionResult((detection,), 0))))
+            builder.Connect(source.get_output_port(), planner.detections_input_port)
+        builder.ExportInput(segmenter.point_cloud_input_port, "point_cloud")
+        builder.ExportOutput(planner.grasps_output_port, "grasps")
+        builder.ExportOutput(planner.plan_output_port, "plan")
+        diagram = builder.Build()
+        context = diagram.CreateDefaultContext()
+        diagram.GetInputPort("point_cloud").FixValue(context, cloud)
+        return diagram.GetOutputPort("plan").Eval(context), diagram.GetOutputPort("grasps").Eval(context)
+
+    plan, grasps = build(True)
+    assert plan.representations == ("cluster", "mug_tall") and len(grasps) == len(plan.grasps) > 0
+    np.testing.assert_allclose(plan.weights, [0.3, 0.7])
+    alone, _ = build(False)
+    assert alone.representations == ("cluster",) and np.allclose(alone.weights, [1.0])
+    # An empty segmentation is an empty plan with the reason, not an error.
+    empty = plan_segmentation_collaborative(SegmentationResult(None, [], "empty cloud"), cluster_calibration=CAL)
+    assert len(empty.grasps) == 0 and "empty cloud" in empty.reason
