@@ -221,7 +221,7 @@ def cmd_calibrate(args) -> int:
 # --- plan and run --------------------------------------------------------------------------------
 
 
-PLANNERS = ("cluster", "database")
+PLANNERS = ("cluster", "database", "collaborative")
 
 
 def _plan_source(args):
@@ -239,6 +239,13 @@ def _seed(args, source) -> int:
     return int(getattr(source, "seed", 0) or 0)
 
 
+def _condition(args) -> str:
+    """Detection condition of the collaborative planner from --oracle / --novel."""
+    if args.oracle and args.novel:
+        raise CliError("--oracle and --novel exclude each other")
+    return "oracle" if args.oracle else ("novel" if args.novel else "database")
+
+
 def cmd_plan(args) -> int:
     from drake_grasp.reports import write_json
 
@@ -253,6 +260,16 @@ def cmd_plan(args) -> int:
                            "cloud is `drake-grasp recognize --cloud`)")
         report = database_plan_report(source, oracle=args.oracle, seed=seed)
         report.pop("grasps", None)  # the GraspSet itself; top_grasps lists them
+    elif args.planner == "collaborative":
+        from drake_grasp.collaborative_planner import plan_scenario
+
+        if isinstance(source, (str, Path)):
+            raise CliError("--planner collaborative needs --object, --object-mesh or --scenario")
+        report, grasps = plan_scenario(source, condition=_condition(args), seed=seed)
+        if meshcat is not None:
+            from drake_grasp.grasp_drawing import draw_grasps
+
+            draw_grasps(meshcat, grasps)
     else:
         from drake_grasp.cluster_planner import plan_report
 
@@ -276,6 +293,10 @@ def cmd_run(args) -> int:
 
         report = run_database_pipeline(scenario, oracle=args.oracle, seed=seed, meshcat=meshcat)
         outcome = report["execution"]
+    elif args.planner == "collaborative":
+        from drake_grasp.collaborative_planner import run_scenario
+
+        report = outcome = run_scenario(scenario, condition=_condition(args), seed=seed, meshcat=meshcat)
     else:
         from drake_grasp.cluster_planner import run_cluster_pipeline
 
@@ -504,12 +525,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--meshcat", action="store_true", help="draw the grasps as grippers coloured by confidence")
     p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
-    p.add_argument("--oracle", action="store_true", help="database: the true model at its true pose, no recognition")
+    p.add_argument("--oracle", action="store_true",
+                   help="database, collaborative: the true model at its true pose, no recognition")
+    p.add_argument("--novel", action="store_true",
+                   help="collaborative: recognise with the object's own model left out (novel-object condition)")
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("run", help="perceive, plan, and execute with the PR2, as one pipeline")
     p.add_argument("--planner", choices=PLANNERS, required=True)
-    p.add_argument("--oracle", action="store_true", help="database: the true model at its true pose, no recognition")
+    p.add_argument("--oracle", action="store_true",
+                   help="database, collaborative: the true model at its true pose, no recognition")
+    p.add_argument("--novel", action="store_true",
+                   help="collaborative: recognise with the object's own model left out (novel-object condition)")
     _add_object_options(p)
     p.add_argument("--scenario", metavar="FILE.yaml", help="a scenario file (its first object is grasped)")
     p.add_argument("--seed", type=int, help="stereo noise and IK seed (default: the scenario's, else 0)")

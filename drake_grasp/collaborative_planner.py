@@ -190,3 +190,92 @@ class CollaborativeGraspPlanner(LeafSystem):
 
     def _calc_plan(self, context, output):
         output.set_value(self._plan_cache.Eval(context))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Scenario pipeline (the command line's `plan|run --planner collaborative`)
+
+#: Detection conditions: the recognizer with the whole database, the recognizer with the object's own
+#: model left out (the paper's novel-object condition), or the true model at its true pose.
+CONDITIONS = ("database", "novel", "oracle")
+
+
+def plan_scenario(scenario, *, condition: str = "database", seed: int = 0, top_detections: int | None = None,
+                  max_grasps: int = 30, cluster_calibration: ScoreCalibration | None = None) -> tuple[dict, GraspSet]:
+    """Render the scenario's head-camera cloud, segment it, detect the first object and plan
+    collaboratively on its cluster (the one nearest its placement).
+
+    Returns
+    -------
+    (report, grasps): a JSON-ready report (``planner``, ``condition``, ``object``, ``detections``,
+    ``representations``, ``weights``, ``n_grasps``, ``grasps`` (the first ``max_grasps`` rows),
+    ``reason``, ``timings``) and the ranked world-frame GraspSet.
+    """
+    from drake_grasp.cluster_planner import nearest_cluster
+    from drake_grasp.recognition import recognize_cluster
+    from drake_grasp.reports import grasp_set_rows
+    from drake_grasp.scene import build_scene, observe
+
+    if condition not in CONDITIONS:
+        raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
+    scenario = dc.replace(scenario, seed=int(seed))
+    placement = scenario.objects[0]
+    if condition == "oracle" and not placement.model:
+        raise ValueError("the oracle condition needs a database model, not a user mesh")
+    obs, _ = observe(build_scene(scenario))
+    seg = obs.segmentation
+    timings = {"render_s": round(obs.render_s, 4), "segment_s": round(obs.segment_s, 4)}
+    target = nearest_cluster(seg, (placement.x, placement.y))
+    name = placement.model or placement.mesh
+    report = {"planner": "collaborative", "condition": condition, "object": name, "target_cluster": target,
+              "detections": [], "representations": [], "weights": [], "n_grasps": 0, "grasps": [],
+              "reason": "", "timings": timings}
+    if target is None:
+        report["reason"] = f"no cluster ({seg.reason or 'nothing segmented'})"
+        return report, GraspSet.empty()
+    cluster = seg.clusters[target]
+    t0 = time.perf_counter()
+    if condition == "oracle":
+        detections = [database_planner.oracle_detection(placement.model, obs.true_poses[0].GetAsMatrix4())]
+    else:
+        exclude = (placement.model,) if condition == "novel" and placement.model else ()
+        try:
+            detections = recognize_cluster(cluster, seg.table, exclude=exclude)
+        except ValueError as exc:  # a cluster the recognizer rejects: the cluster representation alone
+            detections, report["recognition_reason"] = [], str(exc)
+    timings["recognize_s"] = round(time.perf_counter() - t0, 4)
+    plan = plan_collaborative(cluster, seg.table, detections, top_detections=top_detections,
+                              cluster_calibration=cluster_calibration)
+    timings["plan_s"] = round(plan.plan_s, 4)
+    report.update(
+        detections=[{"model": d.model, "probability": round(float(d.probability), 4),
+                     "score_mm": round(1000 * float(d.score), 3)} for d in detections[:len(plan.representations) - 1]],
+        representations=list(plan.representations), weights=[round(float(w), 4) for w in plan.weights],
+        n_grasps=int(len(plan.grasps)), grasps=grasp_set_rows(plan.grasps, max_grasps), reason=plan.reason)
+    return report, plan.grasps
+
+
+def run_scenario(scenario, *, condition: str = "database", seed: int = 0, max_tries: int = 20, meshcat=None) -> dict:
+    """:func:`plan_scenario`, then the PR2 tries the ranked grasps (IK filter, hydroelastic physics).
+
+    Returns the execution report (``success``, ``reason``, ``tried``, ``executed_index``, ...) with
+    ``planner`` (the planning report) and ``executed_grasp`` (its row, or None).
+    """
+    from drake_grasp.execution import execute_grasps
+
+    planner, grasps = plan_scenario(scenario, condition=condition, seed=seed, max_grasps=max_tries)
+    grasps = grasps[:max_tries]
+    if meshcat is not None and len(grasps):
+        from drake_grasp.grasp_drawing import draw_grasps
+
+        draw_grasps(meshcat, grasps)
+    if len(grasps) == 0:
+        report = {"object": planner["object"], "success": False, "reason": f"no grasp: {planner['reason']}",
+                  "tried": 0, "executed_index": -1, "ik_failures": [], "n_grasps": 0, "timings": {}}
+    else:
+        report = execute_grasps(dc.replace(scenario, seed=int(seed)), grasps.X, grasps.width,
+                                confidence=grasps.confidence, seed=seed, meshcat=meshcat)
+    i = report.get("executed_index", -1)
+    report["executed_grasp"] = planner["grasps"][i] if i is not None and i >= 0 else None
+    report["planner"] = planner
+    return report

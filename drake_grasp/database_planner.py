@@ -50,6 +50,7 @@ from drake_grasp.core.perturbation import PERTURBATION_WEIGHTS, perturb
 from drake_grasp.grasp_calibration import GraspCalibration, load_grasp_calibration
 from drake_grasp.grasp_database import load_model_grasps
 from drake_grasp.grasp_quality import GraspQualityEvaluator, QualityParams
+from drake_grasp.reports import grasp_set_rows
 
 # ---------------------------------------------------------------------------------------------------
 # Per-model caches
@@ -288,17 +289,6 @@ class DatabaseGraspPlanner(LeafSystem):
 # Command-line reports and the pipeline
 
 
-def _grasp_rows(grasps: GraspSet, k: int) -> list[dict]:
-    rows = []
-    q = grasps.quaternions
-    for i in range(min(k, len(grasps))):
-        p = grasps.positions[i]
-        rows.append({"position": [round(float(v), 5) for v in p], "quaternion_wxyz": [round(float(v), 6) for v in q[i]],
-                     "width": round(float(grasps.width[i]), 4), "confidence": round(float(grasps.confidence[i]), 4),
-                     "source": str(grasps.source[i])})
-    return rows
-
-
 def _scenario_object(scenario):
     """(model name, X_WO (4, 4)) of the scenario's first object as placed on the table."""
     if not scenario.objects:
@@ -369,7 +359,7 @@ def plan_report(scenario=None, *, detections=None, oracle: bool = True, seed: in
     t1 = time.perf_counter()
     grasps = plan_database(dets, top_detections=top_detections, max_grasps=max_grasps)
     t2 = time.perf_counter()
-    rows = _grasp_rows(grasps, show)
+    rows = grasp_set_rows(grasps, show)
     if evaluate and oracle and dets and detections is None and len(grasps):
         truth = evaluate_explicit(grasps[:show], dets[0].model, dets[0].X_WO)
         for r, c in zip(rows, truth):

@@ -40,6 +40,16 @@ def segmentation_summary(result: SegmentationResult) -> dict:
     }
 
 
+def grasp_set_rows(grasps, k: int | None = None) -> list[dict]:
+    """JSON rows (position, quaternion_wxyz, width, confidence, source) of the first ``k`` grasps of a
+    :class:`~drake_grasp.core.GraspSet` (all without ``k``)."""
+    k = len(grasps) if k is None else min(int(k), len(grasps))
+    q, p = grasps.quaternions, grasps.positions
+    return [{"position": [round(float(v), 5) for v in p[i]], "quaternion_wxyz": [round(float(v), 6) for v in q[i]],
+             "width": round(float(grasps.width[i]), 4), "confidence": round(float(grasps.confidence[i]), 4),
+             "source": str(grasps.source[i])} for i in range(k)]
+
+
 def write_json(data: dict, path: str | Path | None) -> str:
     """Serialise ``data``; write it to ``path`` (atomically) when given. Returns the text."""
     text = json.dumps(data, indent=2, sort_keys=False)

@@ -231,3 +231,19 @@ def test_plan_keeps_a_scenario_files_seed(tmp_path, capsys):
 def test_run_needs_an_object_or_a_scenario(capsys):
     assert main(["run", "--planner", "cluster"]) == 2
     assert "--scenario" in capsys.readouterr().err
+
+
+def test_collaborative_plan_in_the_novel_condition_leaves_the_object_out(tmp_path, capsys):
+    out = tmp_path / "plan.json"
+    assert main(["plan", "--planner", "collaborative", "--object", "can_soup", "--novel", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["condition"] == "novel" and report["n_grasps"] > 0
+    assert "can_soup" not in [d["model"] for d in report["detections"]]
+    assert report["representations"][0] == "cluster" and abs(sum(report["weights"]) - 1.0) < 1e-3
+    confidences = [g["confidence"] for g in report["grasps"]]
+    assert confidences == sorted(confidences, reverse=True) and min(confidences) >= 0.3
+
+
+def test_collaborative_conditions_exclude_each_other(capsys):
+    assert main(["plan", "--planner", "collaborative", "--object", "can_soup", "--novel", "--oracle"]) == 2
+    assert "exclude each other" in capsys.readouterr().err

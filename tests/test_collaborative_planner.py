@@ -113,3 +113,15 @@ def test_planner_system_after_the_segmenter_with_and_without_detections(mug):
     # An empty segmentation is an empty plan with the reason, not an error.
     empty = plan_segmentation_collaborative(SegmentationResult(None, [], "empty cloud"), cluster_calibration=CAL)
     assert len(empty.grasps) == 0 and "empty cloud" in empty.reason
+
+
+@pytest.mark.slow  # one PR2 execution in physics
+def test_scenario_pipeline_grasps_the_object_in_the_novel_condition():
+    from drake_grasp.collaborative_planner import run_scenario
+
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model="can_soup", x=0.65, y=0.0, yaw=0.0)]
+    report = run_scenario(scenario, condition="novel", seed=0)
+    assert "can_soup" not in [d["model"] for d in report["planner"]["detections"]]
+    assert report["success"], report["reason"]
+    assert report["executed_grasp"]["confidence"] >= 0.3
