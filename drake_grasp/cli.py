@@ -413,6 +413,14 @@ def cmd_bench(args) -> int:
             write_json(result, args.json)
         print(write_json(result["summary"], None))
         return 0
+    if args.what == "planners":
+        from drake_grasp.collaborative_planner import compare_planners
+
+        result = compare_planners(args.objects, seed=args.seed, workers=args.workers)
+        if args.json:
+            write_json(result, args.json)
+        print(write_json(result["summary"], None))
+        return 0
     if args.what in ("database", "database-physics"):
         from drake_grasp import database_planner
         from drake_grasp.object_models import test_set
@@ -596,18 +604,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["core", "scene", "execute", "recognition", "cluster", "cluster-pipeline",
-                                    "database", "database-physics"],
+                                    "database", "database-physics", "planners"],
                    help="core: regression speed; scene: render and segment the test objects; "
                         "execute: a simple grasp of each test object with the PR2 in physics; "
                         "recognition: top-1/top-5 accuracy, novel-condition siblings, speed, memory; "
                         "cluster: planning and explicit evaluation times; cluster-pipeline: perceive, plan "
                         "and execute each test object with the cluster planner; database: regression versus "
                         "explicit evaluation (agreement, times); database-physics: the best database grasp "
-                        "of each test object (true model and pose) executed by the PR2")
+                        "of each test object (true model and pose) executed by the PR2; planners: "
+                        "collaborative vs naive, database and novel conditions, each test object grasped (Table I)")
     p.add_argument("--poses", type=int, help="scene, recognition: random poses per object (default 3, 4)")
     p.add_argument("--objects", nargs="+", metavar="NAME", help="models (default: the test set)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1, help="recognition, cluster-pipeline: local dask workers")
+    p.add_argument("--workers", type=int, default=1, help="recognition, cluster-pipeline, planners: local dask workers")
     p.add_argument("--json", metavar="FILE", help="write the results as JSON")
     p.set_defaults(func=cmd_bench)
 

@@ -200,10 +200,15 @@ class CollaborativeGraspPlanner(LeafSystem):
 CONDITIONS = ("database", "novel", "oracle")
 
 
-def plan_scenario(scenario, *, condition: str = "database", seed: int = 0, top_detections: int | None = None,
-                  max_grasps: int = 30, cluster_calibration: ScoreCalibration | None = None) -> tuple[dict, GraspSet]:
-    """Render the scenario's head-camera cloud, segment it, detect the first object and plan
-    collaboratively on its cluster (the one nearest its placement).
+PLANNERS = ("collaborative", "naive")
+
+
+def plan_scenario(scenario, *, condition: str = "database", planner: str = "collaborative", seed: int = 0,
+                  top_detections: int | None = None, max_grasps: int = 30,
+                  cluster_calibration: ScoreCalibration | None = None) -> tuple[dict, GraspSet]:
+    """Render the scenario's head-camera cloud, segment it, detect the first object and plan on its
+    cluster (the one nearest its placement): collaboratively, or with the naive planner (the top
+    detection's grasps above 0.9).
 
     Returns
     -------
@@ -218,6 +223,8 @@ def plan_scenario(scenario, *, condition: str = "database", seed: int = 0, top_d
 
     if condition not in CONDITIONS:
         raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
+    if planner not in PLANNERS:
+        raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
     scenario = dc.replace(scenario, seed=int(seed))
     placement = scenario.objects[0]
     if condition == "oracle" and not placement.model:
@@ -227,7 +234,7 @@ def plan_scenario(scenario, *, condition: str = "database", seed: int = 0, top_d
     timings = {"render_s": round(obs.render_s, 4), "segment_s": round(obs.segment_s, 4)}
     target = nearest_cluster(seg, (placement.x, placement.y))
     name = placement.model or placement.mesh
-    report = {"planner": "collaborative", "condition": condition, "object": name, "target_cluster": target,
+    report = {"planner": planner, "condition": condition, "object": name, "target_cluster": target,
               "detections": [], "representations": [], "weights": [], "n_grasps": 0, "grasps": [],
               "reason": "", "timings": timings}
     if target is None:
@@ -244,6 +251,18 @@ def plan_scenario(scenario, *, condition: str = "database", seed: int = 0, top_d
         except ValueError as exc:  # a cluster the recognizer rejects: the cluster representation alone
             detections, report["recognition_reason"] = [], str(exc)
     timings["recognize_s"] = round(time.perf_counter() - t0, 4)
+    if planner == "naive":
+        t0 = time.perf_counter()
+        grasps = plan_naive(detections)
+        timings["plan_s"] = round(time.perf_counter() - t0, 4)
+        top = detections[:1]
+        report.update(detections=[{"model": d.model, "probability": round(float(d.probability), 4),
+                                   "score_mm": round(1000 * float(d.score), 3)} for d in top],
+                      representations=[d.model for d in top], weights=[1.0] * len(top), n_grasps=int(len(grasps)),
+                      grasps=grasp_set_rows(grasps, max_grasps),
+                      reason="" if len(grasps) else ("no detection" if not top else
+                                                     f"no grasp of {top[0].model} above {NAIVE_THRESHOLD}"))
+        return report, grasps
     plan = plan_collaborative(cluster, seg.table, detections, top_detections=top_detections,
                               cluster_calibration=cluster_calibration)
     timings["plan_s"] = round(plan.plan_s, 4)
@@ -255,7 +274,8 @@ def plan_scenario(scenario, *, condition: str = "database", seed: int = 0, top_d
     return report, plan.grasps
 
 
-def run_scenario(scenario, *, condition: str = "database", seed: int = 0, max_tries: int = 20, meshcat=None) -> dict:
+def run_scenario(scenario, *, condition: str = "database", planner: str = "collaborative", seed: int = 0,
+                 max_tries: int = 20, meshcat=None) -> dict:
     """:func:`plan_scenario`, then the PR2 tries the ranked grasps (IK filter, hydroelastic physics).
 
     Returns the execution report (``success``, ``reason``, ``tried``, ``executed_index``, ...) with
@@ -263,7 +283,7 @@ def run_scenario(scenario, *, condition: str = "database", seed: int = 0, max_tr
     """
     from drake_grasp.execution import execute_grasps
 
-    planner, grasps = plan_scenario(scenario, condition=condition, seed=seed, max_grasps=max_tries)
+    planner, grasps = plan_scenario(scenario, condition=condition, planner=planner, seed=seed, max_grasps=max_tries)
     grasps = grasps[:max_tries]
     if meshcat is not None and len(grasps):
         from drake_grasp.grasp_drawing import draw_grasps
@@ -279,3 +299,46 @@ def run_scenario(scenario, *, condition: str = "database", seed: int = 0, max_tr
     report["executed_grasp"] = planner["grasps"][i] if i is not None and i >= 0 else None
     report["planner"] = planner
     return report
+
+
+# ---------------------------------------------------------------------------------------------------
+# Collaborative versus naive on the test set (the protocol of the paper's Table I)
+
+
+def compare_job(job, *, conditions=("database", "novel"), planners=PLANNERS, max_tries: int = 20) -> dict:
+    """Every (condition, planner) pipeline on one scene (a :class:`~drake_grasp.cluster_calibration.SceneJob`)."""
+    results = {}
+    for condition in conditions:
+        for planner in planners:
+            t0 = time.perf_counter()
+            r = run_scenario(job.scenario(), condition=condition, planner=planner, seed=job.seed, max_tries=max_tries)
+            results[f"{condition}/{planner}"] = {
+                "success": bool(r["success"]), "reason": r["reason"], "tried": r.get("tried", 0),
+                "n_grasps": r["planner"]["n_grasps"], "top_detection": (r["planner"]["detections"] or [{}])[0].get("model"),
+                "executed_confidence": (r["executed_grasp"] or {}).get("confidence"),
+                "wall_s": round(time.perf_counter() - t0, 2)}
+    return {"key": job.key, "object": job.name, "results": results}
+
+
+def compare_planners(names=None, seed: int = 0, *, workers: int = 1, scheduler: str | None = None,
+                     work_dir=None, progress: bool = True) -> dict:
+    """Collaborative and naive planners, database and novel-object conditions, on the test objects at one
+    random pose each, executed by the PR2 (the paper's Table I protocol, in simulation).
+
+    Returns
+    -------
+    dict: ``summary`` {"condition/planner": grasped count, ..., objects} and ``rows`` (per object).
+    """
+    from pathlib import Path
+
+    from drake_grasp import object_models, paths
+    from drake_grasp.cluster_calibration import execution_key, make_jobs, planner_key, run_jobs
+
+    names = list(names) if names is not None else object_models.test_set()
+    work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "planner_comparison"
+    rows = run_jobs(make_jobs(names, 1, seed), work / f"compare-seed{seed}-{planner_key()}-x{execution_key()}.jsonl",
+                    compare_job, workers=workers, scheduler=scheduler, progress=progress, desc="planner comparison")
+    summary = {"objects": len(rows)}
+    for key in (rows[0]["results"] if rows else {}):
+        summary[key] = sum(r["results"][key]["success"] for r in rows)
+    return {"summary": summary, "rows": rows}

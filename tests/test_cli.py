@@ -247,3 +247,21 @@ def test_collaborative_plan_in_the_novel_condition_leaves_the_object_out(tmp_pat
 def test_collaborative_conditions_exclude_each_other(capsys):
     assert main(["plan", "--planner", "collaborative", "--object", "can_soup", "--novel", "--oracle"]) == 2
     assert "exclude each other" in capsys.readouterr().err
+
+
+def test_bench_planners_reaches_its_runner(monkeypatch, capsys):
+    import inspect
+
+    from drake_grasp import collaborative_planner
+
+    real, seen = collaborative_planner.compare_planners, {}
+
+    def stand_in(*args, **kw):
+        inspect.signature(real).bind(*args, **kw)
+        seen["call"] = (args, kw)
+        return {"summary": {"objects": 1, "novel/naive": 0}, "rows": []}
+
+    monkeypatch.setattr(collaborative_planner, "compare_planners", stand_in)
+    assert main(["bench", "planners", "--objects", "can_soup", "--workers", "2"]) == 0
+    assert seen["call"] == ((["can_soup"],), {"seed": 0, "workers": 2})
+    assert json.loads(capsys.readouterr().out)["novel/naive"] == 0

@@ -125,3 +125,19 @@ def test_scenario_pipeline_grasps_the_object_in_the_novel_condition():
     assert "can_soup" not in [d["model"] for d in report["planner"]["detections"]]
     assert report["success"], report["reason"]
     assert report["executed_grasp"]["confidence"] >= 0.3
+
+
+def test_naive_pipeline_reports_a_top_model_without_confident_grasps():
+    from drake_grasp.collaborative_planner import plan_scenario
+
+    # The oracle detection of a model whose stored grasps all stay below 0.9: the naive planner has
+    # nothing to offer, and says so; the collaborative one still plans.
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model="mug_tall", x=0.66, y=-0.04, yaw=0.5)]
+    stored = database_planner.model_grasps("mug_tall")
+    assert stored.confidence.max() <= 0.9
+    naive, grasps = plan_scenario(scenario, condition="oracle", planner="naive")
+    assert len(grasps) == 0 and naive["n_grasps"] == 0 and "above 0.9" in naive["reason"]
+    collaborative, grasps = plan_scenario(scenario, condition="oracle")
+    assert len(grasps) > 0 and collaborative["representations"] == ["cluster", "mug_tall"]
+    assert collaborative["weights"] == [0.0, 1.0]  # a certain detection leaves the cluster no weight
