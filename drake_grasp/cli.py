@@ -26,7 +26,6 @@ class CliError(Exception):
 
 def cmd_models(args) -> int:
     from drake_grasp import object_models
-    from drake_grasp.reports import write_json
 
     if args.regenerate:
         out = Path(args.out) if args.out else None
@@ -43,9 +42,7 @@ def cmd_models(args) -> int:
             "symmetric": m.symmetric, "mass": round(m.mass, 4), "test_set": m.test_set,
         })
     if args.json is not None:
-        text = write_json({"models": rows}, None if args.json == "-" else args.json)
-        if args.json == "-":
-            print(text)
+        _emit_json({"models": rows}, args.json)
         return 0
     print(f"{'name':<22} {'class':<11} {'dx':>6} {'dy':>6} {'dz':>6} {'sym':>4} {'mass':>6} test")
     for r in rows:
@@ -82,6 +79,15 @@ def _scenario_from_args(args):
 
     validate_scenario(scenario)
     return scenario
+
+
+def _emit_json(data: dict, target: str) -> None:
+    """``--json [FILE]``: write to FILE, or print with "-" (the flag given without a file)."""
+    from drake_grasp.reports import write_json
+
+    text = write_json(data, None if target == "-" else target)
+    if target == "-":
+        print(text)
 
 
 def _start_meshcat(enabled: bool):
@@ -313,7 +319,6 @@ def cmd_run(args) -> int:
 
 def cmd_db(args) -> int:
     from drake_grasp import grasp_database
-    from drake_grasp.reports import write_json
 
     if args.action == "build":
         out = grasp_database.build_database(args.models, workers=args.workers, scheduler=args.scheduler,
@@ -323,9 +328,7 @@ def cmd_db(args) -> int:
         return 0
     rows = grasp_database.database_status(args.models)
     if args.json is not None:
-        text = write_json({"models": rows}, None if args.json == "-" else args.json)
-        if args.json == "-":
-            print(text)
+        _emit_json({"models": rows}, args.json)
         return 0
     print(f"{'model':<22} {'grasps':>6} {'hash':<14} up to date")
     for r in rows:
@@ -402,40 +405,34 @@ def cmd_bench(args) -> int:
                                       json_path=Path(args.json) if args.json else None)
         print(write_json(result["summary"], None))
         return 0
-    if args.what in ("cluster", "cluster-pipeline"):
-        from drake_grasp import cluster_calibration
+    if args.what == "cluster":
+        from drake_grasp.cluster_calibration import benchmark_planner
 
-        if args.what == "cluster":
-            result = cluster_calibration.benchmark_planner(args.objects, seed=args.seed)
-        else:
-            result = cluster_calibration.evaluate_pipeline(args.objects, seed=args.seed, workers=args.workers)
-        if args.json:
-            write_json(result, args.json)
-        print(write_json(result["summary"], None))
-        return 0
-    if args.what == "planners":
+        result = benchmark_planner(args.objects, seed=args.seed)
+    elif args.what == "cluster-pipeline":
+        from drake_grasp.cluster_calibration import evaluate_pipeline
+
+        result = evaluate_pipeline(args.objects, seed=args.seed, workers=args.workers)
+    elif args.what == "planners":
         from drake_grasp.collaborative_planner import compare_planners
 
         result = compare_planners(args.objects, seed=args.seed, workers=args.workers)
-        if args.json:
-            write_json(result, args.json)
-        print(write_json(result["summary"], None))
-        return 0
-    if args.what in ("database", "database-physics"):
-        from drake_grasp import database_planner
+    elif args.what == "database":
+        from drake_grasp.database_planner import compare_regression_explicit
         from drake_grasp.object_models import test_set
 
-        if args.what == "database":
-            result = database_planner.compare_regression_explicit(args.objects or test_set(), seed=args.seed)
-            summary = {k: result[k] for k in ("pooled", "regression_ms_per_grasp", "explicit_ms_per_grasp")}
-        else:
-            result = database_planner.physics_check(args.objects, seed=args.seed)
-            summary = result["summary"]
-        if args.json:
-            write_json(result, args.json)
-        print(write_json(summary, None))
-        return 0
-    raise CliError(f"unknown benchmark {args.what!r}")
+        result = compare_regression_explicit(args.objects or test_set(), seed=args.seed)
+        result["summary"] = {k: result[k] for k in ("pooled", "regression_ms_per_grasp", "explicit_ms_per_grasp")}
+    elif args.what == "database-physics":
+        from drake_grasp.database_planner import physics_check
+
+        result = physics_check(args.objects, seed=args.seed)
+    else:
+        raise CliError(f"unknown benchmark {args.what!r}")
+    if args.json:
+        write_json(result, args.json)
+    print(write_json(result["summary"], None))
+    return 0
 
 
 # --- demo --------------------------------------------------------------------------------------
@@ -500,6 +497,13 @@ def _add_object_options(p, required: bool = False) -> None:
     p.add_argument("--yaw", type=float, help=f"object yaw in radians (default {DEFAULT_YAW})")
 
 
+def _add_condition_options(p) -> None:
+    p.add_argument("--oracle", action="store_true",
+                   help="database, collaborative: the true model at its true pose, no recognition")
+    p.add_argument("--novel", action="store_true",
+                   help="collaborative: recognise with the object's own model left out (novel-object condition)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drake-grasp",
@@ -533,18 +537,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--meshcat", action="store_true", help="draw the grasps as grippers coloured by confidence")
     p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
     p.add_argument("--json", metavar="FILE", help="also write the JSON report to FILE")
-    p.add_argument("--oracle", action="store_true",
-                   help="database, collaborative: the true model at its true pose, no recognition")
-    p.add_argument("--novel", action="store_true",
-                   help="collaborative: recognise with the object's own model left out (novel-object condition)")
+    _add_condition_options(p)
     p.set_defaults(func=cmd_plan)
 
     p = sub.add_parser("run", help="perceive, plan, and execute with the PR2, as one pipeline")
     p.add_argument("--planner", choices=PLANNERS, required=True)
-    p.add_argument("--oracle", action="store_true",
-                   help="database, collaborative: the true model at its true pose, no recognition")
-    p.add_argument("--novel", action="store_true",
-                   help="collaborative: recognise with the object's own model left out (novel-object condition)")
+    _add_condition_options(p)
     _add_object_options(p)
     p.add_argument("--scenario", metavar="FILE.yaml", help="a scenario file (its first object is grasped)")
     p.add_argument("--seed", type=int, help="stereo noise and IK seed (default: the scenario's, else 0)")

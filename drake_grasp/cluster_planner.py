@@ -60,7 +60,7 @@ import math
 import time
 import warnings
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -621,7 +621,7 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     K, step, w = len(cand), params.step, params.weights
     n = np.asarray(table.normal, float)
     R, p0 = cand.R, cand.p0
-    x_G, y_G, z_G = R[:, :, 0], R[:, :, 1], R[:, :, 2]
+    x_G, y_G = R[:, :, 0], R[:, :, 1]
     M = np.floor(np.maximum(cand.travel, 0.0) / step + 1e-9).astype(np.int64)
 
     # The table: the lowest gripper corner rises or sinks linearly with the advance.
@@ -693,7 +693,7 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     inside_opening = ay < half
     enclosed = in_fingers_x & inside_opening
     between = enclosed & (az < pr2.FINGER_HALF_Z)
-    kb, yb, zb, xb = kk[between], y[between], z[between], xf[between]
+    kb, yb, xb = kk[between], y[between], xf[between]
     n_between = np.bincount(kb, minlength=K)
     has = n_between > 0
     y_min, y_max, x_min = (_grouped(f, kb, v, K) for f, v in ((np.minimum, yb), (np.maximum, yb), (np.minimum, xb)))
@@ -877,6 +877,32 @@ def _no_grasp_reason(cluster: Cluster, counts: dict, n_candidates: int, params: 
 # Explicit evaluation of any grasp
 
 
+def _grasp_poses(X_WG) -> np.ndarray:
+    """(N, 4, 4) float poses from (N, 4, 4) or (4, 4); ValueError otherwise."""
+    X = np.asarray(X_WG, float)
+    if X.ndim == 2:
+        X = X[None]
+    if X.ndim != 3 or X.shape[1:] != (4, 4):
+        raise ValueError(f"X_WG must have shape (N, 4, 4), got {X.shape}")
+    return X
+
+
+def _evaluation_start(X: np.ndarray, widths, advance: bool, params: ClusterPlannerParams):
+    """Start poses and travels of evaluated grasps (``evaluation_backoff`` back with ``advance``), and
+    the opening each is checked at when ``widths`` are given (None: the planner's openings in turn)."""
+    N = len(X)
+    R, p = X[:, :3, :3], X[:, :3, 3]
+    if advance:
+        back = params.evaluation_backoff
+        cand = _Candidates(R, p - back * R[:, :, 0], np.full(N, 2 * back), np.full(N, 3))
+    else:
+        cand = _Candidates(R, p, np.zeros(N), np.full(N, 3))
+    if widths is None:
+        return cand, None
+    wid = np.broadcast_to(np.asarray(widths, float), (N,))
+    return cand, np.clip(wid + params.opening_margin, min(params.openings), max(params.openings))
+
+
 def score_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=None, advance: bool = False,
                      params: ClusterPlannerParams = ClusterPlannerParams(),
                      calibration: ScoreCalibration | None = None) -> GraspScores:
@@ -901,23 +927,11 @@ def score_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=None, 
     -------
     GraspScores aligned with the input.
     """
-    X = np.asarray(X_WG, float)
-    if X.ndim == 2:
-        X = X[None]
-    if X.ndim != 3 or X.shape[1:] != (4, 4):
-        raise ValueError(f"X_WG must have shape (N, 4, 4), got {X.shape}")
+    X = _grasp_poses(X_WG)
     N = len(X)
     calibration = calibration if calibration is not None else load_calibration()
-    R, p = X[:, :3, :3], X[:, :3, 3]
-    if advance:
-        back = params.evaluation_backoff
-        cand = _Candidates(R, p - back * R[:, :, 0], np.full(N, 2 * back), np.full(N, 3))
-    else:
-        cand = _Candidates(R, p, np.zeros(N), np.full(N, 3))
-    opening0 = None
-    if widths is not None:
-        wid = np.broadcast_to(np.asarray(widths, float), (N,))
-        opening0 = np.clip(wid + params.opening_margin, min(params.openings), max(params.openings))
+    R = X[:, :3, :3]
+    cand, opening0 = _evaluation_start(X, widths, advance, params)
     fail = _check_cluster(cluster, table, params) if N else ""
     if N == 0 or fail:
         zeros = np.zeros(N)
@@ -997,31 +1011,25 @@ def evaluate_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=Non
     """C(s | g, r_c): the calibrated confidence of each grasp on the cluster (0 where rejected).
 
     Parameters and checks as :func:`score_on_cluster`; returns an (N,) array, equal to its
-    ``confidence``. Grasps with cluster points inside the gripper at the start pose are set to 0 by a
-    cheaper conservative test first (:func:`_surely_rejected`: points in the gripper at the start pose, or
-    too few between the fingers); only the rest are scored.
+    ``confidence``. Grasps a cheaper conservative test finds certainly rejected (:func:`_surely_rejected`:
+    points in the gripper at the start pose, or too few between the fingers) are set to 0 first; only
+    the rest are scored.
     """
-    X = np.asarray(X_WG, float)
-    if X.ndim == 2:
-        X = X[None]
-    if X.ndim != 3 or X.shape[1:] != (4, 4) or cluster is None or len(X) == 0:
+    X = _grasp_poses(X_WG)
+    N = len(X)
+    if cluster is None or N == 0:
         return score_on_cluster(X, cluster, table, widths=widths, advance=advance, params=params,
                                 calibration=calibration).confidence
-    N = len(X)
-    R, p = X[:, :3, :3], X[:, :3, 3]
-    p_start = p - params.evaluation_backoff * R[:, :, 0] if advance else p
-    if widths is None:
-        wid, opening = None, np.full(N, params.openings[0])  # where _score_with_openings starts
-    else:
-        wid = np.broadcast_to(np.asarray(widths, float), (N,))
-        opening = np.clip(wid + params.opening_margin, min(params.openings), max(params.openings))
-    pts = np.asarray(cluster.points, float)
-    travel = 2 * params.evaluation_backoff if advance else 0.0
-    todo = np.flatnonzero(~_surely_rejected(pts, R, p_start, opening, travel, params))
+    cand, opening0 = _evaluation_start(X, widths, advance, params)
+    # Without widths the exact score starts at openings[0] (_score_with_openings).
+    opening = np.full(N, params.openings[0]) if opening0 is None else opening0
+    todo = np.flatnonzero(~_surely_rejected(np.asarray(cluster.points, float), cand.R, cand.p0, opening,
+                                            float(cand.travel.max()), params))
     confidence = np.zeros(N)
     if len(todo):
-        confidence[todo] = score_on_cluster(X[todo], cluster, table, widths=None if wid is None else wid[todo],
-                                            advance=advance, params=params, calibration=calibration).confidence
+        wid = None if widths is None else np.broadcast_to(np.asarray(widths, float), (N,))[todo]
+        confidence[todo] = score_on_cluster(X[todo], cluster, table, widths=wid, advance=advance, params=params,
+                                            calibration=calibration).confidence
     return confidence
 
 
@@ -1317,7 +1325,7 @@ def run_cluster_pipeline(scenario, seed: int = 0, *, meshcat=None, max_tries: in
     ``executed_index``, ``ik_failures``, ...) plus ``planner`` (the :func:`plan_report` dict) and
     ``executed_grasp`` (that grasp's row, or None); ``timings`` gains ``segment_s`` and ``plan_s``.
     """
-    from drake_grasp.execution import execute_grasps
+    from drake_grasp.execution import execute_grasps, nothing_to_try
     from drake_grasp.reports import segmentation_summary
 
     calibration = calibration if calibration is not None else load_calibration()
@@ -1339,8 +1347,7 @@ def run_cluster_pipeline(scenario, seed: int = 0, *, meshcat=None, max_tries: in
         draw_grasps(meshcat, grasps)
     run_scenario = dc.replace(scenario, seed=int(seed))
     if len(grasps) == 0:
-        report = {"object": scene.name, "success": False, "reason": f"no cluster grasp: {scene.plan.reason}",
-                  "tried": 0, "executed_index": -1, "ik_failures": [], "n_grasps": 0, "timings": {}}
+        report = nothing_to_try(scene.name, f"no cluster grasp: {scene.plan.reason}")
     else:
         report = execute_grasps(run_scenario, grasps.X, grasps.width, seed=seed, meshcat=meshcat)
     i = report.get("executed_index", -1)

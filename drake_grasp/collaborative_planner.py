@@ -203,6 +203,11 @@ CONDITIONS = ("database", "novel", "oracle")
 PLANNERS = ("collaborative", "naive")
 
 
+def _detection_rows(detections) -> list[dict]:
+    return [{"model": d.model, "probability": round(float(d.probability), 4), "score_mm": round(1000 * float(d.score), 3)}
+            for d in detections]
+
+
 def plan_scenario(scenario, *, condition: str = "database", planner: str = "collaborative", seed: int = 0,
                   top_detections: int | None = None, max_grasps: int = 30,
                   cluster_calibration: ScoreCalibration | None = None) -> tuple[dict, GraspSet]:
@@ -225,6 +230,8 @@ def plan_scenario(scenario, *, condition: str = "database", planner: str = "coll
         raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
     if planner not in PLANNERS:
         raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
+    if not scenario.objects:
+        raise ValueError("the scenario has no objects")
     scenario = dc.replace(scenario, seed=int(seed))
     placement = scenario.objects[0]
     if condition == "oracle" and not placement.model:
@@ -251,27 +258,21 @@ def plan_scenario(scenario, *, condition: str = "database", planner: str = "coll
         except ValueError as exc:  # a cluster the recognizer rejects: the cluster representation alone
             detections, report["recognition_reason"] = [], str(exc)
     timings["recognize_s"] = round(time.perf_counter() - t0, 4)
+    report["detections"] = _detection_rows(detections)
+    t0 = time.perf_counter()
     if planner == "naive":
-        t0 = time.perf_counter()
         grasps = plan_naive(detections)
-        timings["plan_s"] = round(time.perf_counter() - t0, 4)
-        top = detections[:1]
-        report.update(detections=[{"model": d.model, "probability": round(float(d.probability), 4),
-                                   "score_mm": round(1000 * float(d.score), 3)} for d in top],
-                      representations=[d.model for d in top], weights=[1.0] * len(top), n_grasps=int(len(grasps)),
-                      grasps=grasp_set_rows(grasps, max_grasps),
-                      reason="" if len(grasps) else ("no detection" if not top else
-                                                     f"no grasp of {top[0].model} above {NAIVE_THRESHOLD}"))
-        return report, grasps
-    plan = plan_collaborative(cluster, seg.table, detections, top_detections=top_detections,
-                              cluster_calibration=cluster_calibration)
-    timings["plan_s"] = round(plan.plan_s, 4)
-    report.update(
-        detections=[{"model": d.model, "probability": round(float(d.probability), 4),
-                     "score_mm": round(1000 * float(d.score), 3)} for d in detections[:len(plan.representations) - 1]],
-        representations=list(plan.representations), weights=[round(float(w), 4) for w in plan.weights],
-        n_grasps=int(len(plan.grasps)), grasps=grasp_set_rows(plan.grasps, max_grasps), reason=plan.reason)
-    return report, plan.grasps
+        top = [d.model for d in detections[:1]]
+        reason = "" if len(grasps) else (f"no grasp of {top[0]} above {NAIVE_THRESHOLD}" if top else "no detection")
+        report.update(representations=top, weights=[1.0] * len(top))
+    else:
+        plan = plan_collaborative(cluster, seg.table, detections, top_detections=top_detections,
+                                  cluster_calibration=cluster_calibration)
+        grasps, reason = plan.grasps, plan.reason
+        report.update(representations=list(plan.representations), weights=[round(float(w), 4) for w in plan.weights])
+    timings["plan_s"] = round(time.perf_counter() - t0, 4)
+    report.update(n_grasps=int(len(grasps)), grasps=grasp_set_rows(grasps, max_grasps), reason=reason)
+    return report, grasps
 
 
 def run_scenario(scenario, *, condition: str = "database", planner: str = "collaborative", seed: int = 0,
@@ -281,23 +282,22 @@ def run_scenario(scenario, *, condition: str = "database", planner: str = "colla
     Returns the execution report (``success``, ``reason``, ``tried``, ``executed_index``, ...) with
     ``planner`` (the planning report) and ``executed_grasp`` (its row, or None).
     """
-    from drake_grasp.execution import execute_grasps
+    from drake_grasp.execution import execute_grasps, nothing_to_try
 
-    planner, grasps = plan_scenario(scenario, condition=condition, planner=planner, seed=seed, max_grasps=max_tries)
+    plan, grasps = plan_scenario(scenario, condition=condition, planner=planner, seed=seed, max_grasps=max_tries)
     grasps = grasps[:max_tries]
     if meshcat is not None and len(grasps):
         from drake_grasp.grasp_drawing import draw_grasps
 
         draw_grasps(meshcat, grasps)
     if len(grasps) == 0:
-        report = {"object": planner["object"], "success": False, "reason": f"no grasp: {planner['reason']}",
-                  "tried": 0, "executed_index": -1, "ik_failures": [], "n_grasps": 0, "timings": {}}
+        report = nothing_to_try(plan["object"], f"no grasp: {plan['reason']}")
     else:
         report = execute_grasps(dc.replace(scenario, seed=int(seed)), grasps.X, grasps.width,
                                 confidence=grasps.confidence, seed=seed, meshcat=meshcat)
-    i = report.get("executed_index", -1)
-    report["executed_grasp"] = planner["grasps"][i] if i is not None and i >= 0 else None
-    report["planner"] = planner
+    i = report["executed_index"]
+    report["executed_grasp"] = plan["grasps"][i] if i >= 0 else None
+    report["planner"] = plan
     return report
 
 

@@ -384,16 +384,14 @@ def run_database_pipeline(scenario, oracle: bool = True, seed: int = 0, *, max_g
         ``execution`` (the execution report: ``success``, ``reason``, ``executed_index``, ``ik_failures``...),
         plus ``executed_grasp`` (the executed one's row, or None).
     """
-    from drake_grasp.execution import execute_grasps
+    from drake_grasp.execution import execute_grasps, nothing_to_try
 
     plan = plan_report(scenario, oracle=oracle, seed=seed, top_detections=top_detections, max_grasps=max_grasps,
                        show=max_grasps, evaluate=False)
     grasps = plan.pop("grasps")
     if len(grasps) == 0:  # nothing to try (e.g. an object too wide for the gripper): the same keys, no physics
-        name = scenario.objects[0].model or scenario.objects[0].mesh if scenario.objects else ""
-        execution = {"object": name, "success": False, "reason": "no grasp proposed", "n_grasps": 0, "tried": 0,
-                     "executed_index": -1, "ik_failures": [], "flipped": False, "lift_height": None,
-                     "timings": {}}
+        placement = scenario.objects[0] if scenario.objects else None
+        execution = nothing_to_try((placement.model or placement.mesh) if placement else "", "no grasp proposed")
     else:
         execution = execute_grasps(scenario, grasps.X, grasps.width, confidence=grasps.confidence, seed=seed,
                                    meshcat=meshcat)

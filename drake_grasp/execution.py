@@ -316,6 +316,14 @@ def load_grasps(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | 
     return X, width, confidence
 
 
+def nothing_to_try(object_name: str, reason: str) -> dict:
+    """The execution report (same keys as :func:`execute_grasps`' outcome) when a planner gave no grasp:
+    nothing is simulated, and ``reason`` says why."""
+    return {"object": object_name, "success": False, "reason": reason, "n_grasps": 0, "tried": 0,
+            "ik_failures": [], "executed_index": -1, "flipped": False, "lift_height": None,
+            "max_lift_height": None, "held": False, "collision": False, "timings": {}}
+
+
 def execute_grasps(
     scenario: Scenario,
     X_WG: np.ndarray,
