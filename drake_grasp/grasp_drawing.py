@@ -6,7 +6,7 @@ import numpy as np
 from pydrake.geometry import Box, Meshcat, Rgba
 from pydrake.math import RigidTransform
 
-from drake_grasp import robot as pr2
+from drake_grasp.execution import robot as pr2
 
 #: Thickness of the drawn palm plate and fingers (m): thin, so many grasps stay readable.
 DRAW_THICKNESS = 0.003

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from drake_grasp.segmentation import Cluster, SegmentationResult
+from drake_grasp.perception.segmentation import Cluster, SegmentationResult
 
 
 def _round(values, digits: int = 6):

@@ -5,7 +5,7 @@ from pydrake.geometry import Meshcat, Rgba
 from pydrake.math import RigidTransform
 from pydrake.perception import BaseField, Fields, PointCloud
 
-from drake_grasp.segmentation import SegmentationResult
+from drake_grasp.perception.segmentation import SegmentationResult
 
 #: Distinct colours for clusters (tab10 without grey), RGB in [0, 1].
 CLUSTER_COLOURS = np.array(

@@ -26,7 +26,7 @@ minute; `tests/test_notebooks.py` executes it.""")
 code("""import numpy as np
 
 from drake_grasp.scenario import ObjectPlacement, load_scenario
-from drake_grasp.scene import build_scene, observe
+from drake_grasp.perception.scene import build_scene, observe
 
 scenario = load_scenario()
 scenario.objects = [ObjectPlacement(model="mug_tall", x=0.66, y=-0.04, yaw=0.5)]
@@ -41,7 +41,7 @@ md("""## The cluster representation
 `plan_cluster_grasps` proposes grasps from the points (overhead, side, highest points), advances each
 until contact and rejects those that fail a check, with the reason. Its confidences come from the
 physics calibration in `models/calibration/cluster.json`.""")
-code("""from drake_grasp.cluster_planner import evaluate_on_cluster, plan_cluster_grasps
+code("""from drake_grasp.planning.cluster import evaluate_on_cluster, plan_cluster_grasps
 
 plan = plan_cluster_grasps(cluster, table)
 print(f"{len(plan.grasps)} grasps from {plan.n_candidates} candidates; rejected: {dict(plan.rejections)}")
@@ -55,8 +55,8 @@ being right (Fig. 3). The best detection need not be the true model: from one si
 is hidden looks like a vase, which is why the paper trusts no single interpretation. The best
 detection's precomputed grasps, moved by its pose, are its proposals; any grasp is scored on it by
 regression over those grasps (Eq. 2-3).""")
-code("""from drake_grasp import database_planner
-from drake_grasp.recognition import recognize_cluster
+code("""from drake_grasp.planning import database as database_planner
+from drake_grasp.recognition.recognizer import recognize_cluster
 
 detections = recognize_cluster(cluster, table, top=3)
 print("the object on the table:", scenario.objects[0].model)
@@ -77,7 +77,7 @@ md("""## The combination (Eq. 1, 5, 6)
 Representation weights come from the detection probabilities; every pooled proposal's confidence is
 the weighted sum of the representations' evaluations; grasps below 0.3 are dropped and near-duplicates
 merged.""")
-code("""from drake_grasp.cluster_planner import cluster_evaluator
+code("""from drake_grasp.planning.cluster import cluster_evaluator
 from drake_grasp.core import combine, representation_weights
 
 w_cluster, w_detect = representation_weights([best.probability])
@@ -91,7 +91,7 @@ md("""## Execution
 
 The PR2 tries the combined grasps in decreasing confidence, skipping those the IK filter finds
 infeasible, in hydroelastic physics.""")
-code("""from drake_grasp.execution import execute_grasps
+code("""from drake_grasp.execution.run import execute_grasps
 
 grasps = result.grasps
 outcome = execute_grasps(scenario, grasps.X, grasps.width, confidence=grasps.confidence, seed=0)

@@ -5,8 +5,8 @@ import json
 import pytest
 
 from drake_grasp.cli import main
-from drake_grasp import object_models
-from drake_grasp.object_models import load_database
+from drake_grasp.objects import models as object_models
+from drake_grasp.objects.models import load_database
 
 
 def test_models_json(capsys):
@@ -167,7 +167,8 @@ def test_database_planner_needs_an_object_not_a_cloud(tmp_path, capsys):
 def test_calibrate_cluster_and_grasps_reach_their_runners(monkeypatch, capsys):
     """The long calibrations are wired to their library functions with the options given (the runs
     themselves write models/calibration and are not repeated in the test suite)."""
-    from drake_grasp import cluster_calibration, grasp_calibration
+    from drake_grasp.calibration import cluster as cluster_calibration
+    from drake_grasp.calibration import grasps as grasp_calibration
 
     import inspect
 
@@ -252,7 +253,7 @@ def test_collaborative_conditions_exclude_each_other(capsys):
 def test_bench_planners_reaches_its_runner(monkeypatch, capsys):
     import inspect
 
-    from drake_grasp import collaborative_planner
+    from drake_grasp.planning import collaborative as collaborative_planner
 
     real, seen = collaborative_planner.compare_planners, {}
 

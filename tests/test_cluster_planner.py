@@ -6,29 +6,11 @@ import warnings
 import numpy as np
 import pytest
 
-from drake_grasp import robot as pr2
-from drake_grasp.cluster_planner import (
-    FALLBACK_CALIBRATION,
-    GIVEN,
-    OK,
-    REASON_TOO_FEW_POINTS,
-    REASON_TOO_FLAT,
-    REASON_TOO_WIDE,
-    REJECT_COLLISION,
-    REJECT_TABLE,
-    ClusterGraspPlanner,
-    ClusterPlannerParams,
-    cluster_evaluator,
-    evaluate_on_cluster,
-    generate_candidates,
-    load_calibration,
-    plan_cluster_grasps,
-    plan_report,
-    plan_segmentation,
-    score_on_cluster,
-)
-from drake_grasp.segmentation import Cluster, principal_box, segment_cloud
-from drake_grasp.synthetic_clouds import ShapeSpec, tabletop_cloud
+from drake_grasp.execution import robot as pr2
+from drake_grasp.planning.cluster import OK, REASON_TOO_FEW_POINTS, REASON_TOO_FLAT, REASON_TOO_WIDE, REJECT_COLLISION, REJECT_TABLE, ClusterGraspPlanner, ClusterPlannerParams, cluster_evaluator, evaluate_on_cluster, generate_candidates, plan_cluster_grasps, plan_report, plan_segmentation, score_on_cluster
+from drake_grasp.curves import CLUSTER_FALLBACK as FALLBACK_CALIBRATION, load_cluster_calibration as load_calibration
+from drake_grasp.perception.segmentation import Cluster, principal_box, segment_cloud
+from drake_grasp.perception.synthetic_clouds import ShapeSpec, tabletop_cloud
 
 TABLE_Z = 0.72
 CAL = FALLBACK_CALIBRATION  # tests do not depend on the committed curve
@@ -183,7 +165,7 @@ def test_evaluation_rejects_collisions_and_the_table(box):
 
 
 def test_evaluation_of_many_grasps_is_vectorised(cylinder):
-    from drake_grasp.cluster_calibration import random_grasps_near
+    from drake_grasp.calibration.cluster import random_grasps_near
 
     spec, cluster, table, _ = cylinder
     X = random_grasps_near(cluster, 1000, np.random.default_rng(0))
@@ -208,8 +190,8 @@ def test_prefiltered_evaluation_equals_the_full_score(box, cylinder, wide_cylind
     """evaluate_on_cluster skips grasps its conservative test finds certainly rejected; its answers must
     equal score_on_cluster's on random grasps and on near-boundary ones (planned grasps moved by
     sub-millimetre to centimetre steps along each axis, where points sit on the gripper's faces)."""
-    from drake_grasp.cluster_calibration import random_grasps_near
-    from drake_grasp.cluster_planner import _surely_rejected
+    from drake_grasp.calibration.cluster import random_grasps_near
+    from drake_grasp.planning.cluster import _surely_rejected
 
     rng = np.random.default_rng(3)
     P = ClusterPlannerParams(max_colliding_points=max_colliding)
@@ -240,7 +222,7 @@ def test_prefiltered_evaluation_equals_the_full_score(box, cylinder, wide_cylind
 def test_prefilter_margins_keep_points_just_outside_the_gripper(box):
     """Points 0.5 um outside a finger's inner face and ahead of the palm face do not collide in the exact
     score; the prefilter must not count them either (its margins point inwards)."""
-    from drake_grasp.cluster_planner import PALM_FACE_X
+    from drake_grasp.planning.cluster import PALM_FACE_X
 
     spec, cluster, table, _ = box
     X = plan_cluster_grasps(cluster, table, calibration=CAL).grasps.X[:1]
@@ -305,7 +287,7 @@ def test_leaf_system_ports(box):
     plan = system.plan_output_port.Eval(context)
     assert plan.reason == "" and len(plan.grasps) == len(grasps)
     # No segmentation: an empty set with a reason.
-    from drake_grasp.segmentation import SegmentationResult
+    from drake_grasp.perception.segmentation import SegmentationResult
 
     system.segmentation_input_port.FixValue(context, SegmentationResult(None, [], "empty cloud"))
     assert len(system.grasps_output_port.Eval(context)) == 0
@@ -370,7 +352,7 @@ def test_planner_system_in_a_diagram_after_the_segmenter(box):
     from pydrake.perception import BaseField, Fields, PointCloud
     from pydrake.systems.framework import DiagramBuilder
 
-    from drake_grasp.segmentation import PointCloudSegmenter
+    from drake_grasp.perception.segmentation import PointCloudSegmenter
 
     spec = box[0]
     points = tabletop_cloud([spec], noise=0.0015, seed=0)

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from drake_grasp import cluster_calibration as cc
-from drake_grasp.cluster_planner import FALLBACK_CALIBRATION, ScoreCalibration, load_calibration
+from drake_grasp.calibration import cluster as cc
+from drake_grasp.curves import CLUSTER_FALLBACK as FALLBACK_CALIBRATION, ScoreCalibration, load_cluster_calibration as load_calibration
 
 
 def _synthetic_rows(n=400, k=0.9, s0=120.0, w=25.0, seed=0):
@@ -106,7 +106,7 @@ def test_run_jobs_resumes(tmp_path):
 
 
 def test_random_grasps_are_rigid_and_seeded():
-    from drake_grasp.segmentation import Cluster
+    from drake_grasp.perception.segmentation import Cluster
 
     X_WB = np.eye(4)
     X_WB[:3, 3] = [0.65, 0.0, 0.72]
@@ -119,7 +119,7 @@ def test_random_grasps_are_rigid_and_seeded():
 
 @pytest.mark.slow
 def test_cluster_pipeline_grasps_a_can_in_physics():
-    from drake_grasp.cluster_planner import run_cluster_pipeline
+    from drake_grasp.planning.cluster import run_cluster_pipeline
     from drake_grasp.scenario import ObjectPlacement, load_scenario
 
     scenario = load_scenario()
@@ -132,8 +132,8 @@ def test_cluster_pipeline_grasps_a_can_in_physics():
 
 
 def test_execution_key_follows_how_grasps_are_executed(monkeypatch):
-    from drake_grasp import robot
-    from drake_grasp.cluster_calibration import execution_key
+    from drake_grasp.execution import robot
+    from drake_grasp.calibration.cluster import execution_key
 
     before = execution_key()
     assert before == execution_key()

@@ -11,9 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_grasp.cluster_planner import FALLBACK_CALIBRATION, SCORE_VERSION, plan_cluster_grasps
-from drake_grasp.segmentation import segment_cloud
-from drake_grasp.synthetic_clouds import ShapeSpec, tabletop_cloud
+from drake_grasp.planning.cluster import SCORE_VERSION, plan_cluster_grasps
+from drake_grasp.curves import CLUSTER_FALLBACK as FALLBACK_CALIBRATION
+from drake_grasp.perception.segmentation import segment_cloud
+from drake_grasp.perception.synthetic_clouds import ShapeSpec, tabletop_cloud
 
 RECORD = Path(__file__).parent / "data" / "cluster_scores.json"
 SHAPES = {

@@ -5,12 +5,13 @@ import dataclasses as dc
 import numpy as np
 import pytest
 
-from drake_grasp import database_planner
-from drake_grasp.cluster_planner import FALLBACK_CALIBRATION, cluster_evaluator
-from drake_grasp.collaborative_planner import plan_collaborative, plan_naive
+from drake_grasp.planning import database as database_planner
+from drake_grasp.planning.cluster import cluster_evaluator
+from drake_grasp.curves import CLUSTER_FALLBACK as FALLBACK_CALIBRATION
+from drake_grasp.planning.collaborative import plan_collaborative, plan_naive
 from drake_grasp.core import GraspSet
 from drake_grasp.scenario import ObjectPlacement, load_scenario
-from drake_grasp.scene import build_scene, observe
+from drake_grasp.perception.scene import build_scene, observe
 
 CAL = FALLBACK_CALIBRATION
 
@@ -80,9 +81,9 @@ def test_planner_system_after_the_segmenter_with_and_without_detections(mug):
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import ConstantValueSource
 
-    from drake_grasp.collaborative_planner import CollaborativeGraspPlanner, plan_segmentation_collaborative
-    from drake_grasp.recognition import RecognitionResult
-    from drake_grasp.segmentation import PointCloudSegmenter, SegmentationResult
+    from drake_grasp.planning.collaborative import CollaborativeGraspPlanner, plan_segmentation_collaborative
+    from drake_grasp.recognition.recognizer import RecognitionResult
+    from drake_grasp.perception.segmentation import PointCloudSegmenter, SegmentationResult
 
     _, _, X_WO, points = mug
     detection = dc.replace(database_planner.oracle_detection("mug_tall", X_WO), probability=0.7)
@@ -117,7 +118,7 @@ def test_planner_system_after_the_segmenter_with_and_without_detections(mug):
 
 @pytest.mark.slow  # one PR2 execution in physics
 def test_scenario_pipeline_grasps_the_object_in_the_novel_condition():
-    from drake_grasp.collaborative_planner import run_scenario
+    from drake_grasp.planning.collaborative import run_scenario
 
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model="can_soup", x=0.65, y=0.0, yaw=0.0)]
@@ -128,7 +129,7 @@ def test_scenario_pipeline_grasps_the_object_in_the_novel_condition():
 
 
 def test_naive_pipeline_reports_a_top_model_without_confident_grasps():
-    from drake_grasp.collaborative_planner import plan_scenario
+    from drake_grasp.planning.collaborative import plan_scenario
 
     # The oracle detection of a model whose stored grasps all stay below 0.9: the naive planner has
     # nothing to offer, and says so; the collaborative one still plans.

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from drake_grasp import database_planner as dp
-from drake_grasp import grasp_database as gdb
+from drake_grasp.planning import database as dp
+from drake_grasp.planning import grasp_database as gdb
 from drake_grasp.core import GraspSet
 
 #: A rotationally symmetric and a non-symmetric test model.
@@ -110,7 +110,7 @@ def test_oracle_detection_and_plan():
 def test_leaf_system_outputs_proposals_and_representations():
     built(SYMMETRIC)
     built(ASYMMETRIC)
-    from drake_grasp.recognition import RecognitionResult
+    from drake_grasp.recognition.recognizer import RecognitionResult
 
     system = dp.DatabaseGraspPlanner()
     context = system.CreateDefaultContext()

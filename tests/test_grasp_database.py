@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from drake_grasp import grasp_database as gdb
+from drake_grasp.planning import grasp_database as gdb
 from drake_grasp.core import GraspSet
-from drake_grasp.grasp_calibration import GraspCalibration
-from drake_grasp.offline_planner import PlannerParams
+from drake_grasp.curves import GraspCalibration
+from drake_grasp.planning.offline import PlannerParams
 
 #: Small sets so the test stays fast; determinism does not depend on the size.
 SMALL = PlannerParams(n_surface=60, n_robust=60, n_refine=15, refine_rounds=1, refine_proposals=1,
@@ -81,10 +81,25 @@ def test_missing_model_is_a_clear_error(tmp_path):
 
 @pytest.mark.slow  # one model with the default planner, ~15 s on an idle core
 def test_rebuilding_a_committed_model_reproduces_its_file(tmp_path):
-    """The committed database is generated data: `drake-grasp db build` remakes it byte for byte."""
+    """The committed database is generated data: `drake-grasp db build` remakes it.
+
+    Byte for byte on the machine that built it; another BLAS or numpy build may move float32 values by
+    a few ulps, so the test asks for the same grasps (counts, sources, widths, confidences exactly;
+    poses and qualities within 1e-6) and the same manifest entry apart from the file's hash.
+    """
     name = "can_soup"
     gdb.build_database([name], workers=0, out_dir=tmp_path, progress=False)
     committed = gdb.database_dir() / f"{name}.npz"
-    assert (tmp_path / f"{name}.npz").read_bytes() == committed.read_bytes()
+    with np.load(tmp_path / f"{name}.npz") as new, np.load(committed) as old:
+        assert sorted(new.files) == sorted(old.files)
+        for key in old.files:
+            a, b = new[key], old[key]
+            assert a.shape == b.shape and a.dtype == b.dtype, key
+            if a.dtype.kind == "f" and key not in ("width", "confidence"):
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-6, err_msg=key)
+            else:
+                np.testing.assert_array_equal(a, b, err_msg=key)
     entry = json.loads((tmp_path / "manifest.json").read_text())["models"][name]
-    assert entry == json.loads((gdb.database_dir() / "manifest.json").read_text())["models"][name]
+    entry_old = json.loads((gdb.database_dir() / "manifest.json").read_text())["models"][name]
+    assert {k: v for k, v in entry.items() if k != "file_sha256"} == \
+        {k: v for k, v in entry_old.items() if k != "file_sha256"}

@@ -1,10 +1,10 @@
-"""The explicit grasp-quality metric (drake_grasp.grasp_quality)."""
+"""The explicit grasp-quality metric (drake_grasp.planning.grasp_quality)."""
 
 import numpy as np
 import pytest
 import trimesh
 
-from drake_grasp import grasp_quality as gq
+from drake_grasp.planning import grasp_quality as gq
 from drake_grasp.core import PERTURBATION_WEIGHTS, perturb
 
 RADIUS, HEIGHT = 0.03, 0.12
@@ -105,7 +105,7 @@ def test_ferrari_canny_of_a_symmetric_set():
 
 
 def test_constants_match_the_execution_stack():
-    from drake_grasp.ik_filter import IkParams
+    from drake_grasp.execution.ik_filter import IkParams
 
     assert gq.APPROACH_MARGIN == IkParams().opening_margin
     assert gq.PREGRASP_DISTANCE == IkParams().pregrasp_distance

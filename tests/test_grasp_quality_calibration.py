@@ -1,28 +1,29 @@
-"""Quality -> success calibration (drake_grasp.grasp_calibration): the curve, the fit, the physics."""
+"""Quality -> success calibration (drake_grasp.calibration.grasps): the curve, the fit, the physics."""
 
 import json
 
 import numpy as np
 import pytest
 
-from drake_grasp import grasp_calibration as gc
+from drake_grasp import curves
+from drake_grasp.calibration import grasps as gc
 from drake_grasp.core import PERTURBATION_WEIGHTS
 
 
 def test_curve_is_zero_at_zero_and_bounded():
-    cal = gc.GraspCalibration(0.9, 0.03, 0.01)
+    cal = curves.GraspCalibration(0.9, 0.03, 0.01)
     q = np.array([-1.0, 0.0, 0.01, 0.03, 1.0])
     p = cal.probability(q)
     assert p[0] == p[1] == 0.0
     assert np.all(np.diff(p) >= 0) and p[-1] == pytest.approx(0.9)
     assert p[3] == pytest.approx(0.45)
     q7 = np.array([[0.03, 0, 0.03, 0.03, 0.03, 0.03, 0.03]])
-    assert gc.robust_probability(q7, cal)[0] == pytest.approx(cal.probability(q7[0]) @ PERTURBATION_WEIGHTS)
+    assert curves.robust_probability(q7, cal)[0] == pytest.approx(cal.probability(q7[0]) @ PERTURBATION_WEIGHTS)
 
 
 def test_fit_recovers_a_known_curve():
     rng = np.random.default_rng(0)
-    truth = gc.GraspCalibration(0.93, 0.03, 0.008)
+    truth = curves.GraspCalibration(0.93, 0.03, 0.008)
     q = rng.uniform(0.0, 0.1, 2000)
     y = rng.uniform(size=q.size) < truth.probability(q)
     fit = gc.fit_curve(q, y)
@@ -42,13 +43,13 @@ def test_bins_have_bootstrap_intervals():
 
 
 def test_missing_or_broken_file_gives_the_provisional_curve(tmp_path):
-    assert gc.load_grasp_calibration(tmp_path / "none.json") is gc.PROVISIONAL
+    assert curves.load_grasp_calibration(tmp_path / "none.json") is curves.PROVISIONAL
     bad = tmp_path / "bad.json"
     bad.write_text("{")
-    assert gc.load_grasp_calibration(bad) is gc.PROVISIONAL
+    assert curves.load_grasp_calibration(bad) is curves.PROVISIONAL
     good = tmp_path / "grasps.json"
     good.write_text(json.dumps({"parameters": {"a": 0.8, "m": 0.01, "s": 0.005}}))
-    cal = gc.load_grasp_calibration(good)
+    cal = curves.load_grasp_calibration(good)
     assert (cal.a, cal.m, cal.s) == (0.8, 0.01, 0.005)
 
 
@@ -76,7 +77,7 @@ def test_floating_gripper_lifts_a_can_and_misses_beside_it():
 
 def rim_pinch(model_name: str):
     """(X_OG, width): a top-down pinch of an open container's rim, one finger inside, closing radially."""
-    from drake_grasp.object_models import get_model
+    from drake_grasp.objects.models import get_model
 
     mesh = get_model(model_name).load_mesh()
     v = np.asarray(mesh.vertices)

@@ -1,9 +1,10 @@
-"""Tests of the household object model database (drake_grasp.object_models) and its committed files."""
+"""Tests of the household object model database (drake_grasp.objects.models) and its committed files."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 import math
 import shutil
 import xml.etree.ElementTree as ET
@@ -14,7 +15,7 @@ import pytest
 import trimesh
 
 # import the module, not its functions: `test_set` would otherwise be collected as a test
-from drake_grasp import object_models as om
+from drake_grasp.objects import models as om
 from drake_grasp import paths
 
 REQUIRED_CLASSES = {"can", "cup", "mug", "tumbler", "wine_glass", "bowl", "bottle", "jar", "box"}
@@ -330,6 +331,23 @@ def _obj_arrays(path: Path):
     return np.asarray(mesh.vertices), np.asarray(mesh.faces)
 
 
+def _assert_same_surface(path_a: Path, path_b: Path) -> None:
+    """Two OBJ files describe the same surface: the same vertices (1e-6 m) and faces that may differ only
+    in how they triangulate it (same count, area and volume; face centres of each lie on the other)."""
+    va, fa = _obj_arrays(path_a)
+    vb, fb = _obj_arrays(path_b)
+    np.testing.assert_allclose(vb, va, atol=1e-6, err_msg=str(path_b))
+    assert fa.shape == fb.shape, f"{path_b}: {len(fb)} faces, committed {len(fa)}"
+    if np.array_equal(fa, fb):
+        return
+    a, b = trimesh.Trimesh(va, fa, process=False), trimesh.Trimesh(vb, fb, process=False)
+    assert b.area == pytest.approx(a.area, rel=1e-6), f"{path_b}: area differs"
+    assert b.volume == pytest.approx(a.volume, rel=1e-6), f"{path_b}: volume differs"
+    for mesh, other in ((a, b), (b, a)):
+        _, distance, _ = trimesh.proximity.closest_point(other, mesh.triangles_center)
+        assert distance.max() < 1e-6, f"{path_b}: surfaces differ by {distance.max():.2e} m"
+
+
 def _assert_json_close(a, b, where):
     if isinstance(a, dict):
         assert isinstance(b, dict) and set(a) == set(b), f"{where}: keys differ"
@@ -350,8 +368,10 @@ def _assert_json_close(a, b, where):
 def test_regeneration_matches_committed_files(tmp_path):
     """Regenerates the whole database (a few seconds) and compares it with models/objects.
 
-    Files are expected byte-identical; if they are not (e.g. a different platform's libm), vertices must
-    agree within 1e-6 m, faces exactly, and meta numbers to 1e-6 relative.
+    Files are expected byte-identical; if they are not (another platform's libm, another manifold3d
+    build triangulating a boolean union differently), vertices must agree within 1e-6 m, the surfaces
+    within 1e-6 m (same face count, area and volume, every vertex of one on the other), and meta numbers
+    to 1e-6 relative.
     """
     committed = paths.objects_dir()
     om.generate_database(tmp_path)
@@ -366,10 +386,7 @@ def test_regeneration_matches_committed_files(tmp_path):
                 continue
             mismatched.append(str(rel))
             if rel.suffix == ".obj":
-                va, fa = _obj_arrays(committed / rel)
-                vb, fb = _obj_arrays(tmp_path / rel)
-                assert fa.shape == fb.shape and np.array_equal(fa, fb), f"{rel}: faces differ"
-                np.testing.assert_allclose(vb, va, atol=1e-6, err_msg=str(rel))
+                _assert_same_surface(committed / rel, tmp_path / rel)
             elif rel.suffix == ".json":
                 _assert_json_close(json.loads(a), json.loads(b), str(rel))
             elif rel.suffix == ".sdf":
@@ -382,7 +399,7 @@ def test_regeneration_matches_committed_files(tmp_path):
                     except ValueError:
                         assert sa == sb, f"{rel}: {ea.tag} differs"
         if mismatched:
-            pytest.xfail(f"not byte-identical but within tolerance: {mismatched[:5]}")
+            warnings.warn(f"regenerated models not byte-identical but within tolerance: {mismatched[:5]}")
     finally:
         om.load_database.cache_clear()
 

@@ -13,19 +13,22 @@ import numpy as np
 import pytest
 import trimesh
 
-from drake_grasp import object_models
-from drake_grasp.distance_field import (
-    DistanceFieldParams, FieldBank, build_distance_field, field_cache_path, load_or_build_field,
+from drake_grasp.objects import models as object_models
+from drake_grasp.recognition.distance_field import (
+    DistanceFieldParams, build_distance_field, field_cache_path, load_or_build_field,
 )
-from drake_grasp.object_models import UnknownModelError
-from drake_grasp.recognition import (
-    FALLBACK_CALIBRATION, CalibrationWarning, ClusterTooSmallError, Detection, EmptyDatabaseError,
-    InvalidPointsError, NoClusterError, ObjectRecognizer, RecognitionCalibration, RecognitionResult,
-    RecognizerParams, draw_detections, load_calibration, load_recognition_database, recognize_cluster,
-    recognize_report, recognize_segmentation, table_frame,
+from drake_grasp.objects.models import UnknownModelError
+from drake_grasp.recognition.recognizer import (
+    ClusterTooSmallError, EmptyDatabaseError, InvalidPointsError, NoClusterError, ObjectRecognizer, RecognitionResult,
+    draw_detections, load_recognition_database, recognize_cluster, recognize_report, recognize_segmentation,
+    table_frame,
 )
-from drake_grasp.recognition_calibration import synthetic_view_cluster
-from drake_grasp.segmentation import SegmentationResult, TablePlane, segment_cloud
+from drake_grasp.curves import (
+    RECOGNITION_FALLBACK as FALLBACK_CALIBRATION, CalibrationWarning, RecognitionCalibration,
+    load_recognition_calibration as load_calibration,
+)
+from drake_grasp.calibration.recognition import synthetic_view_cluster
+from drake_grasp.perception.segmentation import SegmentationResult, TablePlane
 
 TABLE_Z = 0.72
 SUBSET = [
@@ -303,7 +306,7 @@ def test_bad_input_raises_typed_readable_errors(database, meshes):
 
 def _segmentation_of(points):
     table = TablePlane(np.array([0.0, 0.0, 1.0]), -TABLE_Z, np.zeros((3, 2)), 1000)
-    from drake_grasp.segmentation import Cluster, principal_box
+    from drake_grasp.perception.segmentation import Cluster, principal_box
 
     X_WB, extents = principal_box(points, table.normal, table.offset)
     return SegmentationResult(table, [Cluster(points, points.mean(axis=0), X_WB, extents)], "")
@@ -340,7 +343,7 @@ def test_recognize_segmentation_reports_small_clusters_without_raising(database,
 
 
 def test_recognize_report_on_a_cloud(database, meshes):
-    from drake_grasp.synthetic_clouds import tabletop_cloud
+    from drake_grasp.perception.synthetic_clouds import tabletop_cloud
 
     obj = _cluster(meshes, "bottle_water", 0.66, -0.04, 0.0)
     cloud = np.concatenate([tabletop_cloud([], seed=1), obj])

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from drake_grasp import recognition_calibration as rc
-from drake_grasp.recognition import RecognitionCalibration, load_calibration
+from drake_grasp.calibration import recognition as rc
+from drake_grasp.curves import RecognitionCalibration, load_recognition_calibration as load_calibration
 
 
 def _synthetic_outcomes(n=4000, seed=0, k=0.9, s0=0.003, w=0.0004):

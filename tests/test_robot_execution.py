@@ -13,8 +13,8 @@ import pytest
 
 from pydrake.systems.analysis import Simulator
 
-from drake_grasp import robot
-from drake_grasp.execution import build_station, execute_grasps, judge_outcome, load_grasps, parse_grasp
+from drake_grasp.execution import robot
+from drake_grasp.execution.run import build_station, execute_grasps, judge_outcome, load_grasps, parse_grasp
 from drake_grasp.scenario import ObjectPlacement, Scenario
 from test_robot_helpers import (
     BOX_SIZE,
@@ -171,7 +171,7 @@ def test_parse_and_load_grasps(tmp_path):
 
 def _database_available() -> bool:
     try:
-        from drake_grasp.object_models import get_model
+        from drake_grasp.objects.models import get_model
 
         return get_model("can_soup").sdf_path.is_file() and get_model("box_large").sdf_path.is_file()
     except Exception:
@@ -180,7 +180,7 @@ def _database_available() -> bool:
 
 @pytest.mark.skipif(not _database_available(), reason="object database not generated")
 def test_database_soup_can_is_lifted():
-    from drake_grasp.object_models import get_model
+    from drake_grasp.objects.models import get_model
 
     can = get_model("can_soup")
     height, width = can.dimensions[2], can.max_horizontal_width
@@ -193,7 +193,7 @@ def test_database_soup_can_is_lifted():
 
 @pytest.mark.skipif(not _database_available(), reason="object database not generated")
 def test_database_large_box_is_not_grasped():
-    from drake_grasp.object_models import get_model
+    from drake_grasp.objects.models import get_model
 
     box = get_model("box_large")  # 15 x 12 x 10 cm: no way across fits the 9 cm opening
     sc = Scenario(objects=[ObjectPlacement(model="box_large", x=X_OBJ, y=Y_OBJ)])

@@ -9,9 +9,9 @@ import pytest
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import DiagramBuilder
 
-from drake_grasp import robot
-from drake_grasp.control import polyline_samples
-from drake_grasp.ik_filter import (
+from drake_grasp.execution import robot
+from drake_grasp.execution.control import polyline_samples
+from drake_grasp.execution.ik_filter import (
     REASON_APPROACH,
     REASON_OUT_OF_REACH,
     REASON_TOO_WIDE,
@@ -144,7 +144,7 @@ def test_first_feasible_goes_down_the_ranking(can_scene):
 
 
 def test_same_seed_same_plan_from_random_seeds_only(can_scene, monkeypatch):
-    from drake_grasp import ik_filter
+    from drake_grasp.execution import ik_filter
 
     # Without the nominal postures the random seeds decide, and the same seed repeats bit for bit.
     monkeypatch.setattr(ik_filter, "NOMINAL_SEEDS", np.zeros((0, 7)))

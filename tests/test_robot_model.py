@@ -13,8 +13,8 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
-from drake_grasp import robot
-from drake_grasp.control import add_desired_state_input, add_gravity_compensation, polyline_samples
+from drake_grasp.execution import robot
+from drake_grasp.execution.control import add_desired_state_input, add_gravity_compensation, polyline_samples
 
 DESIGN_JOINTS = {  # name: (axis, limits or None, effort)
     "r_shoulder_pan_joint": ((0, 0, 1), (-2.2854, 0.7146), 30),

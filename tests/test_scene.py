@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from drake_grasp import object_models
-from drake_grasp.object_models import UnknownModelError, load_database
+from drake_grasp.objects import models as object_models
+from drake_grasp.objects.models import UnknownModelError, load_database
 from drake_grasp.scenario import ObjectPlacement, load_scenario
-from drake_grasp.scene import build_scene, observe
+from drake_grasp.perception.scene import build_scene, observe
 
 
 def _scenario(*placements, seed=0):

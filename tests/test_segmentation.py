@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from drake_grasp.segmentation import SegmenterParams, principal_box, segment_cloud
-from drake_grasp.synthetic_clouds import ShapeSpec, tabletop_cloud
+from drake_grasp.perception.segmentation import SegmenterParams, principal_box, segment_cloud
+from drake_grasp.perception.synthetic_clouds import ShapeSpec, tabletop_cloud
 
 TABLE_Z = 0.72
 

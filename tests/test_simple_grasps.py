@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from drake_grasp.object_models import get_model
-from drake_grasp.simple_grasps import MAX_WIDTH, simple_grasp
+from drake_grasp.objects.models import get_model
+from drake_grasp.planning.simple_grasps import MAX_WIDTH, simple_grasp
 
 X_WO = RigidTransform(RollPitchYaw(0, 0, 0.4), [0.64, -0.05, 0.72]).GetAsMatrix4()
 

@@ -8,7 +8,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.sensors import ImageDepth32F
 
 from drake_grasp.scenario import CameraConfig
-from drake_grasp.stereo_noise import StereoNoise, apply_stereo_noise, depth_edge_mask
+from drake_grasp.perception.stereo_noise import StereoNoise, apply_stereo_noise, depth_edge_mask
 
 QUIET = dc.replace(CameraConfig(), random_dropout=0.0, edge_dropout_px=0)
 

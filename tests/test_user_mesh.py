@@ -1,11 +1,10 @@
-"""Tests of bring-your-own-mesh support (drake_grasp.user_mesh)."""
+"""Tests of bring-your-own-mesh support (drake_grasp.objects.user_mesh)."""
 
 from __future__ import annotations
 
 import json
 import os
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +12,9 @@ import trimesh
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from drake_grasp import object_models as om
+from drake_grasp.objects import models as om
 from drake_grasp import paths
-from drake_grasp.user_mesh import MeshLoadError, UserMeshWarning, prepare_user_mesh, rotational_symmetry_error
+from drake_grasp.objects.user_mesh import MeshLoadError, UserMeshWarning, prepare_user_mesh, rotational_symmetry_error
 
 
 @pytest.fixture(autouse=True)

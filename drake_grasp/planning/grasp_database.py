@@ -5,7 +5,7 @@ Layout (``models/database/``)::
     <name>.npz       one model's grasps (a GraspSet file, see below), by decreasing robust quality
     manifest.json    what was built, with which configuration (deterministic: no timings)
     timings.json     wall-clock and CPU seconds of the last build of each model (informational)
-    physics_check.json  the last :func:`drake_grasp.database_planner.physics_check` (informational; written by
+    physics_check.json  the last :func:`drake_grasp.planning.database.physics_check` (informational; written by
                      ``drake-grasp bench database-physics --json models/database/physics_check.json``)
 
 Each ``<name>.npz`` is a :class:`~drake_grasp.core.GraspSet` file (``GraspSet.load`` reads it) with extra
@@ -15,9 +15,9 @@ columns, all float32 except ``source``:
 ``X``                  (N, 4, 4)   grasp poses X_OG in the model frame O
 ``width``              (N,)        opening before closing (m)
 ``confidence``         (N,)        calibrated success probability with perturbations (Eq. 4):
-                                   ``sum_p w_p P(q_p)`` (:func:`drake_grasp.grasp_calibration.robust_probability`)
+                                   ``sum_p w_p P(q_p)`` (:func:`drake_grasp.curves.robust_probability`)
 ``source``             (N,) str    the model name
-``quality``            (N,)        nominal explicit quality (:mod:`drake_grasp.grasp_quality`)
+``quality``            (N,)        nominal explicit quality (:mod:`drake_grasp.planning.grasp_quality`)
 ``quality_perturbed``  (N, 7)      quality of the grasp and its six perturbations (core ``perturb`` order)
 ``robust_quality``     (N,)        ``quality_perturbed @ w``
 ``format_version``     ()          GraspSet file format
@@ -59,8 +59,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from drake_grasp import paths
-from drake_grasp.grasp_calibration import GraspCalibration, load_grasp_calibration, robust_probability
-from drake_grasp.offline_planner import PLANNER_VERSION, PlannerParams, plan_grasps
+from drake_grasp.curves import GraspCalibration, load_grasp_calibration, robust_probability
+from drake_grasp.planning.offline import PLANNER_VERSION, PlannerParams, plan_grasps
 
 #: Bump when the file layout or the build procedure changes (enters the configuration hash).
 DATABASE_VERSION = 1
@@ -164,7 +164,7 @@ def build_model(name: str, params: PlannerParams = PlannerParams(),
     dict
         ``model``, ``npz`` (bytes), ``entry`` (its manifest entry), ``timing`` {wall_s, cpu_s}.
     """
-    from drake_grasp.object_models import get_model
+    from drake_grasp.objects.models import get_model
 
     calibration = calibration or load_grasp_calibration()
     model = get_model(name)
@@ -221,7 +221,7 @@ def database_status(models: Iterable[str] | None = None, *, out_dir: Path | None
         None), ``up_to_date`` (hash, calibration and file checksum match), ``needs`` ("" / "plan" /
         "relabel").
     """
-    from drake_grasp.object_models import load_database
+    from drake_grasp.objects.models import load_database
 
     out = Path(out_dir or database_dir())
     calibration = calibration or load_grasp_calibration()

@@ -25,7 +25,7 @@ class CliError(Exception):
 
 
 def cmd_models(args) -> int:
-    from drake_grasp import object_models
+    from drake_grasp.objects import models as object_models
 
     if args.regenerate:
         out = Path(args.out) if args.out else None
@@ -113,7 +113,7 @@ def _finish_meshcat(meshcat, html: str | None) -> None:
 def run_scene(scenario, *, meshcat=None, save_cloud=None, plot=None) -> dict:
     """Build the scene, let it settle, render, segment; return the JSON report."""
     from drake_grasp.reports import pose_summary, segmentation_summary
-    from drake_grasp.scene import build_scene, observe
+    from drake_grasp.perception.scene import build_scene, observe
 
     start = time.perf_counter()
     scene = build_scene(scenario, meshcat=meshcat)
@@ -168,7 +168,7 @@ def cmd_scene(args) -> int:
 
 
 def cmd_recognize(args) -> int:
-    from drake_grasp.recognition import recognize_report
+    from drake_grasp.recognition.recognizer import recognize_report
     from drake_grasp.reports import write_json
 
     if args.cloud:
@@ -195,7 +195,7 @@ def cmd_calibrate(args) -> int:
     from drake_grasp.reports import write_json
 
     if args.what == "recognition":
-        from drake_grasp.recognition_calibration import run_recognition_calibration
+        from drake_grasp.calibration.recognition import run_recognition_calibration
 
         out = run_recognition_calibration(
             clouds_per_object=args.clouds_per_object, seed=args.seed, workers=args.workers,
@@ -204,7 +204,7 @@ def cmd_calibrate(args) -> int:
         print(write_json({k: str(v) if isinstance(v, Path) else v for k, v in out.items()}, None))
         return 0
     if args.what == "cluster":
-        from drake_grasp.cluster_calibration import run_cluster_calibration
+        from drake_grasp.calibration.cluster import run_cluster_calibration
 
         out = run_cluster_calibration(scenes_per_object=args.scenes_per_object, seed=args.seed,
                                       workers=args.workers, scheduler=args.scheduler,
@@ -213,7 +213,7 @@ def cmd_calibrate(args) -> int:
         print(write_json(out, None))
         return 0
     if args.what == "grasps":
-        from drake_grasp.grasp_calibration import run_grasp_calibration
+        from drake_grasp.calibration.grasps import run_grasp_calibration
 
         if args.grasps < 20:
             raise CliError("--grasps must be at least 20 (ten quality bins need a few grasps each)")
@@ -259,7 +259,7 @@ def cmd_plan(args) -> int:
     meshcat = _start_meshcat(args.meshcat)
     seed = _seed(args, source)
     if args.planner == "database":
-        from drake_grasp.database_planner import plan_report as database_plan_report
+        from drake_grasp.planning.database import plan_report as database_plan_report
 
         if isinstance(source, (str, Path)):
             raise CliError("--planner database needs --object or --object-mesh (recognition of a saved "
@@ -267,7 +267,7 @@ def cmd_plan(args) -> int:
         report = database_plan_report(source, oracle=args.oracle, seed=seed)
         report.pop("grasps", None)  # the GraspSet itself; top_grasps lists them
     elif args.planner == "collaborative":
-        from drake_grasp.collaborative_planner import plan_scenario
+        from drake_grasp.planning.collaborative import plan_scenario
 
         if isinstance(source, (str, Path)):
             raise CliError("--planner collaborative needs --object, --object-mesh or --scenario")
@@ -277,7 +277,7 @@ def cmd_plan(args) -> int:
 
             draw_grasps(meshcat, grasps)
     else:
-        from drake_grasp.cluster_planner import plan_report
+        from drake_grasp.planning.cluster import plan_report
 
         report = plan_report(source, seed=seed, meshcat=meshcat)
     print(write_json(report, args.json))
@@ -295,16 +295,16 @@ def cmd_run(args) -> int:
     meshcat = _start_meshcat(args.meshcat)
     seed = _seed(args, scenario)
     if args.planner == "database":
-        from drake_grasp.database_planner import run_database_pipeline
+        from drake_grasp.planning.database import run_database_pipeline
 
         report = run_database_pipeline(scenario, oracle=args.oracle, seed=seed, meshcat=meshcat)
         outcome = report["execution"]
     elif args.planner == "collaborative":
-        from drake_grasp.collaborative_planner import run_scenario
+        from drake_grasp.planning.collaborative import run_scenario
 
         report = outcome = run_scenario(scenario, condition=_condition(args), seed=seed, meshcat=meshcat)
     else:
-        from drake_grasp.cluster_planner import run_cluster_pipeline
+        from drake_grasp.planning.cluster import run_cluster_pipeline
 
         report = outcome = run_cluster_pipeline(scenario, seed=seed, meshcat=meshcat)
     print(write_json(report, args.json))
@@ -318,7 +318,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_db(args) -> int:
-    from drake_grasp import grasp_database
+    from drake_grasp.planning import grasp_database
 
     if args.action == "build":
         out = grasp_database.build_database(args.models, workers=args.workers, scheduler=args.scheduler,
@@ -342,7 +342,7 @@ def cmd_db(args) -> int:
 
 
 def cmd_execute(args) -> int:
-    from drake_grasp.execution import execute_grasps, load_grasps, parse_grasp
+    from drake_grasp.execution.run import execute_grasps, load_grasps, parse_grasp
     from drake_grasp.reports import write_json
 
     scenario = _scenario_from_args(args)
@@ -379,8 +379,8 @@ def cmd_bench(args) -> int:
             write_json({"rows": rows}, args.json)
         return 0
     if args.what == "scene":
-        from drake_grasp.bench_scene import print_summary, run_scene_benchmark
-        from drake_grasp.object_models import test_set
+        from drake_grasp.experiments.scene_bench import print_summary, run_scene_benchmark
+        from drake_grasp.objects.models import test_set
 
         names = args.objects or test_set()
         result = run_scene_benchmark(names, poses_per_object=args.poses or 3, seed=args.seed)
@@ -389,8 +389,8 @@ def cmd_bench(args) -> int:
             write_json(result, args.json)
         return 0
     if args.what == "execute":
-        from drake_grasp.bench_execution import print_summary, run_execution_benchmark
-        from drake_grasp.object_models import test_set
+        from drake_grasp.experiments.execution_bench import print_summary, run_execution_benchmark
+        from drake_grasp.objects.models import test_set
 
         result = run_execution_benchmark(args.objects or test_set(), seed=args.seed)
         print_summary(result["summary"])
@@ -398,7 +398,7 @@ def cmd_bench(args) -> int:
             write_json(result, args.json)
         return 0
     if args.what == "recognition":
-        from drake_grasp.recognition_calibration import evaluate_recognition
+        from drake_grasp.calibration.recognition import evaluate_recognition
 
         result = evaluate_recognition(names=args.objects, poses_per_object=args.poses or 4,
                                       seed=args.seed, workers=args.workers,
@@ -406,25 +406,25 @@ def cmd_bench(args) -> int:
         print(write_json(result["summary"], None))
         return 0
     if args.what == "cluster":
-        from drake_grasp.cluster_calibration import benchmark_planner
+        from drake_grasp.calibration.cluster import benchmark_planner
 
         result = benchmark_planner(args.objects, seed=args.seed)
     elif args.what == "cluster-pipeline":
-        from drake_grasp.cluster_calibration import evaluate_pipeline
+        from drake_grasp.calibration.cluster import evaluate_pipeline
 
         result = evaluate_pipeline(args.objects, seed=args.seed, workers=args.workers)
     elif args.what == "planners":
-        from drake_grasp.collaborative_planner import compare_planners
+        from drake_grasp.planning.collaborative import compare_planners
 
         result = compare_planners(args.objects, seed=args.seed, workers=args.workers)
     elif args.what == "database":
-        from drake_grasp.database_planner import compare_regression_explicit
-        from drake_grasp.object_models import test_set
+        from drake_grasp.planning.database import compare_regression_explicit
+        from drake_grasp.objects.models import test_set
 
         result = compare_regression_explicit(args.objects or test_set(), seed=args.seed)
         result["summary"] = {k: result[k] for k in ("pooled", "regression_ms_per_grasp", "explicit_ms_per_grasp")}
     elif args.what == "database-physics":
-        from drake_grasp.database_planner import physics_check
+        from drake_grasp.planning.database import physics_check
 
         result = physics_check(args.objects, seed=args.seed)
     else:
@@ -461,7 +461,7 @@ def cmd_demo(args) -> int:
         _log(f"   no object found: {scene['reason']}")
         return 1
 
-    from drake_grasp.recognition import recognize_report
+    from drake_grasp.recognition.recognizer import recognize_report
 
     _log("2. recognition against the model database")
     recognition = recognize_report(scenario, top=5, seed=args.seed)
@@ -471,7 +471,7 @@ def cmd_demo(args) -> int:
         _log(f"   {d['model']:<20} score {d['score'] * 1000:5.2f} mm   P(correct) {d['probability']:.2f}")
     _log(f"   true model ranked {recognition['true_rank']} ({recognition['timings']['recognize_s']:.2f} s)")
 
-    from drake_grasp.cluster_planner import run_cluster_pipeline
+    from drake_grasp.planning.cluster import run_cluster_pipeline
 
     _log("3. cluster planner + PR2 execution in hydroelastic physics")
     run = run_cluster_pipeline(scenario, seed=args.seed, meshcat=meshcat)

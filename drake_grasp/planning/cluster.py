@@ -37,15 +37,15 @@ default opening (8.6 cm) are retried at the maximum (9 cm). Accepted grasps are 
 
 The raw score maps to a success probability through the calibration curve
 (``models/calibration/cluster.json``, :func:`load_calibration`; fitted by
-:func:`drake_grasp.cluster_calibration.run_cluster_calibration`); without one, the original's sigmoid
+:func:`drake_grasp.calibration.cluster.run_cluster_calibration`); without one, the original's sigmoid
 centred at 50 (0.95 at 200) is used.
 
 Pure functions: :func:`plan_cluster_grasps`, :func:`score_on_cluster`, :func:`evaluate_on_cluster`,
 :func:`cluster_evaluator`. Drake system: :class:`ClusterGraspPlanner`. Pipeline API for the command
 line: :func:`plan_report`, :func:`plan_source`, :func:`run_cluster_pipeline`; drawing:
-:func:`drake_grasp.grasp_drawing.draw_grasps`; evaluations: :mod:`drake_grasp.cluster_calibration`
-(:func:`~drake_grasp.cluster_calibration.evaluate_pipeline`,
-:func:`~drake_grasp.cluster_calibration.benchmark_planner`).
+:func:`drake_grasp.grasp_drawing.draw_grasps`; evaluations: :mod:`drake_grasp.calibration.cluster`
+(:func:`~drake_grasp.calibration.cluster.evaluate_pipeline`,
+:func:`~drake_grasp.calibration.cluster.benchmark_planner`).
 
 Conventions: world frame W (z up), grasp frame G (+x approach, +y closing, origin midway between
 the pads; DESIGN.md 3); poses are (N, 4, 4) arrays.
@@ -54,11 +54,8 @@ the pads; DESIGN.md 3); poses are (N, 4, 4) arrays.
 from __future__ import annotations
 
 import dataclasses as dc
-import functools
-import json
 import math
 import time
-import warnings
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -66,10 +63,10 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
-from drake_grasp import paths
-from drake_grasp import robot as pr2
+from drake_grasp.execution import robot as pr2
 from drake_grasp.core import GraspSet, merge_near_duplicates
-from drake_grasp.segmentation import Cluster, SegmentationResult, TablePlane
+from drake_grasp.curves import ScoreCalibration, load_cluster_calibration
+from drake_grasp.perception.segmentation import Cluster, SegmentationResult, TablePlane
 
 # ---------------------------------------------------------------------------------------------------
 # Gripper geometry in G (from robot.py; nothing duplicated)
@@ -187,75 +184,6 @@ class ClusterPlannerParams:
     #: Approaches within this angle of straight down count as overhead for that test.
     overhead_angle_deg: float = 45.0
     weights: ScoreWeights = ScoreWeights()
-
-
-# ---------------------------------------------------------------------------------------------------
-# Calibration: raw score -> P(success)
-
-#: The original's sigmoid: centred at 50, 0.95 at 200.
-ORIGINAL_SIGMOID = {"k": 1.0, "s0": 50.0, "w": 150.0 / math.log(19.0)}
-
-
-class CalibrationWarning(UserWarning):
-    """The cluster calibration file is missing or unreadable; the original's sigmoid is used."""
-
-
-@dc.dataclass(frozen=True)
-class ScoreCalibration:
-    """Raw cluster score -> probability of success: P(s) = k / (1 + exp(-(s - s0) / w))."""
-
-    parameters: Mapping[str, float]
-    source: str = ""
-    kind: str = "logistic"
-
-    def probability(self, score) -> np.ndarray:
-        """P(success) for raw scores (any shape); in [0, k]."""
-        p = self.parameters
-        s = np.asarray(score, float)
-        z = np.clip(-(s - p["s0"]) / p["w"], -60.0, 60.0)
-        return p["k"] / (1.0 + np.exp(z))
-
-
-FALLBACK_CALIBRATION = ScoreCalibration(dict(ORIGINAL_SIGMOID), "fallback: the original's sigmoid (50 -> 0.5, 200 -> 0.95)")
-
-
-def calibration_path() -> Path:
-    """``models/calibration/cluster.json`` of the model database."""
-    try:
-        root = paths.models_dir()
-    except FileNotFoundError:
-        root = Path(paths.__file__).resolve().parent.parent / "models"
-    return root / "calibration" / "cluster.json"
-
-
-@functools.lru_cache(maxsize=8)
-def _load_calibration_cached(path: str, stamp: int) -> ScoreCalibration:
-    data = json.loads(Path(path).read_text())
-    params = {k: float(data["parameters"][k]) for k in ("k", "s0", "w")}
-    if not (0 < params["k"] <= 1 and params["w"] > 0 and math.isfinite(params["s0"])):
-        raise ValueError(f"invalid calibration parameters {params}")
-    return ScoreCalibration(params, f"{path} ({data.get('kind', 'logistic')})", data.get("kind", "logistic"))
-
-
-def load_calibration(path: Path | str | None = None, *, warn: bool = True) -> ScoreCalibration:
-    """The committed cluster calibration, or :data:`FALLBACK_CALIBRATION` (with a warning) without one.
-
-    Parameters
-    ----------
-    path : calibration JSON; default :func:`calibration_path`.
-    warn : warn (:class:`CalibrationWarning`) when falling back.
-    """
-    path = Path(path) if path is not None else calibration_path()
-    try:
-        return _load_calibration_cached(str(path), path.stat().st_mtime_ns)
-    except FileNotFoundError:
-        why = "not found"
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        why = f"unreadable ({exc})"
-    if warn:
-        warnings.warn(f"cluster calibration {path} {why}; using the original's sigmoid", CalibrationWarning,
-                      stacklevel=2)
-    return FALLBACK_CALIBRATION
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -832,7 +760,7 @@ def plan_cluster_grasps(cluster: Cluster, table: TablePlane,
     why = _check_cluster(cluster, table, params)
     if why:
         return ClusterPlan.empty(why, plan_s=time.perf_counter() - start)
-    calibration = calibration if calibration is not None else load_calibration()
+    calibration = calibration if calibration is not None else load_cluster_calibration()
     cand = generate_candidates(cluster, table, params)
     centre, axes = _box_geometry(cluster, table)
     res, opening = _score_with_openings(np.asarray(cluster.points, float), table, centre, axes, cluster.extents, cand, params)
@@ -929,7 +857,7 @@ def score_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=None, 
     """
     X = _grasp_poses(X_WG)
     N = len(X)
-    calibration = calibration if calibration is not None else load_calibration()
+    calibration = calibration if calibration is not None else load_cluster_calibration()
     R = X[:, :3, :3]
     cand, opening0 = _evaluation_start(X, widths, advance, params)
     fail = _check_cluster(cluster, table, params) if N else ""
@@ -1038,7 +966,7 @@ def cluster_evaluator(cluster: Cluster, table: TablePlane, *, advance: bool = Fa
                       calibration: ScoreCalibration | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """``f(X_WG (K, 4, 4)) -> (K,)``: :func:`evaluate_on_cluster` bound to one cluster, in the form the
     combiner (``drake_grasp.core.combine``, ``robust``) expects."""
-    calibration = calibration if calibration is not None else load_calibration()
+    calibration = calibration if calibration is not None else load_cluster_calibration()
 
     def evaluate(X_WG: np.ndarray) -> np.ndarray:
         return evaluate_on_cluster(X_WG, cluster, table, advance=advance, params=params, calibration=calibration)
@@ -1078,7 +1006,7 @@ def plan_segmentation(segmentation: SegmentationResult,
     if not segmentation.clusters:
         return SegmentationPlan(GraspSet.empty(), np.zeros(0, int), np.zeros(0), np.zeros(0, "<U10"), np.zeros(0),
                                 [], f"{REASON_NO_CLUSTER}: {segmentation.reason or 'nothing segmented'}")
-    calibration = calibration if calibration is not None else load_calibration()
+    calibration = calibration if calibration is not None else load_cluster_calibration()
     plans = [plan_cluster_grasps(c, segmentation.table, params, calibration) for c in segmentation.clusters]
     grasps = GraspSet.concatenate([p.grasps for p in plans])
     index = np.concatenate([np.full(len(p.grasps), i) for i, p in enumerate(plans)]).astype(int)
@@ -1105,7 +1033,7 @@ class ClusterGraspPlanner(LeafSystem):
         - grasps
         - plan
 
-    ``segmentation`` is a :class:`~drake_grasp.segmentation.SegmentationResult` (abstract value);
+    ``segmentation`` is a :class:`~drake_grasp.perception.segmentation.SegmentationResult` (abstract value);
     ``grasps`` a :class:`~drake_grasp.core.GraspSet` (world frame, sorted, ``source="cluster"``);
     ``plan`` the full :class:`SegmentationPlan` (per-cluster plans, raw scores, reasons).
     """
@@ -1114,7 +1042,7 @@ class ClusterGraspPlanner(LeafSystem):
                  calibration: ScoreCalibration | None = None):
         super().__init__()
         self._params = params
-        self._calibration = calibration if calibration is not None else load_calibration()
+        self._calibration = calibration if calibration is not None else load_cluster_calibration()
         self.segmentation_input_port = self.DeclareAbstractInputPort(
             "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected")))
         # Both outputs come from one cached plan.
@@ -1213,13 +1141,13 @@ def plan_source(source, seed: int = 0, *, params: ClusterPlannerParams = Cluster
     PlannedScene. For a scenario the target is the cluster nearest the first object's placement.
     """
     from drake_grasp.scenario import Scenario
-    from drake_grasp.segmentation import SegmenterParams, segment_cloud
+    from drake_grasp.perception.segmentation import SegmenterParams, segment_cloud
 
-    calibration = calibration if calibration is not None else load_calibration()
+    calibration = calibration if calibration is not None else load_cluster_calibration()
     timings = {}
     if isinstance(source, Scenario):
         from drake_grasp.reports import pose_summary
-        from drake_grasp.scene import build_scene, observe
+        from drake_grasp.perception.scene import build_scene, observe
 
         scenario = dc.replace(source, seed=int(seed))
         obs, _ = observe(build_scene(scenario))
@@ -1292,7 +1220,7 @@ def plan_report(source, seed: int = 0, *, meshcat=None, max_grasps: int | None =
     """
     from drake_grasp.reports import segmentation_summary
 
-    calibration = calibration if calibration is not None else load_calibration()
+    calibration = calibration if calibration is not None else load_cluster_calibration()
     scene = plan_source(source, seed, params=params, calibration=calibration)
     if meshcat is not None:
         from drake_grasp.grasp_drawing import draw_grasps
@@ -1316,7 +1244,7 @@ def run_cluster_pipeline(scenario, seed: int = 0, *, meshcat=None, max_tries: in
     """Render, segment, plan with the cluster planner and execute with the PR2 in physics.
 
     The ranked grasps of the target cluster (at most ``max_tries``) go to
-    :func:`~drake_grasp.execution.execute_grasps`, which skips IK-infeasible ones and executes the
+    :func:`~drake_grasp.execution.run.execute_grasps`, which skips IK-infeasible ones and executes the
     first feasible.
 
     Returns
@@ -1325,10 +1253,10 @@ def run_cluster_pipeline(scenario, seed: int = 0, *, meshcat=None, max_tries: in
     ``executed_index``, ``ik_failures``, ...) plus ``planner`` (the :func:`plan_report` dict) and
     ``executed_grasp`` (that grasp's row, or None); ``timings`` gains ``segment_s`` and ``plan_s``.
     """
-    from drake_grasp.execution import execute_grasps, nothing_to_try
+    from drake_grasp.execution.run import execute_grasps, nothing_to_try
     from drake_grasp.reports import segmentation_summary
 
-    calibration = calibration if calibration is not None else load_calibration()
+    calibration = calibration if calibration is not None else load_cluster_calibration()
     scene = plan_source(scenario, seed, params=params, calibration=calibration)
     planner = {
         "planner": "cluster", "object": scene.name, "n_cloud_points": int(len(scene.points)),

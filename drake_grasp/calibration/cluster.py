@@ -4,7 +4,7 @@ cluster-only pipeline.
 **Calibration** (:func:`run_cluster_calibration`): render the training models
 (``object_models.train_set()``, never the 25 test models) at random poses with the real scene (head
 camera, stereo noise, segmenter), plan cluster grasps on the object's cluster, and execute several
-distinct grasps per scene with the PR2 in hydroelastic physics (:func:`~drake_grasp.execution.execute_grasps`),
+distinct grasps per scene with the PR2 in hydroelastic physics (:func:`~drake_grasp.execution.run.execute_grasps`),
 **one grasp per execution** so each outcome belongs to a known score. Per scene the planner's best
 grasp is tried first, then one grasp drawn from each stratum of the remaining scores (seeded), so the
 data spread over the score range. A grasp the IK filter finds infeasible is not an execution: it is
@@ -88,7 +88,7 @@ def make_jobs(names: Sequence[str], scenes_per_object: int, seed: int = 0) -> li
     A model's jobs depend only on (its name, ``seed``, ``scenes_per_object``), so adding models to a
     run keeps the others' jobs.
     """
-    from drake_grasp.bench_scene import random_poses
+    from drake_grasp.experiments.scene_bench import random_poses
 
     jobs = []
     for name in names:
@@ -105,9 +105,9 @@ def execution_key() -> str:
     """Identity of how grasps are executed (the PR2 model files, the executive's timing, the IK filter's
     parameters, the grip force and the default scenario): physics result files are keyed by it too, so a
     change there never reuses executions made before it."""
-    from drake_grasp import robot
-    from drake_grasp.executive import ExecutionTiming
-    from drake_grasp.ik_filter import IkParams
+    from drake_grasp.execution import robot
+    from drake_grasp.execution.executive import ExecutionTiming
+    from drake_grasp.execution.ik_filter import IkParams
     from drake_grasp.scenario import load_scenario
 
     text = json.dumps([robot.model_digest(), dc.asdict(ExecutionTiming()), dc.asdict(IkParams()),
@@ -117,7 +117,7 @@ def execution_key() -> str:
 
 def planner_key(params=None) -> str:
     """Identity of the planner's parameters and score version (result files are keyed by it)."""
-    from drake_grasp.cluster_planner import SCORE_VERSION, ClusterPlannerParams
+    from drake_grasp.planning.cluster import SCORE_VERSION, ClusterPlannerParams
 
     params = params if params is not None else ClusterPlannerParams()
     text = json.dumps([SCORE_VERSION, dc.asdict(params)], sort_keys=True, default=str)
@@ -159,8 +159,8 @@ def process_scene(job: SceneJob, *, executions_per_scene: int = 3, max_tries_per
     ``confidence`` at planning time, ``success``, ``reason``, ``lift_height``, ``execute_s``) and
     ``ik_infeasible`` (``rank``, ``raw_score``, ``kind``, ``reason``).
     """
-    from drake_grasp.cluster_planner import plan_source
-    from drake_grasp.execution import execute_grasps
+    from drake_grasp.planning.cluster import plan_source
+    from drake_grasp.execution.run import execute_grasps
 
     start = time.perf_counter()
     scenario = job.scenario()
@@ -399,7 +399,7 @@ def plot_calibration(result: dict, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from drake_grasp.cluster_planner import FALLBACK_CALIBRATION
+    from drake_grasp.curves import CLUSTER_FALLBACK as FALLBACK_CALIBRATION
 
     fig, (ax, hx) = plt.subplots(2, 1, figsize=(7.5, 7.5), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
     bins, band, fit = result["bins"], result["band"], result["fit"]
@@ -477,8 +477,9 @@ def run_cluster_calibration(
     -------
     dict: ``json`` and ``png`` paths and a ``summary`` (counts, parameters, log loss, success by kind).
     """
-    from drake_grasp import object_models
-    from drake_grasp.cluster_planner import ClusterPlannerParams, calibration_path
+    from drake_grasp.objects import models as object_models
+    from drake_grasp.planning.cluster import ClusterPlannerParams
+    from drake_grasp.curves import cluster_calibration_path as calibration_path
 
     names = sorted(names) if names is not None else object_models.train_set()
     test = set(object_models.test_set())
@@ -506,7 +507,7 @@ def run_cluster_calibration(
     out = Path(out_dir) if out_dir is not None else calibration_path().parent
     out.mkdir(parents=True, exist_ok=True)
     made = {
-        "function": "drake_grasp.cluster_calibration.run_cluster_calibration",
+        "function": "drake_grasp.calibration.cluster.run_cluster_calibration",
         "command": "drake-grasp calibrate cluster",
         "arguments": {"scenes_per_object": scenes_per_object, "seed": seed, "executions_per_scene":
                       executions_per_scene, "max_tries_per_scene": max_tries_per_scene, "n_bins": n_bins,
@@ -579,7 +580,7 @@ def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
 
 def pipeline_job(job: SceneJob, *, max_tries: int = 20) -> dict:
     """Run the cluster-only pipeline on one scene; a JSON-ready row."""
-    from drake_grasp.cluster_planner import run_cluster_pipeline
+    from drake_grasp.planning.cluster import run_cluster_pipeline
 
     start = time.perf_counter()
     report = run_cluster_pipeline(job.scenario(), job.seed, max_tries=max_tries)
@@ -613,7 +614,7 @@ def evaluate_pipeline(names: Sequence[str] | None = None, seed: int = 0, *, work
     -------
     dict: ``summary`` {objects, grasped, failures [{object, reason, detail}], median plan_s} and ``rows``.
     """
-    from drake_grasp import object_models
+    from drake_grasp.objects import models as object_models
     names = list(names) if names is not None else object_models.test_set()
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "cluster_evaluation"
     jobs = make_jobs(names, 1, seed)
@@ -635,7 +636,7 @@ def evaluate_pipeline(names: Sequence[str] | None = None, seed: int = 0, *, work
                "median_plan_s": float(np.median(plan_s)) if plan_s else None,
                "median_tried": float(np.median([r["tried"] for r in rows])) if rows else None}
     report = {"summary": summary, "rows": rows,
-              "made_by": {"function": "drake_grasp.cluster_calibration.evaluate_pipeline", "seed": seed,
+              "made_by": {"function": "drake_grasp.calibration.cluster.evaluate_pipeline", "seed": seed,
                           "max_tries": max_tries, "planner_key": planner_key(), "git_commit": _git_commit()}}
     if json_path is not None:
         Path(json_path).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
@@ -649,8 +650,8 @@ def render_clusters(names: Sequence[str], seed: int = 0, work_dir: Path | None =
     -------
     dict name -> (Cluster, TablePlane), for the models that gave a cluster.
     """
-    from drake_grasp.scene import build_scene, observe
-    from drake_grasp.segmentation import Cluster, TablePlane
+    from drake_grasp.perception.scene import build_scene, observe
+    from drake_grasp.perception.segmentation import Cluster, TablePlane
 
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "cluster_evaluation" / "clusters"
     work.mkdir(parents=True, exist_ok=True)
@@ -663,7 +664,7 @@ def render_clusters(names: Sequence[str], seed: int = 0, work_dir: Path | None =
             seg = obs.segmentation
             if not seg.clusters:
                 continue
-            from drake_grasp.cluster_planner import nearest_cluster
+            from drake_grasp.planning.cluster import nearest_cluster
 
             c = seg.clusters[nearest_cluster(seg, (job.x, job.y))]
             np.savez(path, points=c.points, centroid=c.centroid, X_WB=c.X_WB, extents=c.extents,
@@ -717,8 +718,9 @@ def benchmark_planner(names: Sequence[str] | None = None, seed: int = 0, *, n_ev
     -------
     dict: ``summary`` (medians over the clusters of each per-cluster statistic, in ms) and ``rows``.
     """
-    from drake_grasp import object_models
-    from drake_grasp.cluster_planner import evaluate_on_cluster, load_calibration, plan_cluster_grasps
+    from drake_grasp.objects import models as object_models
+    from drake_grasp.planning.cluster import evaluate_on_cluster, plan_cluster_grasps
+    from drake_grasp.curves import load_cluster_calibration as load_calibration
 
     names = list(names) if names is not None else object_models.test_set()
     clusters = render_clusters(names, seed, work_dir)
@@ -794,7 +796,7 @@ def _jsonable(value):
 
 
 # ---------------------------------------------------------------------------------------------------
-# python -m drake_grasp.cluster_calibration {calibrate, evaluate, bench}
+# python -m drake_grasp.calibration.cluster {calibrate, evaluate, bench}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -802,7 +804,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cluster-only pipeline on the test set) and ``bench`` (planning and evaluation times)."""
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m drake_grasp.cluster_calibration")
+    parser = argparse.ArgumentParser(prog="python -m drake_grasp.calibration.cluster")
     sub = parser.add_subparsers(dest="command", required=True)
     cal = sub.add_parser("calibrate", help="execute cluster grasps on the training models and fit the curve")
     cal.add_argument("--scenes-per-object", type=int, default=2)

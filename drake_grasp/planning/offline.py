@@ -2,7 +2,7 @@
 
 The original ran GraspIt!'s simulated annealing for 4 hours per model and kept about 539 grasps. This
 planner gets a comparable set in well under a minute per model from the explicit quality metric of
-:mod:`drake_grasp.grasp_quality`:
+:mod:`drake_grasp.planning.grasp_quality`:
 
 1. **antipodal sampling**: surface points p1 with normals n1 (seeded); a ray from p1 into the object along
    -n1 (and along a few directions tilted inside the friction cone) gives every exit point p2 within the
@@ -34,10 +34,10 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
-from drake_grasp import robot
+from drake_grasp.execution import robot
 from drake_grasp.core import GraspSet, merge_near_duplicates, perturb
 from drake_grasp.core.perturbation import PERTURBATION_WEIGHTS
-from drake_grasp.grasp_quality import APPROACH_MARGIN, GraspQualityEvaluator, QualityParams
+from drake_grasp.planning.grasp_quality import APPROACH_MARGIN, GraspQualityEvaluator, QualityParams
 
 #: Bump when the planner's algorithm changes (it enters the configuration hash).
 PLANNER_VERSION = 1
@@ -300,7 +300,7 @@ def plan_grasps(model, params: PlannerParams = PlannerParams(), seed: int | None
     PlannedGrasps
         Best first (robust quality descending, ties by index), at most ``params.max_grasps``.
     """
-    from drake_grasp.object_models import get_model
+    from drake_grasp.objects.models import get_model
 
     if isinstance(model, str):
         model = get_model(model)

@@ -3,8 +3,8 @@
 :func:`plan_collaborative` treats the segmented cluster and each detection of the recognizer as one
 representation of the object. Every representation proposes grasps (the cluster planner's, each
 detected model's precomputed grasps at its fitted pose) and evaluates every pooled proposal
-(:func:`drake_grasp.cluster_planner.cluster_evaluator`, and regression over the model's grasps,
-:class:`drake_grasp.database_planner.ModelEvaluator`). The representation weights follow from the
+(:func:`drake_grasp.planning.cluster.cluster_evaluator`, and regression over the model's grasps,
+:class:`drake_grasp.planning.database.ModelEvaluator`). The representation weights follow from the
 detection probabilities (Eq. 5, 6), and the consensus is their weighted sum (Eq. 1). The combiner's
 post-processing (:func:`drake_grasp.core.combine`) drops grasps below 0.3, merges near-duplicates and
 keeps the best 100.
@@ -12,9 +12,9 @@ keeps the best 100.
 :func:`plan_naive` is the baseline of Sec. V-A: trust the top detection, return that model's
 precomputed grasps whose success probability exceeds 0.9, with that probability as their confidence.
 
-Both take the detections as :class:`drake_grasp.recognition.Detection` objects (or a
+Both take the detections as :class:`drake_grasp.recognition.recognizer.Detection` objects (or a
 ``RecognitionResult``), so the same functions serve the database and the novel-object condition
-(recognition with the true model excluded) and the oracle (:func:`drake_grasp.database_planner.oracle_detection`).
+(recognition with the true model excluded) and the oracle (:func:`drake_grasp.planning.database.oracle_detection`).
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
-from drake_grasp import database_planner
-from drake_grasp.cluster_planner import (ClusterPlan, ClusterPlannerParams, ScoreCalibration, cluster_evaluator,
-                                         load_calibration, plan_cluster_grasps)
+from drake_grasp.planning import database as database_planner
+from drake_grasp.planning.cluster import ClusterPlan, ClusterPlannerParams, cluster_evaluator, plan_cluster_grasps
+from drake_grasp.curves import ScoreCalibration, load_cluster_calibration as load_calibration
 from drake_grasp.core import GraspSet, combine, naive_select, representation_weights
-from drake_grasp.segmentation import Cluster, SegmentationResult, TablePlane
+from drake_grasp.perception.segmentation import Cluster, SegmentationResult, TablePlane
 
 #: The paper's naive planner keeps the top model's grasps above this success probability.
 NAIVE_THRESHOLD = 0.9
@@ -126,7 +126,7 @@ def plan_naive(detections, threshold: float = NAIVE_THRESHOLD) -> GraspSet:
 def plan_segmentation_collaborative(segmentation: SegmentationResult, detections=(), *, cluster_index: int = 0,
                                     **options) -> CollaborativePlan:
     """:func:`plan_collaborative` on one cluster of a segmentation (default 0, the largest, the one the
-    :class:`~drake_grasp.recognition.ObjectRecognizer` recognises); an empty plan with the reason when
+    :class:`~drake_grasp.recognition.recognizer.ObjectRecognizer` recognises); an empty plan with the reason when
     there is no such cluster."""
     if not segmentation.clusters or segmentation.table is None:
         return CollaborativePlan.empty(f"no cluster ({segmentation.reason or 'no table'})")
@@ -149,8 +149,8 @@ class CollaborativeGraspPlanner(LeafSystem):
         - grasps
         - plan
 
-    ``segmentation`` is a :class:`~drake_grasp.segmentation.SegmentationResult`, ``detections`` the
-    :class:`~drake_grasp.recognition.RecognitionResult` of the same cluster (``cluster_index``); an
+    ``segmentation`` is a :class:`~drake_grasp.perception.segmentation.SegmentationResult`, ``detections`` the
+    :class:`~drake_grasp.recognition.recognizer.RecognitionResult` of the same cluster (``cluster_index``); an
     unconnected ``detections`` port means no detection (the cluster alone). ``grasps`` is the ranked
     :class:`~drake_grasp.core.GraspSet`, ``plan`` the :class:`CollaborativePlan` with the weights and
     per-representation confidences. Keyword options go to :func:`plan_collaborative`.
@@ -158,7 +158,7 @@ class CollaborativeGraspPlanner(LeafSystem):
 
     def __init__(self, *, cluster_index: int = 0, cluster_calibration: ScoreCalibration | None = None, **options):
         super().__init__()
-        from drake_grasp.recognition import RecognitionResult
+        from drake_grasp.recognition.recognizer import RecognitionResult
 
         self._cluster_index = int(cluster_index)
         self._options = dict(options, cluster_calibration=cluster_calibration if cluster_calibration is not None
@@ -221,10 +221,10 @@ def plan_scenario(scenario, *, condition: str = "database", planner: str = "coll
     ``representations``, ``weights``, ``n_grasps``, ``grasps`` (the first ``max_grasps`` rows),
     ``reason``, ``timings``) and the ranked world-frame GraspSet.
     """
-    from drake_grasp.cluster_planner import nearest_cluster
-    from drake_grasp.recognition import recognize_cluster
+    from drake_grasp.planning.cluster import nearest_cluster
+    from drake_grasp.recognition.recognizer import recognize_cluster
     from drake_grasp.reports import grasp_set_rows
-    from drake_grasp.scene import build_scene, observe
+    from drake_grasp.perception.scene import build_scene, observe
 
     if condition not in CONDITIONS:
         raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
@@ -282,7 +282,7 @@ def run_scenario(scenario, *, condition: str = "database", planner: str = "colla
     Returns the execution report (``success``, ``reason``, ``tried``, ``executed_index``, ...) with
     ``planner`` (the planning report) and ``executed_grasp`` (its row, or None).
     """
-    from drake_grasp.execution import execute_grasps, nothing_to_try
+    from drake_grasp.execution.run import execute_grasps, nothing_to_try
 
     plan, grasps = plan_scenario(scenario, condition=condition, planner=planner, seed=seed, max_grasps=max_tries)
     grasps = grasps[:max_tries]
@@ -306,7 +306,7 @@ def run_scenario(scenario, *, condition: str = "database", planner: str = "colla
 
 
 def compare_job(job, *, conditions=("database", "novel"), planners=PLANNERS, max_tries: int = 20) -> dict:
-    """Every (condition, planner) pipeline on one scene (a :class:`~drake_grasp.cluster_calibration.SceneJob`)."""
+    """Every (condition, planner) pipeline on one scene (a :class:`~drake_grasp.calibration.cluster.SceneJob`)."""
     results = {}
     for condition in conditions:
         for planner in planners:
@@ -331,8 +331,10 @@ def compare_planners(names=None, seed: int = 0, *, workers: int = 1, scheduler: 
     """
     from pathlib import Path
 
-    from drake_grasp import object_models, paths
-    from drake_grasp.cluster_calibration import execution_key, make_jobs, planner_key, run_jobs
+    from drake_grasp import paths
+
+    from drake_grasp.objects import models as object_models
+    from drake_grasp.calibration.cluster import execution_key, make_jobs, planner_key, run_jobs
 
     names = list(names) if names is not None else object_models.test_set()
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "planner_comparison"

@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 
 from drake_grasp import paths
-from drake_grasp.object_models import ObjectModel, horizontal_widths, write_model
+from drake_grasp.objects.models import ObjectModel, horizontal_widths, write_model
 
 #: File types accepted (trimesh loaders).
 SUPPORTED_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
@@ -364,7 +364,7 @@ def prepare_user_mesh(
         symmetric,
         material="user mesh (effective density)",
         description=f"user mesh from {path.name}",
-        generator={"module": "drake_grasp.user_mesh", "function": "prepare_user_mesh", "parameters": options},
+        generator={"module": "drake_grasp.objects.user_mesh", "function": "prepare_user_mesh", "parameters": options},
         extra={
             "source": {"file": path.name, "sha256": hashlib.sha256(data).hexdigest(), "format": path.suffix.lower()[1:]},
             "repairs": actions,

@@ -5,9 +5,9 @@ cluster: x and y start from the cluster centroid; yaw is fitted as well for mode
 rotationally symmetric, from several starting angles; z follows from the table (the model frame's
 origin sits on the plane). The fit is Levenberg-Marquardt on the truncated distances from the points
 to the model surface, looked up with their gradient in the model's precomputed distance field
-(:mod:`drake_grasp.distance_field`). The raw score is the mean truncated distance from the cluster
+(:mod:`drake_grasp.recognition.distance_field`). The raw score is the mean truncated distance from the cluster
 points to the fitted model surface (m); a calibration curve (Fig. 3,
-:mod:`drake_grasp.recognition_calibration`) turns it into the probability that the detection names
+:mod:`drake_grasp.calibration.recognition`) turns it into the probability that the detection names
 the right model.
 
 Speed (~45-60 ms CPU per cluster against all 87 models, median, on one shared core) comes from doing every model and
@@ -28,21 +28,19 @@ from __future__ import annotations
 
 import dataclasses as dc
 import functools
-import json
 import math
 import time
-import warnings
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
-from scipy.stats import norm
 
 from drake_grasp import paths
-from drake_grasp.distance_field import DistanceFieldParams, FieldBank, load_bank
-from drake_grasp.segmentation import Cluster, SegmentationResult, TablePlane
+from drake_grasp.curves import RecognitionCalibration, load_recognition_calibration
+from drake_grasp.recognition.distance_field import DistanceFieldParams, FieldBank, load_bank
+from drake_grasp.perception.segmentation import Cluster, SegmentationResult, TablePlane
 
 # ---------------------------------------------------------------------------------------------------
 # Errors
@@ -66,10 +64,6 @@ class EmptyDatabaseError(RecognitionError):
 
 class NoClusterError(RecognitionError):
     """Segmentation found no object cluster to recognise (the message carries its reason)."""
-
-
-class CalibrationWarning(UserWarning):
-    """The recognition calibration file is missing or unreadable; the original's curve is used."""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -225,7 +219,7 @@ class RecognitionDatabase:
         EmptyDatabaseError
             If nothing is left.
         """
-        from drake_grasp.object_models import UnknownModelError
+        from drake_grasp.objects.models import UnknownModelError
 
         if isinstance(exclude, str):
             exclude = [exclude]
@@ -257,7 +251,7 @@ def load_recognition_database(
     progress : show progress (worth it when fields must be built, ~1-3 s per model).
     """
     if models is None:
-        from drake_grasp.object_models import load_database
+        from drake_grasp.objects.models import load_database
 
         models = load_database()
     if not models:
@@ -285,7 +279,7 @@ def _wall_thickness(model) -> float:
 
 @functools.lru_cache(maxsize=4)
 def _default_database(root: str, stamp: int, params: DistanceFieldParams) -> RecognitionDatabase:
-    from drake_grasp.object_models import load_database
+    from drake_grasp.objects.models import load_database
 
     return load_recognition_database(load_database(Path(root)), params, progress=True)
 
@@ -298,122 +292,6 @@ def default_database(params: DistanceFieldParams = DistanceFieldParams()) -> Rec
     except FileNotFoundError:
         stamp = -1
     return _default_database(str(root), stamp, params)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Calibration: raw score -> probability of a correct detection
-
-
-#: The original implementation's curve (DESIGN.md section 5), in metres.
-ORIGINAL_TWO_GAUSSIANS = {
-    "k": 0.8, "correct_mean": 0.002335, "correct_sd": 0.000622,
-    "incorrect_mean": 0.003524, "incorrect_sd": 0.000769,
-}
-
-
-@dc.dataclass(frozen=True)
-class RecognitionCalibration:
-    """Maps raw recognition scores (m) to probabilities of a correct detection.
-
-    ``kind`` is ``"logistic"``: P(s) = k / (1 + exp((s - s0) / w)), or ``"two_gaussians"``:
-    P(s) = k p_c(s) / (p_c(s) + p_i(s)) with normal densities p_c (correct) and p_i (incorrect);
-    below the score where the latter peaks it is held at its peak, so P never increases with s.
-    """
-
-    kind: str
-    parameters: Mapping[str, float]
-    source: str = ""
-
-    def probability(self, score) -> np.ndarray:
-        """Probabilities (same shape as ``score``, in [0, 1]) for raw scores in metres."""
-        s = np.asarray(score, float)
-        p = self.parameters
-        if self.kind == "logistic":
-            z = np.clip((s - p["s0"]) / p["w"], -500.0, 500.0)
-            out = p["k"] / (1.0 + np.exp(z))
-        elif self.kind == "two_gaussians":
-            s = _clamp_two_gaussians(s, p)
-            log_c = norm.logpdf(s, p["correct_mean"], p["correct_sd"])
-            log_i = norm.logpdf(s, p["incorrect_mean"], p["incorrect_sd"])
-            out = p["k"] / (1.0 + np.exp(np.clip(log_i - log_c, -500.0, 500.0)))
-        else:
-            raise ValueError(f"unknown calibration kind {self.kind!r}")
-        return np.clip(out, 0.0, 1.0)
-
-
-def _clamp_two_gaussians(s: np.ndarray, p: Mapping[str, float]) -> np.ndarray:
-    """Scores moved to where log(p_c / p_i) is monotone decreasing (it is a quadratic in s).
-
-    d/ds log(p_c / p_i) = a s - b with a = 1/sd_i^2 - 1/sd_c^2 and b = m_i/sd_i^2 - m_c/sd_c^2: with
-    a < 0 (the usual, wider incorrect scores) the ratio peaks at s* = b / a and falls beyond it, so
-    s is held at s* below it; with a > 0 the ratio rises again beyond s* and s is held there.
-    """
-    a = 1.0 / p["incorrect_sd"] ** 2 - 1.0 / p["correct_sd"] ** 2
-    b = p["incorrect_mean"] / p["incorrect_sd"] ** 2 - p["correct_mean"] / p["correct_sd"] ** 2
-    if a < 0:
-        return np.maximum(s, b / a)
-    if a > 0:
-        return np.minimum(s, b / a)
-    return s
-
-
-FALLBACK_CALIBRATION = RecognitionCalibration(
-    "two_gaussians", ORIGINAL_TWO_GAUSSIANS, "fallback: the original implementation's two Gaussians"
-)
-
-
-def calibration_path() -> Path:
-    """``models/calibration/recognition.json`` of the model database."""
-    try:
-        root = paths.models_dir()
-    except FileNotFoundError:
-        root = Path(paths.__file__).resolve().parent.parent / "models"
-    return root / "calibration" / "recognition.json"
-
-
-@functools.lru_cache(maxsize=8)
-def _load_calibration_cached(path: str, stamp: int) -> RecognitionCalibration:
-    try:
-        data = json.loads(Path(path).read_text())
-        return RecognitionCalibration(
-            str(data["kind"]), {k: float(v) for k, v in data["parameters"].items()}, str(path)
-        )
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        warnings.warn(
-            f"recognition calibration {path} is unusable ({exc}); using the original implementation's "
-            "two Gaussians (correct 2.335 +- 0.622 mm, incorrect 3.524 +- 0.769 mm, k = 0.8)",
-            CalibrationWarning, stacklevel=3,
-        )
-        return FALLBACK_CALIBRATION
-
-
-def load_calibration(path: Path | None = None) -> RecognitionCalibration:
-    """The committed recognition calibration, or the original's curve (with a warning) without one.
-
-    Parameters
-    ----------
-    path : calibration JSON; default :func:`calibration_path`.
-    """
-    path = Path(path) if path is not None else calibration_path()
-    try:
-        stamp = path.stat().st_mtime_ns
-    except FileNotFoundError:
-        stamp = -1
-    if stamp == -1:
-        return _missing_calibration(str(path))
-    return _load_calibration_cached(str(path), stamp)
-
-
-@functools.lru_cache(maxsize=8)
-def _missing_calibration(path: str) -> RecognitionCalibration:
-    # Cached so the warning appears once per process and path, not once per cluster.
-    warnings.warn(
-        f"recognition calibration {path} not found (run `drake-grasp calibrate recognition`); using the "
-        "original implementation's two Gaussians (correct 2.335 +- 0.622 mm, incorrect 3.524 +- 0.769 mm, "
-        "k = 0.8)",
-        CalibrationWarning, stacklevel=4,
-    )
-    return FALLBACK_CALIBRATION
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -830,7 +708,7 @@ def recognize_cluster(
     if top < 1:
         raise ValueError(f"top must be at least 1, got {top}")
     database = database if database is not None else default_database(params.field)
-    calibration = calibration if calibration is not None else load_calibration()
+    calibration = calibration if calibration is not None else load_recognition_calibration()
     fit = fit_models(points, table, database, exclude=exclude, params=params, keep=top)
     probs = calibration.probability(fit["score"])
     out = []
@@ -888,7 +766,7 @@ class ObjectRecognizer(LeafSystem):
         output_ports:
         - detections
 
-    ``segmentation`` is a :class:`~drake_grasp.segmentation.SegmentationResult`; ``detections`` a
+    ``segmentation`` is a :class:`~drake_grasp.perception.segmentation.SegmentationResult`; ``detections`` a
     :class:`RecognitionResult` (abstract values) for the cluster ``cluster_index`` (default 0, the
     largest). The database is loaded, and ``exclude`` checked, when the system is built.
     """
@@ -904,7 +782,7 @@ class ObjectRecognizer(LeafSystem):
         self._database.active_mask(self._exclude)  # fail now, not at the first evaluation
         self._top = int(top)
         self._params = params
-        self._calibration = calibration if calibration is not None else load_calibration()
+        self._calibration = calibration if calibration is not None else load_recognition_calibration()
         self._cluster_index = int(cluster_index)
         self.segmentation_input_port = self.DeclareAbstractInputPort(
             "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected"))
@@ -956,7 +834,7 @@ def draw_detections(meshcat, detections: Sequence[Detection], top: int = 3, *, p
         if database is not None and det.model in database.models:
             model = database.models[det.model]
         else:
-            from drake_grasp.object_models import get_model
+            from drake_grasp.objects.models import get_model
 
             model = get_model(det.model)
         colour = GHOST_COLOURS[min(rank, len(GHOST_COLOURS) - 1)]
@@ -1030,7 +908,7 @@ def recognize_report(
         A cloud file that does not exist.
     """
     from drake_grasp.scenario import Scenario
-    from drake_grasp.segmentation import segment_cloud
+    from drake_grasp.perception.segmentation import segment_cloud
 
     params = params if params is not None else RecognizerParams()
     timings = {"render_s": None, "segment_s": None, "recognize_s": None}
@@ -1038,7 +916,7 @@ def recognize_report(
     user_mesh = False
     scene = None
     if isinstance(scenario_or_points, Scenario):
-        from drake_grasp.scene import build_scene, observe
+        from drake_grasp.perception.scene import build_scene, observe
 
         from drake_grasp.scenario import camera_pose
 
@@ -1090,7 +968,7 @@ def recognize_report(
     p_WO = None if true_pose is None else np.array([true_pose["x"], true_pose["y"]])
     index = _nearest_cluster(segmentation, p_WO)
     cluster = segmentation.clusters[index]
-    calibration = load_calibration()
+    calibration = load_recognition_calibration()
     start = time.perf_counter()
     detections = recognize_cluster(
         cluster, segmentation.table, database, exclude=excluded, top=top, params=params, calibration=calibration,

@@ -3,7 +3,7 @@
 The arm and gripper motors are the model's PD-controlled actuators (``drake:controller_gains``): the
 plant's discrete (SAP) solver applies ``u = clamp(-Kp (q - qd) - Kd (v - vd), +-effort)`` implicitly,
 which is stable at high gains, and respects the motors' effort limits (30/10 N m, and twice the grip
-force on the gripper motor, see :func:`drake_grasp.robot.add_pr2`). The desired state comes through
+force on the gripper motor, see :func:`drake_grasp.execution.robot.add_pr2`). The desired state comes through
 ``plant.get_desired_state_input_port(pr2)``.
 
 Gravity: the real PR2 arm carries its own weight on a passive spring counterbalance, and its motors
@@ -28,7 +28,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import MatrixGain
 from pydrake.trajectories import PiecewisePolynomial
 
-from drake_grasp.robot import ARM_JOINTS, LEFT_FINGER_JOINT, Pr2
+from drake_grasp.execution.robot import ARM_JOINTS, LEFT_FINGER_JOINT, Pr2
 
 
 def smoothstep(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

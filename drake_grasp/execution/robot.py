@@ -77,13 +77,13 @@ def model_dir() -> Path:
     """Folder of the PR2 model files: ``models/pr2`` of the model database, of a source checkout
     (beside the package) or of an installed wheel (``drake_grasp/models/pr2``), the first that has them.
     """
-    here = Path(__file__).resolve().parent
+    package = Path(paths.__file__).resolve().parent
     candidates = []
     try:
         candidates.append(paths.models_dir() / "pr2")
     except FileNotFoundError:  # the object database may not be generated yet
         pass
-    candidates += [here.parent / "models" / "pr2", here / "models" / "pr2"]
+    candidates += [package.parent / "models" / "pr2", package / "models" / "pr2"]
     for path in candidates:
         if (path / "pr2_right_arm.sdf").is_file():
             return path

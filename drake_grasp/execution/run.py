@@ -1,7 +1,7 @@
 """Execute ranked grasps with the simulated PR2 in hydroelastic physics and judge the outcome.
 
 :func:`execute_grasps` is the API behind ``drake-grasp execute``: it builds the station (table,
-object, PR2 with its PD motors and counterbalance, the :class:`~drake_grasp.executive.GraspExecutive`),
+object, PR2 with its PD motors and counterbalance, the :class:`~drake_grasp.execution.executive.GraspExecutive`),
 lets the object settle, runs the executive, and judges the result from the physics:
 
 * **success**: at the end (after the 1 s hold) the object's lowest point is at least 5 cm above the
@@ -25,10 +25,10 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, Multibody
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Diagram, DiagramBuilder
 
-from drake_grasp import robot as pr2_model
-from drake_grasp.control import add_gravity_compensation
-from drake_grasp.executive import ExecutionTiming, GraspExecutive
-from drake_grasp.ik_filter import IkParams, PlanningScene
+from drake_grasp.execution import robot as pr2_model
+from drake_grasp.execution.control import add_gravity_compensation
+from drake_grasp.execution.executive import ExecutionTiming, GraspExecutive
+from drake_grasp.execution.ik_filter import IkParams, PlanningScene
 from drake_grasp.scenario import Scenario, validate_scenario
 
 #: Success thresholds (m).
@@ -36,7 +36,7 @@ MIN_LIFT = 0.05
 DROPPED_LIFT = 0.02
 #: How often the physics is inspected for contacts and the object's height (s).
 MONITOR_PERIOD = 0.05
-#: Objects are released this far above the table (as in :mod:`drake_grasp.scene`).
+#: Objects are released this far above the table (as in :mod:`drake_grasp.perception.scene`).
 DROP_CLEARANCE = 0.001
 
 
@@ -78,7 +78,7 @@ def build_station(
         Where the object frame is released (default: the scenario's first placement on the table).
         The planner assumes the object stays there.
     """
-    from drake_grasp.scene import add_table  # the scene module pulls in the camera stack
+    from drake_grasp.perception.scene import add_table  # the scene module pulls in the camera stack
 
     validate_scenario(scenario)
     if X_WO is None:
@@ -369,7 +369,7 @@ def execute_grasps(
     if not scenario.objects:
         raise ValueError("the scenario has no objects")
     if object_sdf is None:
-        from drake_grasp.scene import resolve_object
+        from drake_grasp.perception.scene import resolve_object
 
         model = resolve_object(scenario.objects[0])
         object_sdf, name = model.sdf_path, model.name

@@ -3,7 +3,7 @@
 The original executed 490 GraspIt!-planned grasps on the real PR2 and mapped GraspIt!'s energy E to
 ``0.95 exp(-E^2 / (2 * 45^2))``. :func:`run_grasp_calibration` repeats the experiment in simulation:
 
-* grasps come from the offline database (:mod:`drake_grasp.grasp_database`, planned on the fly if a
+* grasps come from the offline database (:mod:`drake_grasp.planning.grasp_database`, planned on the fly if a
   model is not built yet) of the **training** models only (the test set stays unseen), stratified over
   the nominal quality so every part of the range is measured;
 * each is executed by a **free-floating PR2 gripper**: the palm and finger bodies, their contact geometry
@@ -11,8 +11,8 @@ The original executed 490 GraspIt!-planned grasps on the real PR2 and mapped Gra
   ``models/pr2/pr2_right_arm.sdf``; six PD-controlled joints (three prismatic, three revolute about the
   grasp frame) replace the arm. The hand starts at the pregrasp (10 cm back along -x_G), approaches,
   closes with the grip-force limit, lifts 12 cm, moves 25 cm to the side and holds, like
-  :class:`drake_grasp.executive.GraspExecutive` (faster, at a 2 ms step: :data:`CALIBRATION_GRIPPER`); the outcome is judged like
-  :mod:`drake_grasp.execution` (object's lowest point >= 5 cm above the table and both fingers on it).
+  :class:`drake_grasp.execution.executive.GraspExecutive` (faster, at a 2 ms step: :data:`CALIBRATION_GRIPPER`); the outcome is judged like
+  :mod:`drake_grasp.execution.run` (object's lowest point >= 5 cm above the table and both fingers on it).
   Execution is exact (no pose error): the execution errors are Eq. 4's business;
 * results are appended one JSON line per grasp to a work file, so an interrupted run resumes;
 * the quality axis is binned, the success fraction per bin gets a 95% bootstrap interval, and the logistic
@@ -40,89 +40,10 @@ from pathlib import Path
 import numpy as np
 
 from drake_grasp import paths
-from drake_grasp import robot as pr2_model
+from drake_grasp.curves import GraspCalibration, grasp_calibration_path as calibration_path
+from drake_grasp.execution import robot as pr2_model
 
 CALIBRATION_VERSION = 1
-
-
-# ---------------------------------------------------------------------------------------------------
-# The curve
-
-
-@dc.dataclass(frozen=True)
-class GraspCalibration:
-    """Quality -> probability of success, ``P(q) = a / (1 + exp(-(q - m) / s))`` for q > 0, 0 at q <= 0.
-
-    Attributes
-    ----------
-    a, m, s : the logistic's ceiling, midpoint and scale (quality units; m may be negative).
-    source : where the parameters come from (a file path, or "provisional").
-    """
-
-    a: float
-    m: float
-    s: float
-    source: str = ""
-
-    def probability(self, quality) -> np.ndarray:
-        """P(success) for qualities (any shape), in [0, a]."""
-        q = np.asarray(quality, dtype=np.float64)
-        p = self.a / (1.0 + np.exp(-(q - self.m) / self.s))
-        return np.where(q > 0, p, 0.0)
-
-    __call__ = probability
-
-    def digest(self) -> str:
-        """Hash of the parameters (enters the database's confidence hash)."""
-        text = json.dumps({"kind": "logistic", "a": round(self.a, 9), "m": round(self.m, 9), "s": round(self.s, 9)},
-                          sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-#: Hand-chosen placeholder until the physics calibration exists (see the module notes).
-PROVISIONAL = GraspCalibration(0.95, 0.03, 0.01, "provisional")
-
-
-def calibration_path() -> Path:
-    """``models/calibration/grasps.json`` of the model database."""
-    try:
-        root = paths.models_dir()
-    except FileNotFoundError:
-        root = Path(paths.__file__).resolve().parent.parent / "models"
-    return root / "calibration" / "grasps.json"
-
-
-@functools.lru_cache(maxsize=8)
-def _load_cached(path: str, stamp: int) -> GraspCalibration:
-    data = json.loads(Path(path).read_text())
-    p = data["parameters"]
-    return GraspCalibration(float(p["a"]), float(p["m"]), float(p["s"]), str(path))
-
-
-def load_grasp_calibration(path: Path | None = None) -> GraspCalibration:
-    """The committed calibration (``models/calibration/grasps.json``), else :data:`PROVISIONAL`."""
-    path = Path(path) if path is not None else calibration_path()
-    try:
-        stamp = path.stat().st_mtime_ns
-    except FileNotFoundError:
-        return PROVISIONAL
-    try:
-        return _load_cached(str(path), stamp)
-    except (OSError, ValueError, KeyError, TypeError):
-        return PROVISIONAL
-
-
-def success_probability(quality, calibration: GraspCalibration | None = None) -> np.ndarray:
-    """P(success) of nominal qualities with the committed (or provisional) calibration."""
-    return (calibration or load_grasp_calibration()).probability(quality)
-
-
-def robust_probability(quality_perturbed, calibration: GraspCalibration | None = None) -> np.ndarray:
-    """Eq. 4: ``sum_p P(q_p) w_p`` over the (N, 7) qualities of grasps and their perturbations."""
-    from drake_grasp.core.perturbation import PERTURBATION_WEIGHTS
-
-    q = np.asarray(quality_perturbed, dtype=np.float64).reshape(-1, 7)
-    return success_probability(q, calibration) @ PERTURBATION_WEIGHTS
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -226,7 +147,7 @@ def floating_gripper_sdf(params: FloatingGripperParams = FloatingGripperParams()
 
 def _smooth(t, t0, t1, a, b):
     """Quintic blend from a to b over [t0, t1] (value and derivative), a, b (n,)."""
-    from drake_grasp.control import smoothstep
+    from drake_grasp.execution.control import smoothstep
 
     s, ds = smoothstep(np.clip((t - t0) / (t1 - t0), 0.0, 1.0))
     return a + s * (b - a), ds / (t1 - t0) * (b - a)
@@ -257,9 +178,9 @@ def simulate_grasp(model, X_OG, width: float, *, x: float = 0.65, y: float = 0.0
     from pydrake.systems.primitives import TrajectorySource
     from pydrake.trajectories import PiecewisePolynomial
 
-    from drake_grasp.object_models import get_model
+    from drake_grasp.objects.models import get_model
     from drake_grasp.scenario import load_scenario
-    from drake_grasp.scene import add_table
+    from drake_grasp.perception.scene import add_table
 
     if isinstance(model, str):
         model = get_model(model)
@@ -402,9 +323,9 @@ def calibration_grasps(models: list[str] | None = None, n_grasps: int = 440, n_b
         ``id`` ("model:index"), ``model``, ``index`` (row in the model's database file), ``quality``,
         ``robust_quality``, ``width``, ``X_OG`` (16 floats, row-major).
     """
-    from drake_grasp.grasp_database import load_model_grasps
-    from drake_grasp.grasp_quality import GraspQualityEvaluator, TABLE
-    from drake_grasp.object_models import get_model, train_set
+    from drake_grasp.planning.grasp_database import load_model_grasps
+    from drake_grasp.planning.grasp_quality import GraspQualityEvaluator, TABLE
+    from drake_grasp.objects.models import get_model, train_set
 
     rng = np.random.default_rng(seed)
     names = sorted(models) if models is not None else train_set()
@@ -568,7 +489,7 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
 
     Parameters
     ----------
-    models : default :func:`~drake_grasp.object_models.train_set` (never the test set).
+    models : default :func:`~drake_grasp.objects.models.train_set` (never the test set).
     n_grasps : executions (the paper: 490).
     workers : parallel simulations (a dask LocalCluster when > 1); ``scheduler`` uses an existing cluster.
     work_file : JSON lines of finished executions; an interrupted run resumes from it. Default under the
@@ -583,7 +504,7 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
     """
     from tqdm import tqdm
 
-    from drake_grasp.grasp_quality import QualityParams
+    from drake_grasp.planning.grasp_quality import QualityParams
 
     items = calibration_grasps(models, n_grasps, n_bins, seed=seed)
     # Keyed by the grasps themselves (not only their ids: a rebuilt database reuses "model:index"), the

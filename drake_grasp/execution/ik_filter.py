@@ -55,7 +55,7 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.solvers import SnoptSolver
 from pydrake.systems.framework import Context, DiagramBuilder, LeafSystem
 
-from drake_grasp import robot as pr2_model
+from drake_grasp.execution import robot as pr2_model
 from drake_grasp.scenario import Scenario
 
 REASON_TOO_WIDE = "wider than the gripper opening"
@@ -256,7 +256,7 @@ class PlanningScene:
         object_points_W: np.ndarray | None = None,
         params: IkParams = IkParams(),
     ):
-        from drake_grasp.scene import add_table  # scene pulls in the camera stack; import lazily
+        from drake_grasp.perception.scene import add_table  # scene pulls in the camera stack; import lazily
 
         self.scenario = scenario
         self.params = params

@@ -1,7 +1,7 @@
 """GraspExecutive: pick the first feasible grasp of a ranked set and execute it on the PR2.
 
 At ``start_time`` the executive reads the ranked grasps and the arm's configuration, runs the IK
-feasibility filter (:func:`drake_grasp.ik_filter.first_feasible`: decreasing confidence, infeasible
+feasibility filter (:func:`drake_grasp.execution.ik_filter.first_feasible`: decreasing confidence, infeasible
 grasps skipped) and turns the first feasible plan into one open-loop schedule:
 
 ==========  ===========================================================================
@@ -15,7 +15,7 @@ hold        1 s
 ==========  ===========================================================================
 
 It then streams the PR2's desired state (PD set points) from that schedule. The outcome (held,
-dropped, missed) is judged from the physics by :mod:`drake_grasp.execution`, not here: the executive
+dropped, missed) is judged from the physics by :mod:`drake_grasp.execution.run`, not here: the executive
 knows only what the robot knows.
 """
 
@@ -27,9 +27,9 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
-from drake_grasp import robot as pr2_model
-from drake_grasp.control import TrajectoryBuilder, desired_state_gain, gripper_trajectory
-from drake_grasp.ik_filter import FilterResult, GraspPlan, PlanningScene, first_feasible, grasp_arrays
+from drake_grasp.execution import robot as pr2_model
+from drake_grasp.execution.control import TrajectoryBuilder, desired_state_gain, gripper_trajectory
+from drake_grasp.execution.ik_filter import FilterResult, GraspPlan, PlanningScene, first_feasible, grasp_arrays
 
 PHASES = ("transit", "approach", "close", "settle", "lift", "side", "hold")
 

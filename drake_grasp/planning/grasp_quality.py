@@ -24,7 +24,7 @@ convex hulls (one small 6-D hull per surviving grasp) is vectorised over the gra
 :meth:`GraspQualityEvaluator.robust` is the perturbation-robust quality of Eq. 4: the weighted mean over
 the grasp and its six +-1 cm shifts along its own axes (:func:`drake_grasp.core.perturb`).
 
-The raw quality is not a probability; :mod:`drake_grasp.grasp_calibration` maps it to one (Fig. 5).
+The raw quality is not a probability; :mod:`drake_grasp.calibration.grasps` maps it to one (Fig. 5).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import ConvexHull, QhullError
 
-from drake_grasp import robot
+from drake_grasp.execution import robot
 from drake_grasp.core import perturb
 
 #: Fingertip pad in G (DESIGN.md 6: about 0.036 along x by 0.022 along z, centred on G).
@@ -54,9 +54,9 @@ PROXIMAL_RECESS = 0.002
 PAD_FRICTION = 1.0
 LINK_FRICTION = 0.5
 #: Extra opening during the approach, as the IK filter and the executive use it
-#: (:attr:`drake_grasp.ik_filter.IkParams.opening_margin`).
+#: (:attr:`drake_grasp.execution.ik_filter.IkParams.opening_margin`).
 APPROACH_MARGIN = 0.01
-#: Pregrasp distance back along -x_G (:attr:`drake_grasp.ik_filter.IkParams.pregrasp_distance`).
+#: Pregrasp distance back along -x_G (:attr:`drake_grasp.execution.ik_filter.IkParams.pregrasp_distance`).
 PREGRASP_DISTANCE = 0.10
 
 #: Reason codes of :meth:`GraspQualityEvaluator.evaluate` (``details["reason"]``).
@@ -243,7 +243,7 @@ class GraspQualityEvaluator:
 
     @classmethod
     def from_model(cls, model, *, params: QualityParams = QualityParams(), seed: int = 0) -> "GraspQualityEvaluator":
-        """Evaluator for a database :class:`~drake_grasp.object_models.ObjectModel` (its mesh, centre of
+        """Evaluator for a database :class:`~drake_grasp.objects.models.ObjectModel` (its mesh, centre of
         mass and dynamic friction from its meta.json)."""
         meta = model.meta()
         friction = float(meta.get("friction", {}).get("mu_dynamic", 0.5))

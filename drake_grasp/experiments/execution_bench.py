@@ -1,7 +1,7 @@
 """Physics check of the robot: each test object at one pose, grasped with its simple grasp.
 
 ``drake-grasp bench execute [--objects ...] [--json FILE]`` executes, for every test object, the
-ranked grasps of :func:`drake_grasp.simple_grasps.simple_grasps` (the first IK-feasible one runs)
+ranked grasps of :func:`drake_grasp.planning.simple_grasps.simple_grasps` (the first IK-feasible one runs)
 with the PR2 in hydroelastic physics and
 reports how many are lifted and moved, why the others failed, and the real-time factor.
 """
@@ -10,9 +10,9 @@ import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw
 from tqdm import tqdm
 
-from drake_grasp.object_models import get_model
+from drake_grasp.objects.models import get_model
 from drake_grasp.scenario import ObjectPlacement, load_scenario
-from drake_grasp.simple_grasps import simple_grasps
+from drake_grasp.planning.simple_grasps import simple_grasps
 
 #: One fixed pose per object: in front of the right arm, with a little yaw.
 DEFAULT_POSE = (0.64, -0.05, 0.4)
@@ -20,7 +20,7 @@ DEFAULT_POSE = (0.64, -0.05, 0.4)
 
 def run_execution_benchmark(names: list[str], pose=DEFAULT_POSE, seed: int = 0,
                             progress: bool = True) -> dict:
-    from drake_grasp.execution import execute_grasps
+    from drake_grasp.execution.run import execute_grasps
 
     rows = []
     for name in tqdm(names, desc="executions", disable=not progress):

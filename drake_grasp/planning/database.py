@@ -2,7 +2,7 @@
 
 For a detection (a database model at a fitted pose X_WO):
 
-* **proposals** -- the model's precomputed grasps (:mod:`drake_grasp.grasp_database`) moved to the world,
+* **proposals** -- the model's precomputed grasps (:mod:`drake_grasp.planning.grasp_database`) moved to the world,
   ``X_WG = X_WO X_OG``, each with its stored confidence C(s|g, r) (source = the model name);
 * **evaluation of any grasp** on the model, two ways:
 
@@ -10,8 +10,8 @@ For a detection (a database model at a fitted pose X_WO):
     over the model's stored grasps, whose confidences already include the perturbations of Eq. 4 (so the
     regression is not wrapped in ``robust`` again); rotationally symmetric models use the regressor's
     symmetry handling; the regressor is built once per model and cached;
-  - :func:`evaluate_explicit` -- the explicit metric (:mod:`drake_grasp.grasp_quality`) on the model's mesh
-    at X_WO, with perturbations (Eq. 4) and the calibration (:mod:`drake_grasp.grasp_calibration`):
+  - :func:`evaluate_explicit` -- the explicit metric (:mod:`drake_grasp.planning.grasp_quality`) on the model's mesh
+    at X_WO, with perturbations (Eq. 4) and the calibration (:mod:`drake_grasp.calibration.grasps`):
     ``sum_p w_p P(q(g_p))``. Ground truth (Sec. V-A: the true model at the true pose) and the reference
     for the regression-versus-explicit comparison.
 
@@ -29,7 +29,7 @@ of every test object with the PR2 arm. Command line (wired in :mod:`drake_grasp.
     drake-grasp bench database                       # regression versus explicit evaluation
         -> compare_regression_explicit(test_set())   # {pooled: {heldout, jittered}, ..._ms_per_grasp}
 
-Without ``--oracle`` the recognizer (:func:`drake_grasp.recognition.recognize_report`: render, segment,
+Without ``--oracle`` the recognizer (:func:`drake_grasp.recognition.recognizer.recognize_report`: render, segment,
 recognise) supplies the detections.
 """
 
@@ -47,9 +47,9 @@ from pydrake.systems.framework import LeafSystem
 
 from drake_grasp.core import GraspRegressor, GraspSet, merge_near_duplicates
 from drake_grasp.core.perturbation import PERTURBATION_WEIGHTS, perturb
-from drake_grasp.grasp_calibration import GraspCalibration, load_grasp_calibration
-from drake_grasp.grasp_database import load_model_grasps
-from drake_grasp.grasp_quality import GraspQualityEvaluator, QualityParams
+from drake_grasp.curves import GraspCalibration, load_grasp_calibration
+from drake_grasp.planning.grasp_database import load_model_grasps
+from drake_grasp.planning.grasp_quality import GraspQualityEvaluator, QualityParams
 from drake_grasp.reports import grasp_set_rows
 
 # ---------------------------------------------------------------------------------------------------
@@ -58,7 +58,7 @@ from drake_grasp.reports import grasp_set_rows
 
 @functools.lru_cache(maxsize=128)
 def _model(name: str):
-    from drake_grasp.object_models import get_model
+    from drake_grasp.objects.models import get_model
 
     return get_model(name)
 
@@ -170,7 +170,7 @@ class ModelEvaluator:
 
 def oracle_detection(model_name: str, X_WO):
     """A perfect detection: the true model at its true pose X_WO (4, 4), probability 1."""
-    from drake_grasp.recognition import Detection
+    from drake_grasp.recognition.recognizer import Detection
 
     X = _pose(X_WO)
     model = _model(model_name)
@@ -238,7 +238,7 @@ def plan_database(detections, *, top_detections: int = 1, max_grasps: int | None
 
 
 def _empty_result():
-    from drake_grasp.recognition import RecognitionResult
+    from drake_grasp.recognition.recognizer import RecognitionResult
 
     return RecognitionResult((), -1, "not connected")
 
@@ -255,8 +255,8 @@ class DatabaseGraspPlanner(LeafSystem):
         - grasps
         - representations
 
-    ``detections`` is a :class:`~drake_grasp.recognition.RecognitionResult` (or a sequence of
-    :class:`~drake_grasp.recognition.Detection`); ``grasps`` the pooled world-frame proposals of the best
+    ``detections`` is a :class:`~drake_grasp.recognition.recognizer.RecognitionResult` (or a sequence of
+    :class:`~drake_grasp.recognition.recognizer.Detection`); ``grasps`` the pooled world-frame proposals of the best
     ``top`` detections (:class:`~drake_grasp.core.GraspSet`, each grasp with its own model's confidence,
     source = the model name, best first); ``representations`` a tuple of
     :class:`DetectionRepresentation` (proposals, evaluator, detection probability) for the combiner.
@@ -306,13 +306,13 @@ def _scenario_object(scenario):
 def detect(scenario, *, oracle: bool = True, seed: int = 0, top: int = 10, exclude: Iterable[str] = ()) -> tuple[list, dict]:
     """Detections for a scenario's first object: the oracle (true model at the true pose) or the recognizer
     on the rendered, segmented head-camera cloud. Returns (detections, report)."""
-    from drake_grasp.recognition import Detection
+    from drake_grasp.recognition.recognizer import Detection
 
     if oracle:
         name, X_WO = _scenario_object(scenario)
         det = oracle_detection(name, X_WO)
         return [det], {"mode": "oracle", "detections": [det.to_dict()]}
-    from drake_grasp.recognition import recognize_report
+    from drake_grasp.recognition.recognizer import recognize_report
 
     report = recognize_report(scenario, seed=seed, top=top, exclude=exclude)
     dets = []
@@ -374,7 +374,7 @@ def run_database_pipeline(scenario, oracle: bool = True, seed: int = 0, *, max_g
     """Detect (oracle or recognizer), plan with the database planner and execute the ranked grasps with
     the PR2 arm in physics (``drake-grasp run --planner database [--oracle]``).
 
-    The ranked grasps go to :func:`drake_grasp.execution.execute_grasps`, which tries them in decreasing
+    The ranked grasps go to :func:`drake_grasp.execution.run.execute_grasps`, which tries them in decreasing
     confidence and executes the first with a feasible IK plan.
 
     Returns
@@ -384,7 +384,7 @@ def run_database_pipeline(scenario, oracle: bool = True, seed: int = 0, *, max_g
         ``execution`` (the execution report: ``success``, ``reason``, ``executed_index``, ``ik_failures``...),
         plus ``executed_grasp`` (the executed one's row, or None).
     """
-    from drake_grasp.execution import execute_grasps, nothing_to_try
+    from drake_grasp.execution.run import execute_grasps, nothing_to_try
 
     plan = plan_report(scenario, oracle=oracle, seed=seed, top_detections=top_detections, max_grasps=max_grasps,
                        show=max_grasps, evaluate=False)
@@ -416,7 +416,7 @@ def physics_check(names: Sequence[str] | None = None, pose=CHECK_POSE, seed: int
     """
     from tqdm import tqdm
 
-    from drake_grasp.object_models import test_set
+    from drake_grasp.objects.models import test_set
     from drake_grasp.scenario import ObjectPlacement, load_scenario
 
     names = list(names) if names is not None else test_set()
@@ -459,7 +459,7 @@ def compare_regression_explicit(names: Sequence[str], *, holdout: float = 0.2, j
     """
     from scipy.stats import spearmanr
 
-    from drake_grasp.offline_planner import _random_moves
+    from drake_grasp.planning.offline import _random_moves
 
     rng = np.random.default_rng(seed)
     per = {}

@@ -4,8 +4,8 @@
 station builder: each function adds its part to a ``DiagramBuilder`` and returns the systems it
 added, so other builders (the robot station, experiments) can reuse them piecewise.
 
-Camera chain: ``RgbdSensor`` (VTK renderer, headless) -> :class:`~drake_grasp.stereo_noise.StereoNoise`
--> ``DepthImageToPointCloud`` (world frame) -> :class:`~drake_grasp.segmentation.PointCloudSegmenter`.
+Camera chain: ``RgbdSensor`` (VTK renderer, headless) -> :class:`~drake_grasp.perception.stereo_noise.StereoNoise`
+-> ``DepthImageToPointCloud`` (world frame) -> :class:`~drake_grasp.perception.segmentation.PointCloudSegmenter`.
 """
 
 import dataclasses as dc
@@ -26,7 +26,6 @@ from pydrake.geometry import (
     ProximityProperties,
     RenderCameraCore,
     RenderEngineVtkParams,
-    Rgba,
     Role,
     SceneGraph,
 )
@@ -45,15 +44,15 @@ from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource
 from pydrake.systems.sensors import CameraInfo, PixelType, RgbdSensor
 
-from drake_grasp.object_models import ObjectModel, get_model
+from drake_grasp.objects.models import ObjectModel, get_model
 from drake_grasp.scenario import Scenario, camera_pose, validate_scenario
-from drake_grasp.segmentation import (
+from drake_grasp.perception.segmentation import (
     PointCloudSegmenter,
     SegmentationResult,
     SegmenterParams,
     point_cloud_to_numpy,
 )
-from drake_grasp.stereo_noise import StereoNoise
+from drake_grasp.perception.stereo_noise import StereoNoise
 
 RENDERER_NAME = "vtk"
 #: Height above the table at which objects are released; they settle during ``settle_time``.
@@ -140,7 +139,7 @@ def resolve_object(placement) -> ObjectModel:
     """The ObjectModel of a placement: a database model, or the user's mesh prepared on the fly."""
     if placement.model:
         return get_model(placement.model)
-    from drake_grasp.user_mesh import prepare_user_mesh  # only needed for user meshes
+    from drake_grasp.objects.user_mesh import prepare_user_mesh  # only needed for user meshes
 
     return prepare_user_mesh(placement.mesh)
 

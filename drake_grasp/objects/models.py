@@ -14,7 +14,7 @@ Each model lives in ``models/objects/<name>/`` as
 ``models/objects/manifest.json`` lists every model and the fixed 25-model test set (the rest is the
 training set). Regenerate everything, byte for byte, with::
 
-    python -m drake_grasp.object_models --regenerate [--out DIR]
+    python -m drake_grasp.objects.models --regenerate [--out DIR]
 """
 
 from __future__ import annotations
@@ -38,10 +38,10 @@ import trimesh
 from scipy.spatial import ConvexHull, QhullError
 
 from drake_grasp import paths
-from drake_grasp import shape_generators as sg
+from drake_grasp.objects import shapes as sg
 
 FORMAT_VERSION = 1
-GENERATOR = "drake_grasp.object_models"
+GENERATOR = "drake_grasp.objects.models"
 #: Name of the single link of every object model SDF.
 LINK_NAME = "body"
 #: Maximum opening of the PR2 gripper (m); an object is graspable across if some width fits.
@@ -119,7 +119,7 @@ class ModelSpec:
 
     name: str
     object_class: str
-    generator: str  # function name in drake_grasp.shape_generators
+    generator: str  # function name in drake_grasp.objects.shapes
     parameters: Mapping[str, Any]
     density: float | None = None  # None: the class default
     description: str = ""
@@ -468,7 +468,7 @@ def physical_properties(mesh: trimesh.Trimesh, density: float) -> dict[str, Any]
 
 
 # ---------------------------------------------------------------------------------------------------
-# Writing a model folder (shared with drake_grasp.user_mesh)
+# Writing a model folder (shared with drake_grasp.objects.user_mesh)
 
 
 def sdf_text(
@@ -803,7 +803,7 @@ def _read_json(path: Path, what: str) -> Any:
         text = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ModelDatabaseError(
-            f"{path}: {what} not found (regenerate with `python -m drake_grasp.object_models --regenerate`)"
+            f"{path}: {what} not found (regenerate with `python -m drake_grasp.objects.models --regenerate`)"
         ) from None
     except OSError as exc:
         raise ModelDatabaseError(f"{path}: cannot read {what}: {exc}") from None
@@ -922,7 +922,7 @@ def _summary(models: Sequence[ObjectModel]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m drake_grasp.object_models", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m drake_grasp.objects.models", description=__doc__.split("\n")[0])
     parser.add_argument("--regenerate", action="store_true", help="generate every model and the manifest")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: the repository's models/objects)")
     parser.add_argument("--only", nargs="+", metavar="NAME", help="with --regenerate: only these models (manifest untouched)")

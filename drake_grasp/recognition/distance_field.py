@@ -1,6 +1,6 @@
 """Truncated distance fields of the object models, cached on disk, packed for vectorised lookups.
 
-The recognizer (:mod:`drake_grasp.recognition`) scores a point cluster against a model by the mean
+The recognizer (:mod:`drake_grasp.recognition.recognizer`) scores a point cluster against a model by the mean
 truncated distance from the points to the model surface (DESIGN.md section 6, the original ROS
 tabletop object detector). Looking that distance up in a precomputed grid is what makes fitting ~90
 models per cluster cheap. Each field is

@@ -26,7 +26,7 @@ def run_scene_benchmark(names: list[str], poses_per_object: int = 3, seed: int =
     -------
     dict with per-scene ``rows`` and a ``summary`` (medians, counts).
     """
-    from drake_grasp.scene import build_scene, observe
+    from drake_grasp.perception.scene import build_scene, observe
 
     rng = np.random.default_rng(seed)
     rows = []

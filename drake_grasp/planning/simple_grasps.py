@@ -11,7 +11,7 @@ import dataclasses as dc
 import numpy as np
 import trimesh
 
-from drake_grasp.object_models import ObjectModel
+from drake_grasp.objects.models import ObjectModel
 
 #: Widest section the simple grasp attempts (the opening is 0.09 m; keep room to close).
 MAX_WIDTH = 0.082

@@ -136,7 +136,7 @@ def render_cluster(name: str, x: float, y: float, yaw: float, seed: int) -> dict
     ``n_clusters``, ``reason`` and ``render_s``.
     """
     from drake_grasp.scenario import ObjectPlacement, load_scenario
-    from drake_grasp.scene import build_scene, observe
+    from drake_grasp.perception.scene import build_scene, observe
 
     start = time.perf_counter()
     scenario = load_scenario()
@@ -185,7 +185,7 @@ def make_jobs(names: Sequence[str], clouds_per_object: int, seed: int = 0) -> li
     The same (names, clouds_per_object, seed) give the same jobs; a model's jobs do not depend on
     the other names (each has its own generator), so a run over more models extends a smaller one.
     """
-    from drake_grasp.bench_scene import random_poses
+    from drake_grasp.experiments.scene_bench import random_poses
 
     jobs = []
     for name in names:
@@ -212,7 +212,7 @@ def process_job(job: CloudJob, *, top: int = 10, params=None, cloud_dir: str | N
     With ``cloud_dir`` the cluster is saved there (``.npz``) so recognition can be redone without
     rendering (:func:`rerecognize_rows`).
     """
-    from drake_grasp.recognition import RecognizerParams, default_database
+    from drake_grasp.recognition.recognizer import RecognizerParams, default_database
 
     params = params if params is not None else RecognizerParams()
     database = default_database(params.field)
@@ -236,8 +236,9 @@ def process_job(job: CloudJob, *, top: int = 10, params=None, cloud_dir: str | N
 
 
 def _recognise_both(name, points, normal, offset, database, params, top, store_top) -> dict:
-    from drake_grasp.recognition import FALLBACK_CALIBRATION, recognize_cluster
-    from drake_grasp.segmentation import TablePlane
+    from drake_grasp.recognition.recognizer import recognize_cluster
+    from drake_grasp.curves import RECOGNITION_FALLBACK as FALLBACK_CALIBRATION
+    from drake_grasp.perception.segmentation import TablePlane
 
     table = TablePlane(np.asarray(normal, float), float(offset), np.zeros((0, 2)), 0)
     out = {}
@@ -256,7 +257,7 @@ def rerecognize_rows(rows: list[dict], cloud_dir: Path, *, top: int = 10, params
     """Redo recognition on saved clusters (after a recognizer change) without rendering again."""
     from tqdm import tqdm
 
-    from drake_grasp.recognition import RecognizerParams, default_database
+    from drake_grasp.recognition.recognizer import RecognizerParams, default_database
 
     params = params if params is not None else RecognizerParams()
     database = default_database(params.field)
@@ -387,7 +388,7 @@ def fit_logistic(scores: np.ndarray, correct: np.ndarray) -> dict:
     Nelder-Mead over unconstrained parameters (k = sigmoid(a), s0 in millimetres, w = 10 um + exp(b)
     mm) from a few starting midpoints: three parameters, no gradients or bounds to get wrong.
     """
-    from drake_grasp.recognition import RecognitionCalibration
+    from drake_grasp.curves import RecognitionCalibration
 
     s_mm = np.asarray(scores, float) * 1000.0
 
@@ -413,7 +414,7 @@ def fit_logistic(scores: np.ndarray, correct: np.ndarray) -> dict:
 
 def fit_two_gaussians(scores: np.ndarray, correct: np.ndarray) -> dict:
     """The original's model: normal fits of correct and incorrect scores, then the ML cap k."""
-    from drake_grasp.recognition import RecognitionCalibration
+    from drake_grasp.curves import RecognitionCalibration
 
     if min(correct.sum(), (~correct).sum()) < 3:
         raise ValueError("a two-Gaussian fit needs at least 3 correct and 3 incorrect results")
@@ -485,7 +486,7 @@ def pooled_outcomes(rows: Iterable[dict], include_novel: bool = True) -> dict:
 
 
 def _fit_and_score(s_fit, c_fit, s_hold, c_hold) -> dict:
-    from drake_grasp.recognition import RecognitionCalibration
+    from drake_grasp.curves import RecognitionCalibration
 
     candidates = {"logistic": fit_logistic(s_fit, c_fit)}
     try:
@@ -508,7 +509,7 @@ def _fit_and_score(s_fit, c_fit, s_hold, c_hold) -> dict:
 def cross_validated_log_loss(keys: np.ndarray, scores: np.ndarray, correct: np.ndarray, folds: int = 5,
                              seed: int = 0) -> dict[str, float]:
     """Mean held-out log loss of each analytic form over ``folds`` folds of clouds."""
-    from drake_grasp.recognition import RecognitionCalibration
+    from drake_grasp.curves import RecognitionCalibration
 
     unique = sorted(set(keys.tolist()))
     rng = np.random.default_rng([seed, 2])
@@ -562,7 +563,7 @@ def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float =
     alone), ``bins`` / ``bins_holdout`` (binned data), ``holdout`` / ``fit`` (counts, objects, ECE),
     ``database`` and ``novel`` summaries and the pooled ``sample``.
     """
-    from drake_grasp.recognition import RecognitionCalibration
+    from drake_grasp.curves import RecognitionCalibration
 
     sample = pooled_outcomes(rows, include_novel)
     if len(sample["score"]) < 10:
@@ -594,7 +595,7 @@ def analyse(rows: list[dict], *, n_bins: int = N_BINS, holdout_fraction: float =
     hold_db = ~in_fit & db
 
     if classes is None:
-        from drake_grasp.object_models import load_database
+        from drake_grasp.objects.models import load_database
 
         classes = {n: m.object_class for n, m in load_database().items()}
     s_nov, _, used_nov = outcomes(rows, "novel")
@@ -642,7 +643,7 @@ def plot_calibration(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from drake_grasp.recognition import FALLBACK_CALIBRATION, RecognitionCalibration
+    from drake_grasp.curves import RECOGNITION_FALLBACK as FALLBACK_CALIBRATION, RecognitionCalibration
 
     bins = result["bins"]
     mm = 1000.0
@@ -745,7 +746,7 @@ def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
                "fitted, i.e. database and novel objects equally likely, as in the paper's experiments. "
                if result["include_novel"] else
                "Fitted on the database condition only; novel-condition results are recorded but not fitted. ")
-            + "See drake_grasp/recognition_calibration.py for why."
+            + "See drake_grasp/calibration/recognition.py for why."
         ),
         "include_novel": result["include_novel"],
         "kind": result["kind"],
@@ -817,8 +818,9 @@ def run_recognition_calibration(
     dict: ``json`` and ``png`` paths and a ``summary`` (counts, chosen model, parameters, held-out
     ECE, novel-condition summary, median recognition CPU time).
     """
-    from drake_grasp import object_models
-    from drake_grasp.recognition import RecognizerParams, calibration_path, default_database
+    from drake_grasp.objects import models as object_models
+    from drake_grasp.recognition.recognizer import RecognizerParams, default_database
+    from drake_grasp.curves import recognition_calibration_path as calibration_path
 
     names = sorted(names) if names is not None else object_models.train_set()
     test = set(object_models.test_set())
@@ -849,7 +851,7 @@ def run_recognition_calibration(
     out.mkdir(parents=True, exist_ok=True)
     cpu = [r["database_cpu_s"] for r in rows if "database_cpu_s" in r]
     made = {
-        "function": "drake_grasp.recognition_calibration.run_recognition_calibration",
+        "function": "drake_grasp.calibration.recognition.run_recognition_calibration",
         "command": "drake-grasp calibrate recognition",
         "arguments": {"clouds_per_object": clouds_per_object, "seed": seed, "n_bins": n_bins,
                       "holdout_fraction": holdout_fraction, "include_novel": include_novel, "objects": names},
@@ -857,7 +859,7 @@ def run_recognition_calibration(
         "clouds_without_cluster": sum(1 for r in rows if not r.get("n_points")),
         "recognizer_parameters": dc.asdict(params),
         "scene_key": scene, "recognizer_key": recognizer,
-        "scene": "drake_grasp.scene default scenario (PR2 head stereo camera, stereo noise, segmenter)",
+        "scene": "drake_grasp.perception.scene default scenario (PR2 head stereo camera, stereo noise, segmenter)",
         "git_commit": _git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "platform": platform.platform(),
@@ -896,8 +898,16 @@ def scene_key() -> str:
     """
     from pydrake.common.yaml import yaml_dump_typed
 
-    from drake_grasp import object_models, scenario, scene, segmentation, stereo_noise
-    from drake_grasp.segmentation import SegmenterParams
+    from drake_grasp import scenario
+
+    from drake_grasp.objects import models as object_models
+
+    from drake_grasp.perception import scene
+
+    from drake_grasp.perception import segmentation
+
+    from drake_grasp.perception import stereo_noise
+    from drake_grasp.perception.segmentation import SegmenterParams
 
     h = hashlib.sha256()
     h.update(yaml_dump_typed(scenario.load_scenario()).encode())
@@ -930,8 +940,9 @@ def _time_recognition(rows, cloud_dir: Path, database, params, progress: bool) -
     """CPU and wall time of recognize_cluster (database condition) on the saved clusters of ``rows``."""
     from tqdm import tqdm
 
-    from drake_grasp.recognition import FALLBACK_CALIBRATION, recognize_cluster
-    from drake_grasp.segmentation import TablePlane
+    from drake_grasp.recognition.recognizer import recognize_cluster
+    from drake_grasp.curves import RECOGNITION_FALLBACK as FALLBACK_CALIBRATION
+    from drake_grasp.perception.segmentation import TablePlane
 
     cpu, wall = [], []
     for row in tqdm(rows, desc="timing", disable=not progress):
@@ -980,10 +991,9 @@ def evaluate_recognition(
     """
     import tracemalloc
 
-    from drake_grasp import object_models
-    from drake_grasp.recognition import (
-        RecognizerParams, load_calibration, load_recognition_database,
-    )
+    from drake_grasp.objects import models as object_models
+    from drake_grasp.recognition.recognizer import RecognizerParams, load_recognition_database
+    from drake_grasp.curves import load_recognition_calibration as load_calibration
 
     names = sorted(names) if names is not None else object_models.test_set()
     tracemalloc.start()
@@ -1058,7 +1068,7 @@ def evaluate_recognition(
         "failures": failures,
     }
     report = {"summary": _jsonable(summary), "rows": rows,
-              "made_by": {"function": "drake_grasp.recognition_calibration.evaluate_recognition",
+              "made_by": {"function": "drake_grasp.calibration.recognition.evaluate_recognition",
                           "poses_per_object": poses_per_object, "seed": seed, "git_commit": _git_commit()}}
     if json_path is not None:
         Path(json_path).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
@@ -1070,10 +1080,10 @@ def evaluate_recognition(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m drake_grasp.recognition_calibration {calibrate,evaluate} [options]``."""
+    """``python -m drake_grasp.calibration.recognition {calibrate,evaluate} [options]``."""
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m drake_grasp.recognition_calibration",
+    parser = argparse.ArgumentParser(prog="python -m drake_grasp.calibration.recognition",
                                      description="Recognition score calibration (Fig. 3) and evaluation.")
     sub = parser.add_subparsers(dest="command", required=True)
     cal = sub.add_parser("calibrate", help="render the training models, fit and write models/calibration/recognition.*")

@@ -1,0 +1,1 @@
+"""Experiments: benchmarks and the paper's evaluations, run through the station."""

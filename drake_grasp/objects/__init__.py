@@ -1,0 +1,1 @@
+"""Objects: the household model database, its shape generators and users' own meshes."""

@@ -1,0 +1,1 @@
+"""Perception: the head camera, its stereo noise, and the point-cloud segmenter."""

@@ -1,0 +1,1 @@
+"""Recognition: distance fields of the model database and the object recognizer."""
