@@ -2,8 +2,9 @@
 
 A grasp is the pose X_AG of the grasp frame G (origin midway between the fingertip pads, +x the
 approach direction, +y the closing direction) in some frame A, plus the opening width. Each grasp
-also carries a confidence and the name of the representation that proposed it. "No grasp" is an
-empty set, never ``None``.
+also carries a confidence, the name of the representation that proposed it and the index of the
+perceived object it is for (-1 when unknown; in a scene with several objects, the segmented cluster).
+"No grasp" is an empty set, never ``None``.
 
 The columns are read-only numpy arrays, validated once at construction, so code that receives a
 ``GraspSet`` can trust the shapes and the rigidity of the poses.
@@ -31,6 +32,18 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _as_object_ids(object_id, n: int) -> np.ndarray:
+    """(n,) int64 object indices from a scalar or an (n,) array of integers (>= -1)."""
+    ids = np.asarray(object_id)
+    if ids.ndim == 0:
+        ids = np.full(n, ids)
+    if ids.shape != (n,):
+        raise ValueError(f"object_id must be an int or have shape ({n},), got shape {ids.shape}")
+    if n and (ids.dtype.kind not in "iu" or ids.min() < -1):
+        raise ValueError("object_id must hold integers >= -1 (-1: unknown object)")
+    return np.array(ids, dtype=np.int64, copy=True)
+
+
 class GraspSet:
     """Grasps as columns over arrays.
 
@@ -44,6 +57,8 @@ class GraspSet:
         Confidence of success (nominally in [0, 1]; only finiteness is enforced).
     source : array_like of str, shape (N,) or str, default ""
         Name of the representation that proposed each grasp.
+    object_id : array_like of int, shape (N,) or int, default -1
+        Index of the perceived object each grasp is for (-1: unknown).
 
     Raises
     ------
@@ -58,9 +73,9 @@ class GraspSet:
     editing, e.g. with :meth:`with_confidence`.
     """
 
-    __slots__ = ("_X", "_width", "_confidence", "_source")
+    __slots__ = ("_X", "_width", "_confidence", "_source", "_object_id")
 
-    def __init__(self, X, width, confidence=0.0, source=""):
+    def __init__(self, X, width, confidence=0.0, source="", object_id=-1):
         X = np.array(as_poses(X, "X"), dtype=np.float64, copy=True)
         n = X.shape[0]
         width = np.array(as_vector(width, n, "width"), copy=True)
@@ -74,20 +89,24 @@ class GraspSet:
             raise ValueError(f"source must be a str or have shape ({n},), got shape {src.shape}")
         # Always a fixed-width unicode array: saves to .npz without pickle, compares fast.
         src = src.astype(str) if n else np.zeros(0, dtype="<U1")
-        self._set(X, width, confidence, src)
+        self._set(X, width, confidence, src, _as_object_ids(object_id, n))
 
-    def _set(self, X, width, confidence, source):
+    def _set(self, X, width, confidence, source, object_id):
         self._X = _readonly(X)
         self._width = _readonly(width)
         self._confidence = _readonly(confidence)
         self._source = _readonly(source)
+        self._object_id = _readonly(object_id)
 
     @classmethod
-    def _trusted(cls, X, width, confidence, source) -> "GraspSet":
+    def _trusted(cls, X, width, confidence, source, object_id=None) -> "GraspSet":
         """Build from columns already known to be valid (derived sets skip re-validation)."""
         obj = cls.__new__(cls)
+        if object_id is None:
+            object_id = np.full(len(X), -1, dtype=np.int64)
         obj._set(np.ascontiguousarray(X), np.ascontiguousarray(width),
-                 np.ascontiguousarray(confidence), np.ascontiguousarray(source))
+                 np.ascontiguousarray(confidence), np.ascontiguousarray(source),
+                 np.ascontiguousarray(object_id, dtype=np.int64))
         return obj
 
     # -- constructors ------------------------------------------------------------------------
@@ -143,6 +162,7 @@ class GraspSet:
             np.concatenate([s._width for s in sets]),
             np.concatenate([s._confidence for s in sets]),
             np.concatenate([s._source for s in sets]).astype(str),
+            np.concatenate([s._object_id for s in sets]),
         )
 
     @classmethod
@@ -166,6 +186,8 @@ class GraspSet:
                 if missing:
                     raise ValueError(f"{path}: not a GraspSet file, missing {missing}")
                 cols = {k: z[k] for k in _FILE_KEYS}
+                # Files written before the object_id column existed hold grasps of one object.
+                cols["object_id"] = z["object_id"] if "object_id" in z.files else -1
         except ValueError as exc:  # includes pickled object arrays refused by allow_pickle
             if str(exc).startswith(path):
                 raise
@@ -176,7 +198,8 @@ class GraspSet:
         if cols["source"].dtype.kind not in "US":
             raise ValueError(f"{path}: source column must hold strings, got {cols['source'].dtype}")
         try:
-            return cls(cols["X"], cols["width"], cols["confidence"], cols["source"].astype(str))
+            return cls(cols["X"], cols["width"], cols["confidence"], cols["source"].astype(str),
+                       cols["object_id"])
         except ValueError as exc:
             raise ValueError(f"{path}: invalid GraspSet data: {exc}") from None
 
@@ -185,7 +208,7 @@ class GraspSet:
         """Write the set to ``path`` as an uncompressed ``.npz`` (exactly that file name)."""
         with open(os.fspath(path), "wb") as f:  # a file object stops numpy appending ".npz"
             np.savez(f, X=self._X, width=self._width, confidence=self._confidence,
-                     source=self._source, format_version=np.int64(_FILE_FORMAT))
+                     source=self._source, object_id=self._object_id, format_version=np.int64(_FILE_FORMAT))
 
     # -- columns -----------------------------------------------------------------------------
     @property
@@ -207,6 +230,11 @@ class GraspSet:
     def source(self) -> np.ndarray:
         """Proposing representation of each grasp, unicode array of shape (N,), read-only."""
         return self._source
+
+    @property
+    def object_id(self) -> np.ndarray:
+        """Index of the perceived object of each grasp (-1: unknown), int64 array of shape (N,), read-only."""
+        return self._object_id
 
     @property
     def positions(self) -> np.ndarray:
@@ -248,7 +276,7 @@ class GraspSet:
                 raise IndexError(f"GraspSet indices must be int, slice, int or bool array, "
                                  f"got dtype {key.dtype}")
         return GraspSet._trusted(self._X[key], self._width[key], self._confidence[key],
-                                 self._source[key])
+                                 self._source[key], self._object_id[key])
 
     def sorted(self) -> "GraspSet":
         """Return the grasps by decreasing confidence; ties keep their current order (stable)."""
@@ -270,12 +298,17 @@ class GraspSet:
         if T.shape[0] != 1:
             raise ValueError(f"X_AB must be a single (4, 4) pose, got {T.shape[0]} poses")
         return GraspSet._trusted(T[0] @ self._X, self._width.copy(), self._confidence.copy(),
-                                 self._source.copy())
+                                 self._source.copy(), self._object_id.copy())
 
     def with_confidence(self, confidence) -> "GraspSet":
         """Return a copy whose confidence column is replaced (shape (N,) or scalar)."""
         c = np.array(as_vector(confidence, len(self), "confidence"), copy=True)
-        return GraspSet._trusted(self._X, self._width, c, self._source)
+        return GraspSet._trusted(self._X, self._width, c, self._source, self._object_id)
+
+    def with_object_id(self, object_id) -> "GraspSet":
+        """Return a copy whose object_id column is replaced (shape (N,) or scalar int)."""
+        return GraspSet._trusted(self._X, self._width, self._confidence, self._source,
+                                 _as_object_ids(object_id, len(self)))
 
     def __repr__(self) -> str:
         n = len(self)
