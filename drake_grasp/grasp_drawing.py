@@ -19,12 +19,12 @@ def confidence_colour(confidence, cmap: str = "viridis") -> np.ndarray:
     return colormaps[cmap](np.clip(np.asarray(confidence, float), 0.0, 1.0))
 
 
-def gripper_sketch(opening: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
+def gripper_sketch(opening: float, thickness: float = DRAW_THICKNESS) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Thin boxes (name, centre (3,), size (3,)) in G sketching the gripper at ``opening``: a palm plate
     at the palm's front face, two fingers and a short wrist stub along -x."""
     (palm_x0, palm_x1), _, _ = pr2.PALM_BOX_G
     fx0, fx1 = pr2.FINGER_X_G
-    t = DRAW_THICKNESS
+    t = thickness
     half = opening / 2 + t / 2
     span = opening + 2 * t
     return [
@@ -36,7 +36,7 @@ def gripper_sketch(opening: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
 
 
 def draw_grasps(meshcat: Meshcat, grasps, prefix: str = "grasps", max_grasps: int = 50,
-                cmap: str = "viridis") -> None:
+                cmap: str = "viridis", thickness: float = DRAW_THICKNESS) -> None:
     """Draw grasps as small grippers coloured by confidence (``cmap``; yellow = high for viridis).
 
     Parameters
@@ -46,6 +46,7 @@ def draw_grasps(meshcat: Meshcat, grasps, prefix: str = "grasps", max_grasps: in
         gripper's range).
     prefix : Meshcat path; everything under it is replaced.
     max_grasps : draw at most the first this many (the best, for a sorted set).
+    thickness : of the drawn plates (m).
     """
     meshcat.Delete(prefix)
     n = min(len(grasps), max_grasps)
@@ -54,7 +55,7 @@ def draw_grasps(meshcat: Meshcat, grasps, prefix: str = "grasps", max_grasps: in
         X_WG = RigidTransform(np.asarray(grasps.X[i]))
         opening = float(np.clip(grasps.width[i] + 0.01, pr2.DEFAULT_OPEN, pr2.MAX_OPENING))
         rgba = Rgba(*colours[i][:3], 0.9)
-        for name, centre, size in gripper_sketch(opening):
+        for name, centre, size in gripper_sketch(opening, thickness):
             path = f"{prefix}/{i:03d}/{name}"
             meshcat.SetObject(path, Box(*size), rgba)
             meshcat.SetTransform(path, X_WG @ RigidTransform(centre))

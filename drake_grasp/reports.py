@@ -1,5 +1,6 @@
 """JSON-ready summaries of results (what the command line writes with ``--json``)."""
 
+import dataclasses as dc
 import json
 from pathlib import Path
 
@@ -60,3 +61,93 @@ def write_json(data: dict, path: str | Path | None) -> str:
         tmp.write_text(text + "\n")
         tmp.replace(path)  # never leave a half-written file behind
     return text
+
+
+# ---------------------------------------------------------------------------------------------------
+# Station reports: one shape for every planner
+
+
+def detection_rows(result, top: int = 3) -> list[dict]:
+    """JSON rows (model, probability, score_mm) of the best ``top`` detections of one object."""
+    if result is None:
+        return []
+    return [{"model": d.model, "probability": round(float(d.probability), 4), "score_mm": round(1000 * float(d.score), 3)}
+            for d in tuple(getattr(result, "detections", ()))[:top]]
+
+
+@dc.dataclass
+class PlanReport:
+    """What a planner proposed at one look, for every perceived object.
+
+    ``objects`` rows: index, n_points, extents, the top detections, n_grasps and the reason it has none.
+    """
+
+    planner: str
+    condition: str
+    n_grasps: int
+    grasps: list
+    objects: list
+    reason: str = ""
+    segmentation: dict = dc.field(default_factory=dict)
+    timings: dict = dc.field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return dc.asdict(self)
+
+
+@dc.dataclass
+class AttemptReport:
+    """One attempt of the executive, judged.
+
+    ``object`` is the true object judged (ground truth), ``perceived_object`` the cluster the robot
+    planned for.
+    """
+
+    index: int
+    object: str
+    perceived_object: int
+    success: bool
+    reason: str
+    cleared: bool | None
+    detections: list
+    grasp: dict
+    tried: int
+    ik_failures: list
+    lift_height: float
+    max_lift_height: float
+    held: bool
+    collision: bool
+    final_opening: float
+    look_time: float
+    timings: dict
+
+    def to_dict(self) -> dict:
+        return dc.asdict(self)
+
+
+@dc.dataclass
+class RunReport:
+    """A whole station run: ``success`` and ``reason`` first, then every attempt, what was left, the plan.
+
+    ``success``: every object was lifted (and, clearing a table, ended up off it). ``objects``: each true
+    object's name, its pose after settling and at the end, and whether it is still on the table. ``left``:
+    the objects still on the table at the end, each with the robot's reason. ``stopped``: why the executive
+    stopped ("table clear", "no feasible grasp", "attempt limit", "done").
+    """
+
+    success: bool
+    reason: str
+    planner: str
+    condition: str
+    objects: list
+    n_lifted: int
+    n_cleared: int
+    attempts: list
+    left: list
+    plan: dict
+    stopped: str
+    timings: dict
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return dc.asdict(self)

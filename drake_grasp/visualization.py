@@ -1,9 +1,11 @@
 """Drawing clouds, clusters and tables: Meshcat for interactive views, matplotlib for files."""
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.geometry import Meshcat, Rgba
 from pydrake.math import RigidTransform
 from pydrake.perception import BaseField, Fields, PointCloud
+from pydrake.systems.framework import LeafSystem
 
 from drake_grasp.perception.segmentation import SegmentationResult
 
@@ -83,3 +85,63 @@ def plot_segmentation(points: np.ndarray, result: SegmentationResult, path, titl
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+class LookDrawer(LeafSystem):
+    """Draws in Meshcat what the robot perceived and planned at each look of the executive.
+
+    .. pydrake_system::
+
+        name: LookDrawer
+        input_ports:
+        - status
+
+    ``status``: the :class:`~drake_grasp.execution.executive.GraspExecutive`'s. Each new look is drawn under
+    ``looks/<k>``: the segmented clusters (one colour each), the trusted detected models as translucent
+    ghosts at their fitted poses, and the best ranked grasps coloured by confidence (viridis: yellow is
+    high) with the chosen one drawn thick. In a recording only the latest look is visible at each time.
+    """
+
+    def __init__(self, meshcat: Meshcat, max_grasps: int = 30, period: float = 0.05):
+        super().__init__()
+        self._meshcat, self._max_grasps = meshcat, int(max_grasps)
+        self._drawn = [0]  # looks drawn so far (publish events cannot change state)
+        self.status_input_port = self.DeclareAbstractInputPort("status", AbstractValue.Make(object()))
+        self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
+        meshcat.Delete("looks")
+
+    def _publish(self, context):
+        status = self.status_input_port.Eval(context)
+        looks = [(a.choice, a.choice.result.index) for a in getattr(status, "attempts", ())]
+        if getattr(status, "final_choice", None) is not None:
+            looks.append((status.final_choice, -1))
+        t = context.get_time()
+        for k in range(self._drawn[0], len(looks)):
+            choice, chosen = looks[k]
+            if k > 0:
+                self._meshcat.SetProperty(f"looks/{k - 1}", "visible", False, t)
+            draw_look(self._meshcat, f"looks/{k}", choice, chosen, self._max_grasps)
+            self._meshcat.SetProperty(f"looks/{k}", "visible", True, t)
+        self._drawn[0] = len(looks)
+
+
+def draw_look(meshcat: Meshcat, prefix: str, choice, chosen: int = -1, max_grasps: int = 30) -> None:
+    """Draw one look: clusters, trusted detections as ghosts, ranked grasps, the chosen grasp."""
+    from pydrake.geometry import Mesh
+
+    from drake_grasp.grasp_drawing import draw_grasps
+    from drake_grasp.objects.models import get_model
+
+    meshcat.Delete(prefix)
+    world = choice.world
+    for i, obj in enumerate(world.objects if world is not None else ()):
+        draw_points(meshcat, f"{prefix}/clusters/{i}", obj.points, cluster_colour(i), point_size=0.004)
+        if obj.detection is not None:
+            path = f"{prefix}/detections/{i}_{obj.detection.model}"
+            meshcat.SetObject(path, Mesh(str(get_model(obj.detection.model).mesh_path)), Rgba(0.1, 0.75, 0.25, 0.3))
+            meshcat.SetTransform(path, RigidTransform(np.asarray(obj.detection.X_WO)))
+    grasps = choice.grasps
+    if grasps is not None and len(grasps):
+        draw_grasps(meshcat, grasps, prefix=f"{prefix}/grasps", max_grasps=max_grasps)
+        if chosen >= 0:
+            draw_grasps(meshcat, grasps[[chosen]], prefix=f"{prefix}/chosen", max_grasps=1, thickness=0.008)

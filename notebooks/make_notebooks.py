@@ -26,12 +26,12 @@ minute; `tests/test_notebooks.py` executes it.""")
 code("""import numpy as np
 
 from drake_grasp.scenario import ObjectPlacement, load_scenario
-from drake_grasp.perception.scene import build_scene, observe
+from drake_grasp.station import look
 
 scenario = load_scenario()
 scenario.objects = [ObjectPlacement(model="mug_tall", x=0.66, y=-0.04, yaw=0.5)]
 scenario.seed = 0
-observation, _ = observe(build_scene(scenario))
+observation, station, _ = look(scenario)  # the station settles the mug and the PR2's head camera looks
 segmentation = observation.segmentation
 cluster, table = segmentation.clusters[0], segmentation.table
 print(f"{len(observation.points)} cloud points -> {len(segmentation.clusters)} cluster of {cluster.n_points} points")
@@ -90,12 +90,26 @@ for i in range(min(5, len(result.grasps))):
 md("""## Execution
 
 The PR2 tries the combined grasps in decreasing confidence, skipping those the IK filter finds
-infeasible, in hydroelastic physics.""")
-code("""from drake_grasp.execution.run import execute_grasps
+infeasible against the world it perceived, in hydroelastic physics (the station with these grasps in
+place of a planner).""")
+code("""from drake_grasp.station import execute_grasps
 
-grasps = result.grasps
-outcome = execute_grasps(scenario, grasps.X, grasps.width, confidence=grasps.confidence, seed=0)
-print({k: outcome[k] for k in ("success", "reason", "executed_index", "lift_height")})""")
+outcome = execute_grasps(scenario, result.grasps)
+attempt = outcome.attempts[0]
+print(f"success {outcome.success}, grasp rank {attempt.grasp['rank']} of {len(result.grasps)}, "
+      f"lifted {attempt.lift_height:.3f} m" + (f" ({outcome.reason})" if outcome.reason else ""))""")
+md("""## The whole station
+
+All of the above is one Drake diagram: `build_station` wires the camera, segmenter, recognizer, planners,
+combiner, IK filter, executive and the judge by named ports, and `run_scenario` runs it with the
+collaborative planner.""")
+code("""from drake_grasp.station import run_scenario
+
+report = run_scenario(scenario, planner="collaborative")
+print(report.reason, report.stopped, report.left, report.plan.get("object_reasons"))
+a = report.attempts[0]
+print(f"collaborative: {'lifted' if report.success else report.reason}; believed {a.detections[:2]}")
+print(sorted(s.get_name() for s in station.diagram.GetSystems())[:12], "...")""")
 
 
 

@@ -1,4 +1,4 @@
-"""The drake-grasp command line: JSON contracts and clear errors."""
+"""The drake-grasp command line: JSON contracts, one --json convention, and clear errors."""
 
 import json
 
@@ -30,10 +30,11 @@ def test_scene_json_report(tmp_path, capsys):
     assert main(["scene", "--object", name, "--x", "0.68", "--y", "0.05", "--yaw", "0.3",
                  "--seed", "2", "--json", str(out), "--save-cloud", str(cloud)]) == 0
     report = json.loads(out.read_text())
-    assert report == json.loads(capsys.readouterr().out)
-    assert report["object"] == name
-    assert set(report["true_pose"]) == {"x", "y", "z", "yaw"}
-    assert report["true_pose"]["x"] == pytest.approx(0.68, abs=0.003)
+    assert capsys.readouterr().out == ""  # --json FILE writes the file, not stdout
+    assert report["objects"] == [name]
+    (pose,) = report["true_poses"]
+    assert set(pose) == {"x", "y", "z", "yaw"}
+    assert pose["x"] == pytest.approx(0.68, abs=0.003)
     assert report["table_height"] == 0.72
     assert report["n_cloud_points"] > 1000
     (cluster,) = report["clusters"]
@@ -47,13 +48,13 @@ def test_scene_json_report(tmp_path, capsys):
 def test_scene_meshcat_draws_clusters(tmp_path):
     from pydrake.geometry import Meshcat
 
-    from drake_grasp.cli import run_scene
+    from drake_grasp.cli.main import scene_report
     from drake_grasp.scenario import ObjectPlacement, load_scenario
 
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model=sorted(object_models.test_set())[0])]
     meshcat = Meshcat()
-    report = run_scene(scenario, meshcat=meshcat)
+    report = scene_report(scenario, meshcat=meshcat)
     assert len(report["clusters"]) == 1
     assert meshcat.HasPath("/drake/perception/cloud")
     assert meshcat.HasPath("/drake/perception/clusters/0/points")
@@ -94,15 +95,17 @@ def test_scene_needs_an_object(capsys):
 
 def test_execute_one_side_grasp(tmp_path, capsys):
     out = tmp_path / "exec.json"
-    # A side grasp at mid-height of the soup can, approaching along +x, fingers closing along y.
-    status = main(["execute", "--object", "can_soup", "--grasp", "0.65 0 0.77 1 0 0 0 0.07",
+    # A side grasp 6 cm up the soup can (10 cm tall), approaching along +x, fingers closing along y. Lower,
+    # the forearm passes within millimetres of the perceived table and only some IK seeds clear it.
+    status = main(["execute", "--object", "can_soup", "--grasp", "0.65 0 0.78 1 0 0 0 0.07",
                    "--json", str(out)])
     report = json.loads(out.read_text())
     assert status == 0, report["reason"]
-    assert report["success"] and report["executed_index"] == 0 and report["tried"] == 1
-    assert report["lift_height"] >= 0.05
-    assert {"ik_s", "execute_s", "sim_time_s"} <= set(report["timings"])
-    assert {"object", "true_pose", "table_height", "ik_failures", "reason"} <= set(report)
+    assert report["success"] and report["reason"] == ""
+    (attempt,) = report["attempts"]
+    assert attempt["grasp"]["rank"] == 0 and attempt["tried"] == 1 and attempt["lift_height"] >= 0.05
+    assert {"look_s", "ik_s"} <= set(attempt["timings"]) and {"sim_time_s", "realtime_factor"} <= set(report["timings"])
+    assert {"objects", "attempts", "left", "plan", "stopped"} <= set(report)
 
 
 @pytest.mark.parametrize("grasp", ["1 2 3", "0.65 0 0.77 0 0 0 0 0.07", "0.65 0 nan 1 0 0 0 0.07"])
@@ -141,7 +144,7 @@ def test_recognize_saved_cloud(tmp_path, capsys):
     cloud = tmp_path / "cloud.ply"
     assert main(["scene", "--object", "mug_tall", "--save-cloud", str(cloud)]) == 0
     capsys.readouterr()
-    assert main(["recognize", "--cloud", str(cloud), "--top", "3"]) == 0
+    assert main(["recognize", "--cloud", str(cloud), "--top", "3", "--json"]) == 0
     assert len(json.loads(capsys.readouterr().out)["detections"]) == 3
 
 
@@ -157,11 +160,44 @@ def test_db_status_lists_every_model(capsys):
     assert {"model", "grasps", "config_hash", "up_to_date"} <= set(rows[0])
 
 
-def test_database_planner_needs_an_object_not_a_cloud(tmp_path, capsys):
-    cloud = tmp_path / "c.ply"
-    cloud.write_text("ply\n")
-    assert main(["plan", "--planner", "database", "--cloud", str(cloud)]) == 2
-    assert "--planner database needs --object" in capsys.readouterr().err
+def test_every_planner_plans_a_saved_cloud(tmp_path, capsys):
+    cloud = tmp_path / "cloud.ply"
+    assert main(["scene", "--object", "can_soup", "--save-cloud", str(cloud)]) == 0
+    for planner in ("cluster", "database", "naive", "collaborative"):
+        capsys.readouterr()
+        status = main(["plan", "--planner", planner, "--cloud", str(cloud), "--json"])
+        report = json.loads(capsys.readouterr().out)
+        assert report["planner"] == planner and len(report["objects"]) == 1
+        assert status == (0 if report["n_grasps"] else 1)
+    # The novel condition for a cloud names the models to leave out.
+    assert main(["plan", "--planner", "collaborative", "--cloud", str(cloud), "--exclude", "can_soup", "--json"]) in (0, 1)
+    report = json.loads(capsys.readouterr().out)
+    assert "can_soup" not in [d["model"] for d in report["objects"][0]["detections"]]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["plan", "--planner", "cluster", "--object", "can_soup", "--oracle"], "does not use"),
+    (["run", "--planner", "cluster", "--object", "can_soup", "--novel"], "does not use"),
+    (["plan", "--planner", "cluster", "--cloud", "x.ply", "--exclude", "can_soup"], "does not use"),
+    (["plan", "--planner", "collaborative", "--object", "can_soup", "--exclude", "can_soup"], "--exclude is for --cloud"),
+    (["scene", "--scenario", "three_objects.yaml", "--x", "0.6"], "places its own objects"),
+    (["scene", "--object", "can_soup", "--html", "x.html"], "give --meshcat"),
+    (["models", "--out", "somewhere"], "--regenerate"),
+    (["db", "status", "--force"], "db build"),
+])
+def test_options_that_do_not_apply_are_errors(argv, message, capsys):
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bench_and_calibrate_take_only_their_own_options(capsys):
+    with pytest.raises(SystemExit):  # argparse: --grasps belongs to `calibrate grasps`
+        main(["calibrate", "cluster", "--grasps", "400"])
+    with pytest.raises(SystemExit):  # `bench core` takes no --objects
+        main(["bench", "core", "--objects", "can_soup"])
+    with pytest.raises(SystemExit):
+        main(["bench", "no_such_target"])
+    capsys.readouterr()
 
 
 def test_calibrate_cluster_and_grasps_reach_their_runners(monkeypatch, capsys):
@@ -203,7 +239,7 @@ def test_calibrate_grasps_refuses_too_few(capsys):
 def test_bench_cluster_times_planning_and_evaluation(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert main(["bench", "cluster", "--objects", "can_soup", "--json", str(out)]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    summary = json.loads(capsys.readouterr().out)  # the summary is always printed
     assert summary["clusters"] == 1 and summary["n_eval"] == 1000
     for key in ("plan_ms_cpu_median", "eval_ms_cpu_median", "eval_near_plan_ms_cpu_median"):
         assert summary[key] > 0
@@ -221,8 +257,8 @@ def test_plan_keeps_a_scenario_files_seed(tmp_path, capsys):
     path.write_text("objects:\n  - {model: can_soup, x: 0.65, y: 0.0}\nseed: 7\n")
 
     def cloud_size(*extra):
-        main(["plan", "--planner", "cluster", "--scenario", str(path), *extra])
-        return json.loads(capsys.readouterr().out)["n_cloud_points"]
+        main(["plan", "--planner", "cluster", "--scenario", str(path), "--json", *extra])
+        return json.loads(capsys.readouterr().out)["objects"][0]["n_points"]
 
     own = cloud_size()
     assert own == cloud_size("--seed", "7")  # the file's seed is used when --seed is not given
@@ -239,8 +275,8 @@ def test_collaborative_plan_in_the_novel_condition_leaves_the_object_out(tmp_pat
     assert main(["plan", "--planner", "collaborative", "--object", "can_soup", "--novel", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     assert report["condition"] == "novel" and report["n_grasps"] > 0
-    assert "can_soup" not in [d["model"] for d in report["detections"]]
-    assert report["representations"][0] == "cluster" and abs(sum(report["weights"]) - 1.0) < 1e-3
+    (obj,) = report["objects"]
+    assert obj["detections"] and "can_soup" not in [d["model"] for d in obj["detections"]]
     confidences = [g["confidence"] for g in report["grasps"]]
     assert confidences == sorted(confidences, reverse=True) and min(confidences) >= 0.3
 
@@ -253,16 +289,34 @@ def test_collaborative_conditions_exclude_each_other(capsys):
 def test_bench_planners_reaches_its_runner(monkeypatch, capsys):
     import inspect
 
-    from drake_grasp.planning import collaborative as collaborative_planner
+    from drake_grasp.experiments import planners
 
-    real, seen = collaborative_planner.compare_planners, {}
+    real, seen = planners.compare_planners, {}
 
     def stand_in(*args, **kw):
         inspect.signature(real).bind(*args, **kw)
         seen["call"] = (args, kw)
-        return {"summary": {"objects": 1, "novel/naive": 0}, "rows": []}
+        return {"summary": {"trials": 1, "novel/naive": 0}, "rows": []}
 
-    monkeypatch.setattr(collaborative_planner, "compare_planners", stand_in)
-    assert main(["bench", "planners", "--objects", "can_soup", "--workers", "2"]) == 0
-    assert seen["call"] == ((["can_soup"],), {"seed": 0, "workers": 2})
+    monkeypatch.setattr(planners, "compare_planners", stand_in)
+    assert main(["bench", "planners", "--objects", "can_soup", "--workers", "2", "--planners", "cluster",
+                 "collaborative"]) == 0
+    assert seen["call"] == ((["can_soup"],), {"seed": 0, "planners": ("cluster", "collaborative"),
+                                              "conditions": ("database", "novel"), "poses_per_object": 1,
+                                              "workers": 2, "scheduler": None})
     assert json.loads(capsys.readouterr().out)["novel/naive"] == 0
+
+
+@pytest.mark.slow  # one PR2 execution through the station
+def test_demo_writes_its_outputs(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--object", "can_soup", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["success"] and report["planner"] == "collaborative" and len(report["attempts"]) == 1
+    assert (out / "segmentation.png").stat().st_size > 10000
+    dot = (out / "station.dot").read_text()
+    for system in ("segmenter", "recognizer", "cluster_planner", "database_planner", "collaborative_planner",
+                   "ik_filter", "grasp_executive", "outcome_monitor", "head_camera", "stereo_noise"):
+        assert system in dot
+    err = capsys.readouterr().err
+    assert "attempt 1: can_soup" in err and "LIFTED" in err

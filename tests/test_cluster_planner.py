@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from drake_grasp.execution import robot as pr2
-from drake_grasp.planning.cluster import OK, REASON_TOO_FEW_POINTS, REASON_TOO_FLAT, REASON_TOO_WIDE, REJECT_COLLISION, REJECT_TABLE, ClusterGraspPlanner, ClusterPlannerParams, cluster_evaluator, evaluate_on_cluster, generate_candidates, plan_cluster_grasps, plan_report, plan_segmentation, score_on_cluster
+from drake_grasp.planning.cluster import OK, REASON_TOO_FEW_POINTS, REASON_TOO_FLAT, REASON_TOO_WIDE, REJECT_COLLISION, REJECT_TABLE, ClusterPlannerParams, cluster_evaluator, evaluate_on_cluster, generate_candidates, plan_cluster_grasps, plan_segmentation, score_on_cluster
 from drake_grasp.curves import CLUSTER_FALLBACK as FALLBACK_CALIBRATION, load_cluster_calibration as load_calibration
 from drake_grasp.perception.segmentation import Cluster, principal_box, segment_cloud
 from drake_grasp.perception.synthetic_clouds import ShapeSpec, tabletop_cloud
@@ -275,6 +275,8 @@ def test_committed_calibration_if_any_is_valid():
 
 
 def test_leaf_system_ports(box):
+    from drake_grasp.planning.systems import ClusterGraspPlanner
+
     spec, cluster, table, seg = box
     system = ClusterGraspPlanner(calibration=CAL)
     assert system.segmentation_input_port.get_name() == "segmentation"
@@ -284,8 +286,10 @@ def test_leaf_system_ports(box):
     grasps = system.grasps_output_port.Eval(context)
     expected = plan_segmentation(seg, calibration=CAL)
     np.testing.assert_array_equal(grasps.X, expected.grasps.X)
+    assert np.all(grasps.object_id == expected.cluster_index)
     plan = system.plan_output_port.Eval(context)
-    assert plan.reason == "" and len(plan.grasps) == len(grasps)
+    assert plan.reason == "" and len(plan.grasps) == len(grasps) and plan.reasons == ("",)
+    np.testing.assert_array_equal(plan.per_object[0].raw_scores, plan_cluster_grasps(cluster, table, calibration=CAL).raw_scores)
     # No segmentation: an empty set with a reason.
     from drake_grasp.perception.segmentation import SegmentationResult
 
@@ -295,28 +299,29 @@ def test_leaf_system_ports(box):
 
 
 @pytest.mark.parametrize("suffix", [".ply", ".pcd"])
-def test_plan_report_reads_a_user_cloud(tmp_path, box, suffix):
+def test_a_user_cloud_is_read_and_planned(tmp_path, box, suffix):
     import open3d as o3d
+
+    from drake_grasp.perception.clouds import read_cloud
+    from drake_grasp.station import plan_cloud
 
     spec = box[0]
     cloud = tabletop_cloud([spec], noise=0.0015, seed=0)
     path = tmp_path / f"scan{suffix}"
     o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud)))
-    report = plan_report(path, seed=0, max_grasps=10, calibration=CAL)
-    json.dumps(report)  # JSON-ready
-    assert report["source"] == "cloud" and report["object"] == f"scan{suffix}"
-    assert report["n_grasps"] > 0 and len(report["grasps"]) == 10 and report["reason"] == ""
-    g = report["grasps"][0]
+    report, plan = plan_cloud(read_cloud(path), planner="cluster", max_grasps=10, cluster_calibration=CAL)
+    json.dumps(report.to_dict())  # JSON-ready
+    assert report.n_grasps > 0 and len(report.grasps) == 10 and report.reason == ""
+    g = report.grasps[0]
     assert np.isclose(np.linalg.norm(g["quaternion_wxyz"]), 1.0)
-    assert set(report["timings"]) >= {"segment_s", "plan_s"}
-    assert [r["confidence"] for r in report["grasps"]] == sorted((r["confidence"] for r in report["grasps"]),
-                                                                 reverse=True)
+    assert set(report.timings) >= {"segment_s", "plan_s"}
+    assert [r["confidence"] for r in report.grasps] == sorted((r["confidence"] for r in report.grasps), reverse=True)
     # A missing file, or one that is not a cloud, is a clear error.
     with pytest.raises(FileNotFoundError):
-        plan_report(tmp_path / "missing.ply", calibration=CAL)
+        read_cloud(tmp_path / "missing.ply")
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(ValueError):
-        plan_report(tmp_path / "notes.txt", calibration=CAL)
+        read_cloud(tmp_path / "notes.txt")
 
 
 def test_draw_grasps_builds_a_gripper_per_grasp(box):
@@ -353,6 +358,7 @@ def test_planner_system_in_a_diagram_after_the_segmenter(box):
     from pydrake.systems.framework import DiagramBuilder
 
     from drake_grasp.perception.segmentation import PointCloudSegmenter
+    from drake_grasp.planning.systems import ClusterGraspPlanner
 
     spec = box[0]
     points = tabletop_cloud([spec], noise=0.0015, seed=0)

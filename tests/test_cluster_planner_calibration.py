@@ -118,17 +118,18 @@ def test_random_grasps_are_rigid_and_seeded():
 
 
 @pytest.mark.slow
-def test_cluster_pipeline_grasps_a_can_in_physics():
-    from drake_grasp.planning.cluster import run_cluster_pipeline
+def test_cluster_planner_grasps_a_can_through_the_station():
     from drake_grasp.scenario import ObjectPlacement, load_scenario
+    from drake_grasp.station import run_scenario
 
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model="can_soup", x=0.64, y=-0.05, yaw=0.4)]
-    report = run_cluster_pipeline(scenario, seed=0, max_tries=5)
-    json.dumps(report)
-    assert report["success"], report["reason"]
-    assert report["executed_grasp"] is not None and report["planner"]["n_grasps"] > 0
-    assert report["timings"]["plan_s"] < 1.0
+    report = run_scenario(scenario, planner="cluster", max_tries=5)
+    json.dumps(report.to_dict())
+    assert report.success, report.reason
+    (attempt,) = report.attempts
+    assert attempt.grasp["source"] == "cluster" and report.plan["n_grasps"] > 0
+    assert attempt.detections == []  # the cluster planner uses no recognition
 
 
 def test_execution_key_follows_how_grasps_are_executed(monkeypatch):

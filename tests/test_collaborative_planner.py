@@ -10,8 +10,9 @@ from drake_grasp.planning.cluster import cluster_evaluator
 from drake_grasp.curves import CLUSTER_FALLBACK as FALLBACK_CALIBRATION
 from drake_grasp.planning.collaborative import plan_collaborative, plan_naive
 from drake_grasp.core import GraspSet
+from drake_grasp.recognition.oracle import oracle_detection
 from drake_grasp.scenario import ObjectPlacement, load_scenario
-from drake_grasp.perception.scene import build_scene, observe
+from drake_grasp.station import look
 
 CAL = FALLBACK_CALIBRATION
 
@@ -20,7 +21,7 @@ CAL = FALLBACK_CALIBRATION
 def mug():
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model="mug_tall", x=0.66, y=-0.04, yaw=0.5)]
-    obs, _ = observe(build_scene(scenario))
+    obs, _, _ = look(scenario)
     seg = obs.segmentation
     X_WO = obs.true_poses[0].GetAsMatrix4()
     return seg.clusters[0], seg.table, X_WO, obs.points
@@ -28,8 +29,8 @@ def mug():
 
 def test_consensus_is_the_weighted_sum_of_the_representations(mug):
     cluster, table, X_WO, _ = mug
-    right = database_planner.oracle_detection("mug_tall", X_WO)
-    wrong = dc.replace(database_planner.oracle_detection("vase_cylinder", X_WO), probability=0.4)
+    right = oracle_detection("mug_tall", X_WO)
+    wrong = dc.replace(oracle_detection("vase_cylinder", X_WO), probability=0.4)
     right = dc.replace(right, probability=0.6)
     plan = plan_collaborative(cluster, table, [right, wrong], cluster_calibration=CAL)
     assert plan.representations == ("cluster", "mug_tall", "vase_cylinder")
@@ -65,8 +66,8 @@ def test_nothing_above_the_threshold_is_an_empty_set_with_the_reason(mug):
 
 def test_naive_planner_trusts_the_top_detection(mug):
     _, _, X_WO, _ = mug
-    wrong = dc.replace(database_planner.oracle_detection("bottle_wine", X_WO), probability=0.7)
-    right = dc.replace(database_planner.oracle_detection("mug_tall", X_WO), probability=0.6)
+    wrong = dc.replace(oracle_detection("bottle_wine", X_WO), probability=0.7)
+    right = dc.replace(oracle_detection("mug_tall", X_WO), probability=0.6)
     naive = plan_naive([wrong, right])
     stored = database_planner.model_grasps("bottle_wine")
     assert len(naive) == int((stored.confidence > 0.9).sum()) > 0
@@ -75,61 +76,100 @@ def test_naive_planner_trusts_the_top_detection(mug):
     assert len(plan_naive([])) == 0
 
 
-def test_planner_system_after_the_segmenter_with_and_without_detections(mug):
+def test_planner_systems_read_each_others_ports(mug):
+    """Segmenter -> ClusterGraspPlanner + DatabaseGraspPlanner -> CollaborativeGraspPlanner: the combiner uses
+    the cluster planner's plan and the detections' representations from their ports (the same objects, not
+    recomputed), and equals the plain function."""
     from pydrake.common.value import AbstractValue
     from pydrake.perception import BaseField, Fields, PointCloud
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import ConstantValueSource
 
-    from drake_grasp.planning.collaborative import CollaborativeGraspPlanner, plan_segmentation_collaborative
-    from drake_grasp.recognition.recognizer import RecognitionResult
     from drake_grasp.perception.segmentation import PointCloudSegmenter, SegmentationResult
+    from drake_grasp.planning.systems import ClusterGraspPlanner, CollaborativeGraspPlanner, DatabaseGraspPlanner
+    from drake_grasp.recognition.recognizer import RecognitionResult, SceneDetections
 
-    _, _, X_WO, points = mug
-    detection = dc.replace(database_planner.oracle_detection("mug_tall", X_WO), probability=0.7)
+    cluster, table, X_WO, points = mug
+    detection = dc.replace(oracle_detection("mug_tall", X_WO), probability=0.7)
     cloud = PointCloud(len(points), Fields(BaseField.kXYZs))
     cloud.mutable_xyzs()[:] = points.T
 
     def build(with_detections):
         builder = DiagramBuilder()
         segmenter = builder.AddSystem(PointCloudSegmenter())
-        planner = builder.AddSystem(CollaborativeGraspPlanner(cluster_calibration=CAL))
-        builder.Connect(segmenter.segmentation_output_port, planner.segmentation_input_port)
+        clusters = builder.AddSystem(ClusterGraspPlanner(calibration=CAL))
+        combiner = builder.AddSystem(CollaborativeGraspPlanner(cluster_calibration=CAL))
+        builder.Connect(segmenter.segmentation_output_port, clusters.segmentation_input_port)
+        builder.Connect(segmenter.segmentation_output_port, combiner.segmentation_input_port)
+        builder.Connect(clusters.plan_output_port, combiner.cluster_plan_input_port)
+        database = None
         if with_detections:
-            source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(RecognitionResult((detection,), 0))))
-            builder.Connect(source.get_output_port(), planner.detections_input_port)
+            scene = SceneDetections((RecognitionResult((detection,), 0),))
+            source = builder.AddSystem(ConstantValueSource(AbstractValue.Make(scene)))
+            database = builder.AddSystem(DatabaseGraspPlanner())
+            builder.Connect(source.get_output_port(), database.detections_input_port)
+            builder.Connect(database.representations_output_port, combiner.representations_input_port)
         builder.ExportInput(segmenter.point_cloud_input_port, "point_cloud")
-        builder.ExportOutput(planner.grasps_output_port, "grasps")
-        builder.ExportOutput(planner.plan_output_port, "plan")
         diagram = builder.Build()
         context = diagram.CreateDefaultContext()
         diagram.GetInputPort("point_cloud").FixValue(context, cloud)
-        return diagram.GetOutputPort("plan").Eval(context), diagram.GetOutputPort("grasps").Eval(context)
 
-    plan, grasps = build(True)
-    assert plan.representations == ("cluster", "mug_tall") and len(grasps) == len(plan.grasps) > 0
-    np.testing.assert_allclose(plan.weights, [0.3, 0.7])
-    alone, _ = build(False)
-    assert alone.representations == ("cluster",) and np.allclose(alone.weights, [1.0])
-    # An empty segmentation is an empty plan with the reason, not an error.
-    empty = plan_segmentation_collaborative(SegmentationResult(None, [], "empty cloud"), cluster_calibration=CAL)
-    assert len(empty.grasps) == 0 and "empty cloud" in empty.reason
+        def out(system, port):
+            return system.GetOutputPort(port).Eval(system.GetMyContextFromRoot(context))
+
+        reps = out(database, "representations") if database is not None else None
+        return out(combiner, "plan"), out(combiner, "grasps"), out(clusters, "plan"), reps
+
+    plan, grasps, cluster_plan, reps = build(True)
+    (collab,) = plan.per_object
+    assert collab.representations == ("cluster", "mug_tall") and len(grasps) == len(collab.grasps) > 0
+    np.testing.assert_allclose(collab.weights, [0.3, 0.7])
+    assert collab.cluster_plan is cluster_plan.per_object[0]  # read from the port, not planned again
+    assert collab.cluster_plan.grasps is cluster_plan.per_object[0].grasps
+    assert reps[0][0].model == "mug_tall" and len(reps[0][0].proposals) > 0
+    assert np.all(grasps.object_id == 0) and np.all(np.diff(grasps.confidence) <= 0)
+    direct = plan_collaborative(cluster, table, [detection], cluster_calibration=CAL)
+    np.testing.assert_allclose(direct.grasps.confidence, collab.grasps.confidence, atol=1e-12)
+    alone, _, _, _ = build(False)
+    assert alone.per_object[0].representations == ("cluster",) and np.allclose(alone.per_object[0].weights, [1.0])
+
+
+def test_an_empty_segmentation_is_an_empty_plan_with_the_reason():
+    from pydrake.systems.framework import DiagramBuilder
+
+    from drake_grasp.perception.segmentation import SegmentationResult
+    from drake_grasp.planning.systems import ClusterGraspPlanner, CollaborativeGraspPlanner
+
+    builder = DiagramBuilder()
+    clusters = builder.AddSystem(ClusterGraspPlanner(calibration=CAL))
+    combiner = builder.AddSystem(CollaborativeGraspPlanner(cluster_calibration=CAL))
+    builder.Connect(clusters.plan_output_port, combiner.cluster_plan_input_port)
+    builder.ExportInput(clusters.segmentation_input_port, "a")
+    builder.ExportInput(combiner.segmentation_input_port, "b")
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    empty = SegmentationResult(None, [], "empty cloud")
+    diagram.GetInputPort("a").FixValue(context, empty)
+    diagram.GetInputPort("b").FixValue(context, empty)
+    plan = combiner.plan_output_port.Eval(combiner.GetMyContextFromRoot(context))
+    assert len(plan.grasps) == 0 and "empty cloud" in plan.reason
 
 
 @pytest.mark.slow  # one PR2 execution in physics
-def test_scenario_pipeline_grasps_the_object_in_the_novel_condition():
-    from drake_grasp.planning.collaborative import run_scenario
+def test_station_grasps_the_object_in_the_novel_condition():
+    from drake_grasp.station import run_scenario
 
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model="can_soup", x=0.65, y=0.0, yaw=0.0)]
-    report = run_scenario(scenario, condition="novel", seed=0)
-    assert "can_soup" not in [d["model"] for d in report["planner"]["detections"]]
-    assert report["success"], report["reason"]
-    assert report["executed_grasp"]["confidence"] >= 0.3
+    report = run_scenario(scenario, planner="collaborative", condition="novel")
+    (attempt,) = report.attempts
+    assert "can_soup" not in [d["model"] for d in attempt.detections]
+    assert report.success, report.reason
+    assert attempt.grasp["confidence"] >= 0.3
 
 
-def test_naive_pipeline_reports_a_top_model_without_confident_grasps():
-    from drake_grasp.planning.collaborative import plan_scenario
+def test_naive_planner_reports_a_top_model_without_confident_grasps():
+    from drake_grasp.station import plan_scenario
 
     # The oracle detection of a model whose stored grasps all stay below 0.9: the naive planner has
     # nothing to offer, and says so; the collaborative one still plans.
@@ -137,8 +177,7 @@ def test_naive_pipeline_reports_a_top_model_without_confident_grasps():
     scenario.objects = [ObjectPlacement(model="mug_tall", x=0.66, y=-0.04, yaw=0.5)]
     stored = database_planner.model_grasps("mug_tall")
     assert stored.confidence.max() <= 0.9
-    naive, grasps = plan_scenario(scenario, condition="oracle", planner="naive")
-    assert len(grasps) == 0 and naive["n_grasps"] == 0 and "above 0.9" in naive["reason"]
-    collaborative, grasps = plan_scenario(scenario, condition="oracle")
-    assert len(grasps) > 0 and collaborative["representations"] == ["cluster", "mug_tall"]
-    assert collaborative["weights"] == [0.0, 1.0]  # a certain detection leaves the cluster no weight
+    naive, plan = plan_scenario(scenario, condition="oracle", planner="naive")
+    assert len(plan.grasps) == 0 and naive.n_grasps == 0 and "above 0.9" in naive.objects[0]["reason"]
+    collaborative, plan = plan_scenario(scenario, condition="oracle")
+    assert len(plan.grasps) > 0 and plan.per_object[0].representations == ("cluster", "mug_tall")

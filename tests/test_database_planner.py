@@ -6,6 +6,8 @@ import pytest
 from drake_grasp.planning import database as dp
 from drake_grasp.planning import grasp_database as gdb
 from drake_grasp.core import GraspSet
+from drake_grasp.experiments import database_bench
+from drake_grasp.recognition.oracle import oracle_detection
 
 #: A rotationally symmetric and a non-symmetric test model.
 SYMMETRIC, ASYMMETRIC = "can_soup", "box_tea"
@@ -73,7 +75,7 @@ def test_symmetric_regression_ignores_rotation_about_the_axis():
 @pytest.mark.parametrize("name", [SYMMETRIC, ASYMMETRIC])
 def test_regression_agrees_with_explicit_evaluation_on_held_out_grasps(name):
     built(name)
-    report = dp.compare_regression_explicit([name], holdout=0.2, jitter=40, seed=0)
+    report = database_bench.compare_regression_explicit([name], holdout=0.2, jitter=40, seed=0)
     held = report["models"][name]["heldout"]
     assert held["n"] >= 50
     # Kernel regression at the paper's 1 cm / 26 degree bandwidth smooths a metric with sharp collision
@@ -97,7 +99,7 @@ def test_far_away_grasps_get_zero():
 def test_oracle_detection_and_plan():
     built(SYMMETRIC)
     X_WO = pose()
-    det = dp.oracle_detection(SYMMETRIC, X_WO)
+    det = oracle_detection(SYMMETRIC, X_WO)
     assert det.model == SYMMETRIC and det.probability == 1.0 and det.yaw == 0.0
     grasps = dp.plan_database([det], max_grasps=50)
     assert 0 < len(grasps) <= 50
@@ -107,48 +109,56 @@ def test_oracle_detection_and_plan():
     assert np.isin(grasps.confidence, stored_world.confidence).all()
 
 
-def test_leaf_system_outputs_proposals_and_representations():
+def test_leaf_system_outputs_proposals_and_representations_per_object():
     built(SYMMETRIC)
     built(ASYMMETRIC)
-    from drake_grasp.recognition.recognizer import RecognitionResult
+    from drake_grasp.planning.systems import DatabaseGraspPlanner
+    from drake_grasp.recognition.recognizer import RecognitionResult, SceneDetections
 
-    system = dp.DatabaseGraspPlanner()
+    system = DatabaseGraspPlanner()
     context = system.CreateDefaultContext()
-    dets = (dp.oracle_detection(SYMMETRIC, pose()), dp.oracle_detection(ASYMMETRIC, pose(y=0.1)))
-    system.GetInputPort("detections").FixValue(context, RecognitionResult(dets, 0, ""))
+    # Two objects: the first seen as the can (and, less likely, the box), the second as the box.
+    first = (oracle_detection(SYMMETRIC, pose()), oracle_detection(ASYMMETRIC, pose()))
+    second = (oracle_detection(ASYMMETRIC, pose(y=0.1)),)
+    scene = SceneDetections((RecognitionResult(first, 0, ""), RecognitionResult(second, 1, "")))
+    system.GetInputPort("detections").FixValue(context, scene)
     grasps = system.GetOutputPort("grasps").Eval(context)
-    assert isinstance(grasps, GraspSet)
-    assert set(grasps.source) == {SYMMETRIC, ASYMMETRIC}
-    assert len(grasps) == len(dp.model_grasps(SYMMETRIC)) + len(dp.model_grasps(ASYMMETRIC))
+    assert isinstance(grasps, GraspSet) and np.all(np.diff(grasps.confidence) <= 0)
+    # The database planner proposes each object's top detection only.
+    assert set(grasps.source[grasps.object_id == 0]) == {SYMMETRIC}
+    assert set(grasps.source[grasps.object_id == 1]) == {ASYMMETRIC}
+    assert set(grasps.object_id) == {0, 1}
     reps = system.GetOutputPort("representations").Eval(context)
-    assert [r.model for r in reps] == [SYMMETRIC, ASYMMETRIC]
-    scores = reps[0].evaluator(reps[0].proposals.X[:10])
+    assert [[r.model for r in object_reps] for object_reps in reps] == [[SYMMETRIC, ASYMMETRIC], [ASYMMETRIC]]
+    scores = reps[0][0].evaluator(reps[0][0].proposals.X[:10])
     assert scores.shape == (10,) and np.all((0 <= scores) & (scores <= 1))
-    # Nothing connected: no grasps.
-    unconnected = dp.DatabaseGraspPlanner()
-    assert len(unconnected.GetOutputPort("grasps").Eval(unconnected.CreateDefaultContext())) == 0
+    assert len(reps[0][0].proposals) == len(dp.model_grasps(SYMMETRIC))
+    # Nothing connected: no grasps, with the reason.
+    unconnected = DatabaseGraspPlanner()
+    plan = unconnected.GetOutputPort("plan").Eval(unconnected.CreateDefaultContext())
+    assert len(plan.grasps) == 0 and plan.reason
 
 
-def test_plan_report_with_the_oracle():
+def test_plan_with_the_oracle_through_the_station():
     built(SYMMETRIC)
     from drake_grasp.scenario import ObjectPlacement, load_scenario
+    from drake_grasp.station import plan_scenario
 
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model=SYMMETRIC, x=0.64, y=-0.05, yaw=0.4)]
-    report = dp.plan_report(scenario, oracle=True, show=5)
-    assert report["detection"]["mode"] == "oracle"
-    assert report["n_grasps"] > 0 and len(report["top_grasps"]) == 5
-    assert all("ground_truth" in r for r in report["top_grasps"])
+    report, plan = plan_scenario(scenario, planner="database", condition="oracle", max_grasps=5)
+    assert report.objects[0]["detections"][0] == {"model": SYMMETRIC, "probability": 1.0, "score_mm": 0.0}
+    assert report.n_grasps > 0 and len(report.grasps) == 5 and set(plan.grasps.source) == {SYMMETRIC}
 
 
-def test_pipeline_without_grasps_reports_like_an_execution():
+def test_an_object_without_grasps_is_reported_not_executed():
     # box_large is wider than the gripper's opening in every direction: nothing to execute.
     from drake_grasp.scenario import ObjectPlacement, load_scenario
+    from drake_grasp.station import run_scenario
 
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model="box_large", x=0.64, y=-0.05, yaw=0.4)]
-    out = dp.run_database_pipeline(scenario, oracle=True)
-    ex = out["execution"]
-    assert (ex["object"], ex["success"], ex["reason"], ex["tried"], ex["executed_index"]) == (
-        "box_large", False, "no grasp proposed", 0, -1)
-    assert out["planner"]["n_grasps"] == 0 and out["executed_grasp"] is None
+    report = run_scenario(scenario, planner="database", condition="oracle")
+    assert not report.success and report.attempts == [] and report.stopped == "no feasible grasp"
+    assert report.left == [{"object": "box_large", "reason": "the top detection (box_large) has no grasps"}]
+    assert report.plan["n_grasps"] == 0

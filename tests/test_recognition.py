@@ -20,7 +20,8 @@ from drake_grasp.recognition.distance_field import (
 from drake_grasp.objects.models import UnknownModelError
 from drake_grasp.recognition.recognizer import (
     ClusterTooSmallError, EmptyDatabaseError, InvalidPointsError, NoClusterError, ObjectRecognizer, RecognitionResult,
-    draw_detections, load_recognition_database, recognize_cluster, recognize_report, recognize_segmentation,
+    SceneDetections,
+    draw_detections, load_recognition_database, recognize_cluster, recognize_segmentation,
     table_frame,
 )
 from drake_grasp.curves import (
@@ -28,6 +29,7 @@ from drake_grasp.curves import (
     load_recognition_calibration as load_calibration,
 )
 from drake_grasp.calibration.recognition import synthetic_view_cluster
+from drake_grasp.cli.recognize import recognize_report
 from drake_grasp.perception.segmentation import SegmentationResult, TablePlane
 
 TABLE_Z = 0.72
@@ -304,36 +306,41 @@ def test_bad_input_raises_typed_readable_errors(database, meshes):
 # Drake system, report and drawing
 
 
-def _segmentation_of(points):
+def _segmentation_of(*clusters):
     table = TablePlane(np.array([0.0, 0.0, 1.0]), -TABLE_Z, np.zeros((3, 2)), 1000)
     from drake_grasp.perception.segmentation import Cluster, principal_box
 
-    X_WB, extents = principal_box(points, table.normal, table.offset)
-    return SegmentationResult(table, [Cluster(points, points.mean(axis=0), X_WB, extents)], "")
+    out = []
+    for points in clusters:
+        X_WB, extents = principal_box(points, table.normal, table.offset)
+        out.append(Cluster(points, points.mean(axis=0), X_WB, extents))
+    return SegmentationResult(table, out, "")
 
 
-def test_object_recognizer_system(database, meshes):
+def test_object_recognizer_system_recognises_every_cluster(database, meshes):
     rec = ObjectRecognizer(database, top=3, calibration=FALLBACK_CALIBRATION)
     assert rec.get_input_port(0).get_name() == "segmentation"
     assert rec.get_output_port(0).get_name() == "detections"
     assert rec.segmentation_input_port.get_index() == 0 and rec.detections_output_port.get_index() == 0
     context = rec.CreateDefaultContext()
-    seg = _segmentation_of(_cluster(meshes, "box_tea", 0.63, 0.06, 0.4))
+    seg = _segmentation_of(_cluster(meshes, "box_tea", 0.63, 0.06, 0.4), _cluster(meshes, "can_soup", 0.7, -0.15, 0.0))
     rec.segmentation_input_port.FixValue(context, seg)
-    result = rec.detections_output_port.Eval(context)
-    assert isinstance(result, RecognitionResult) and result.ok
-    assert len(result.detections) == 3 and result.detections[0].model == "box_tea"
-    # Nothing segmented: no detections and a reason, not an exception.
+    scene = rec.detections_output_port.Eval(context)
+    assert isinstance(scene, SceneDetections) and len(scene) == 2
+    assert all(isinstance(r, RecognitionResult) and r.ok and len(r.detections) == 3 for r in scene.results)
+    assert [r.cluster_index for r in scene.results] == [0, 1]
+    assert scene[0].detections[0].model == "box_tea" and scene[1].detections[0].model == "can_soup"
+    # Nothing segmented: no results and a reason, not an exception.
     rec.segmentation_input_port.FixValue(context, SegmentationResult(None, [], "no table plane found"))
     empty = rec.detections_output_port.Eval(context)
-    assert not empty.ok and "no table plane found" in empty.reason
+    assert len(empty) == 0 and "no table plane found" in empty.reason
     # Configuration errors surface when the diagram is built.
     with pytest.raises(UnknownModelError):
         ObjectRecognizer(database, exclude=["no_such_model"], calibration=FALLBACK_CALIBRATION)
     novel = ObjectRecognizer(database, exclude=["box_tea"], top=2, calibration=FALLBACK_CALIBRATION)
     ctx = novel.CreateDefaultContext()
     novel.segmentation_input_port.FixValue(ctx, seg)
-    assert "box_tea" not in [d.model for d in novel.detections_output_port.Eval(ctx).detections]
+    assert "box_tea" not in [d.model for d in novel.detections_output_port.Eval(ctx)[0].detections]
 
 
 def test_recognize_segmentation_reports_small_clusters_without_raising(database, meshes):

@@ -1,8 +1,9 @@
-"""GraspExecutive: pick the first feasible grasp of a ranked set and execute it on the PR2.
+"""GraspExecutive: look, pick the first feasible grasp, execute it, and (clearing a table) look again.
 
-At ``start_time`` the executive reads the ranked grasps and the arm's configuration, runs the IK
-feasibility filter (:func:`drake_grasp.execution.ik_filter.first_feasible`: decreasing confidence, infeasible
-grasps skipped) and turns the first feasible plan into one open-loop schedule:
+At ``start_time`` the executive *looks*: it evaluates its ``choice`` input, which pulls the whole station
+pipeline at the current state (camera, stereo noise, segmentation, recognition, planners, combiner, and
+the IK feasibility filter in decreasing confidence, :class:`~drake_grasp.execution.ik_filter.IkFeasibilityFilter`).
+The first feasible plan becomes one open-loop schedule:
 
 ==========  ===========================================================================
 transit     current configuration -> pregrasp, gripper opening to the approach width
@@ -11,17 +12,22 @@ close       fingers close with the motor's limited force (the arm holds)
 settle      the grip settles
 lift        straight up (``IkParams.lift_height``, at least 10 cm)
 side        straight to the side (``IkParams.side_distance``, at least 20 cm)
-hold        1 s
+hold        1 s (the outcome is judged at its end)
+carry       (table clearing) joint move to the home configuration, the hand over the drop zone
+release     the gripper opens and the object falls into the drop zone
+clear       the arm waits for it to land, out of the camera's view
 ==========  ===========================================================================
 
-It then streams the PR2's desired state (PD set points) from that schedule. The outcome (held,
-dropped, missed) is judged from the physics by :mod:`drake_grasp.execution.run`, not here: the executive
-knows only what the robot knows.
+Clearing a table, the executive looks again when a schedule ends, until nothing perceived has a feasible
+grasp or ``max_attempts`` attempts were made. It streams the PR2's desired state (PD set points). The
+outcome (held, dropped, missed) is judged from the physics by :mod:`drake_grasp.execution.outcome`, not
+here: the executive knows only what the robot knows.
 """
 
 from __future__ import annotations
 
 import dataclasses as dc
+import time
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -29,16 +35,18 @@ from pydrake.systems.framework import LeafSystem
 
 from drake_grasp.execution import robot as pr2_model
 from drake_grasp.execution.control import TrajectoryBuilder, desired_state_gain, gripper_trajectory
-from drake_grasp.execution.ik_filter import FilterResult, GraspPlan, PlanningScene, first_feasible, grasp_arrays
+from drake_grasp.execution.ik_filter import GraspChoice, GraspPlan
 
 PHASES = ("transit", "approach", "close", "settle", "lift", "side", "hold")
+#: Phases added when the object is carried to the drop zone (table clearing).
+DROP_PHASES = ("carry", "release", "clear")
 
 
 @dc.dataclass(frozen=True)
 class ExecutionTiming:
     """Durations of the execution phases (s)."""
 
-    max_joint_speed: float = 1.5  # rad/s, peak, sets the transit duration
+    max_joint_speed: float = 1.5  # rad/s, peak, sets the transit and carry durations
     min_transit: float = 1.0
     approach: float = 1.0
     close: float = 0.6
@@ -46,6 +54,8 @@ class ExecutionTiming:
     lift: float = 1.0
     side: float = 1.5
     hold: float = 1.0
+    release: float = 0.5
+    clear: float = 0.7  # the released object falls about a metre in 0.45 s
 
     def transit(self, knots: np.ndarray) -> float:
         # Quintic timing peaks at 15/8 of the mean speed.
@@ -60,11 +70,16 @@ class Schedule:
     plan: GraspPlan
     arm: object  # PiecewisePolynomial, 7 rows
     finger: object  # PiecewisePolynomial, 1 row (half the opening)
-    phase_start: dict  # phase -> start time (s); "end" -> end of the hold
+    phase_start: dict  # phase -> start time (s); "judge" -> end of the hold; "end" -> end of the schedule
 
     @property
     def end_time(self) -> float:
         return self.phase_start["end"]
+
+    @property
+    def judge_time(self) -> float:
+        """When the outcome is judged: the end of the hold, before any carry to the drop zone."""
+        return self.phase_start["judge"]
 
     def __deepcopy__(self, memo):
         # Never mutated: the abstract state copies it on every update, so share it.
@@ -78,7 +93,8 @@ def make_schedule(plan: GraspPlan, q_start: np.ndarray, opening_start: float, t0
     Parameters
     ----------
     plan : GraspPlan
-        Feasible; its transit starts at ``q_start``.
+        Feasible; its transit starts at ``q_start``. With a ``drop`` segment the schedule carries the object
+        there, releases it and waits (:data:`DROP_PHASES`).
     q_start : ndarray, shape (7,)
     opening_start : float
         Gripper opening at ``t0`` (m).
@@ -94,14 +110,56 @@ def make_schedule(plan: GraspPlan, q_start: np.ndarray, opening_start: float, t0
     starts["lift"] = arm.hold(timing.settle)
     starts["side"] = arm.move(seg["lift"], timing.lift)
     starts["hold"] = arm.move(seg["side"], timing.side)
-    starts["end"] = arm.hold(timing.hold)
+    starts["judge"] = arm.hold(timing.hold)
     # The gripper opens during the transit and closes to zero: on an object the motor's effort limit
     # caps the squeeze, so the commanded set point only sets the closing speed.
-    finger = gripper_trajectory(
-        [t0, starts["approach"], starts["close"], starts["settle"], starts["end"]],
-        [opening_start, plan.opening, plan.opening, 0.0, 0.0],
-    )
-    return Schedule(plan, arm.build(), finger, starts)
+    times = [t0, starts["approach"], starts["close"], starts["settle"], starts["judge"]]
+    openings = [opening_start, plan.opening, plan.opening, 0.0, 0.0]
+    if "drop" in seg:
+        starts["carry"] = starts["judge"]
+        starts["release"] = arm.move(seg["drop"], timing.transit(seg["drop"]))
+        starts["clear"] = arm.hold(timing.release)
+        starts["end"] = arm.hold(timing.clear)
+        times += [starts["release"], starts["clear"], starts["end"]]
+        openings += [0.0, pr2_model.DEFAULT_OPEN, pr2_model.DEFAULT_OPEN]
+    else:
+        starts["end"] = starts["judge"]
+    return Schedule(plan, arm.build(), gripper_trajectory(times, openings), starts)
+
+
+@dc.dataclass(frozen=True)
+class Attempt:
+    """One look that found a feasible grasp, and the schedule that executes it.
+
+    Attributes
+    ----------
+    index : int
+        0 for the first attempt.
+    look_time : float
+        Simulated time of the look (s).
+    choice : GraspChoice
+        What the IK filter chose (the ranked grasps, the world model, the filter's result).
+    schedule : Schedule
+    look_s : float
+        Wall time of the look: perception, planning and the IK filter (s).
+    """
+
+    index: int
+    look_time: float
+    choice: GraspChoice
+    schedule: Schedule
+    look_s: float = 0.0
+
+    def __deepcopy__(self, memo):
+        return self  # immutable
+
+    @property
+    def object_id(self) -> int:
+        return self.choice.result.target
+
+    @property
+    def grasp_index(self) -> int:
+        return self.choice.result.index
 
 
 @dc.dataclass(frozen=True)
@@ -112,71 +170,78 @@ class ExecutiveStatus:
     ----------
     mode : str
         ``"waiting"`` (before ``start_time``), ``"executing"`` or ``"done"``.
-    result : FilterResult or None
-        The filter's answer (tried, failures, index of the executed grasp).
-    schedule : Schedule or None
-        None when no grasp is feasible.
+    attempts : tuple of Attempt
+        Every attempt so far, the current one last.
+    final_choice : GraspChoice or None
+        The last look when it found nothing feasible (why the remaining objects stay).
     reason : str
-        ``"no feasible grasp"`` when none is, else empty.
+        Why the executive stopped (empty while it works): ``"table clear"``, ``"no feasible grasp"``,
+        ``"attempt limit"``, or ``"done"`` after a single attempt.
+    looks : int
+        Looks taken.
+    final_look_s : float
+        Wall time of the final look (s).
     """
 
     mode: str = "waiting"
-    result: FilterResult | None = None
-    schedule: Schedule | None = None
+    attempts: tuple = ()
+    final_choice: GraspChoice | None = None
     reason: str = ""
+    looks: int = 0
+    final_look_s: float = 0.0
 
     def __deepcopy__(self, memo):
-        return self  # immutable (frozen; its result and schedule are never modified)
+        return self  # immutable (frozen; its parts are never modified)
 
     @property
-    def tried(self) -> int:
-        return 0 if self.result is None else self.result.tried
+    def current(self) -> Attempt | None:
+        return self.attempts[-1] if self.attempts else None
 
     @property
-    def executed_index(self) -> int:
-        return -1 if self.result is None else self.result.index
+    def schedule(self) -> Schedule | None:
+        return self.attempts[-1].schedule if self.attempts else None
 
 
 class GraspExecutive(LeafSystem):
-    """Plans at ``start_time`` and streams PD set points for the PR2.
+    """Looks, plans the first feasible grasp and streams PD set points for the PR2; clears a table.
 
     .. pydrake_system::
 
         name: GraspExecutive
         input_ports:
-        - grasps
+        - choice
         - robot_state
         output_ports:
         - desired_state
         - status
 
-    ``grasps`` (abstract): a ``GraspSet`` or (X (N,4,4), width (N,)[, confidence (N,)]) in W, read once
-    at ``start_time``. ``robot_state`` (18,): the PR2 model instance's [q; v] (7 arm joints and two
-    fingers). ``desired_state``: [qd; vd] in the PR2's actuator order, for
-    ``plant.get_desired_state_input_port(pr2)``; before the plan starts, and when no grasp is
-    feasible, it holds the configuration the robot had at initialization. ``status``: an
+    ``choice`` (abstract): the :class:`~drake_grasp.execution.ik_filter.IkFeasibilityFilter`'s output, evaluated
+    at each look (which runs perception and planning at the current state). ``robot_state`` (18,): the PR2
+    model instance's [q; v] (7 arm joints and two fingers). ``desired_state``: [qd; vd] in the PR2's
+    actuator order, for ``plant.get_desired_state_input_port(pr2)``; before the first plan, and when
+    nothing is feasible, it holds the configuration the robot had at initialization. ``status``: an
     :class:`ExecutiveStatus`.
 
     Parameters
     ----------
-    scene : PlanningScene
-        The world the IK filter plans in.
     pr2 : Pr2
         The simulated robot (for the actuator layout).
     start_time : float
-        When to read the grasps and plan (s).
+        When to look first (s).
+    max_attempts : int
+        Stop after this many attempts (1: a single grasp; more: clear the table, which needs plans with a
+        ``drop`` segment, ``IkParams(drop=True)``).
     timing : ExecutionTiming
-    seed : int
-        IK seeds (grasp i uses (seed, i)).
     period : float
         Update period of the mode logic (s).
     """
 
-    def __init__(self, scene: PlanningScene, pr2: pr2_model.Pr2, *, start_time: float = 0.0,
-                 timing: ExecutionTiming = ExecutionTiming(), seed: int = 0, period: float = 0.05):
+    def __init__(self, pr2: pr2_model.Pr2, *, start_time: float = 0.0, max_attempts: int = 1,
+                 timing: ExecutionTiming = ExecutionTiming(), period: float = 0.05):
         super().__init__()
-        self._scene, self._timing, self._seed = scene, timing, seed
-        self._start_time = start_time
+        if max_attempts < 1:
+            raise ValueError(f"max_attempts must be at least 1, got {max_attempts}")
+        self._timing, self._start_time, self._max_attempts = timing, start_time, int(max_attempts)
         self._layout = desired_state_gain(pr2)
         arm_q = [pr2.joint(n).position_start() for n in pr2_model.ARM_JOINTS]
         offset = pr2.plant.GetJointByName(pr2_model.ARM_JOINTS[0], pr2.instance).position_start()
@@ -185,7 +250,7 @@ class GraspExecutive(LeafSystem):
         self._finger_q = pr2.joint(pr2_model.LEFT_FINGER_JOINT).position_start() - offset
         self._nq = pr2.plant.num_positions(pr2.instance)
 
-        self.grasps_input_port = self.DeclareAbstractInputPort("grasps", AbstractValue.Make(object()))
+        self.choice_input_port = self.DeclareAbstractInputPort("choice", AbstractValue.Make(object()))
         self.robot_state_input_port = self.DeclareVectorInputPort("robot_state", 2 * self._nq)
         self._status = self.DeclareAbstractState(AbstractValue.Make(ExecutiveStatus()))
         # Configuration held before the plan starts: [q_arm (7), half opening].
@@ -198,29 +263,44 @@ class GraspExecutive(LeafSystem):
         )
         self.status_output_port = self.DeclareStateOutputPort("status", self._status)
 
+    @property
+    def max_attempts(self) -> int:
+        return self._max_attempts
+
     def _latch_hold(self, context, state):
         x = self.robot_state_input_port.Eval(context)
         state.get_mutable_discrete_state(self._hold).set_value(
             np.concatenate([x[self._arm_q], [x[self._finger_q]]]))
 
+    def _look(self, context, status: ExecutiveStatus) -> ExecutiveStatus:
+        start = time.perf_counter()
+        choice: GraspChoice = self.choice_input_port.Eval(context)
+        look_s = time.perf_counter() - start
+        looks = status.looks + 1
+        if choice.result.plan is None:
+            n_objects = len(choice.world.objects) if choice.world is not None else 0
+            reason = "table clear" if n_objects == 0 else "no feasible grasp"
+            return dc.replace(status, mode="done", final_choice=choice, reason=reason, looks=looks,
+                              final_look_s=look_s)
+        x = self.robot_state_input_port.Eval(context)
+        t = context.get_time()
+        schedule = make_schedule(choice.result.plan, x[self._arm_q], 2 * x[self._finger_q], t, self._timing)
+        attempt = Attempt(len(status.attempts), t, choice, schedule, look_s)
+        return dc.replace(status, mode="executing", attempts=status.attempts + (attempt,), looks=looks)
+
     def _update(self, context, state):
         status: ExecutiveStatus = context.get_abstract_state(self._status).get_value()
         t = context.get_time()
+        new = status
         if status.mode == "waiting" and t >= self._start_time - 1e-9:
-            X, width, confidence = grasp_arrays(self.grasps_input_port.Eval(context))
-            x = self.robot_state_input_port.Eval(context)
-            q_start = x[self._arm_q]
-            result = first_feasible(self._scene, X, width, confidence=confidence, q_start=q_start,
-                                    seed=self._seed)
-            if result.plan is None:
-                new = ExecutiveStatus("done", result, None, "no feasible grasp")
-            else:
-                schedule = make_schedule(result.plan, q_start, 2 * x[self._finger_q], t, self._timing)
-                new = ExecutiveStatus("executing", result, schedule, "")
-            state.get_mutable_abstract_state(self._status).set_value(new)
+            new = self._look(context, status)
         elif status.mode == "executing" and t >= status.schedule.end_time - 1e-9:
-            state.get_mutable_abstract_state(self._status).set_value(
-                dc.replace(status, mode="done"))
+            if len(status.attempts) >= self._max_attempts:
+                new = dc.replace(status, mode="done", reason="done" if self._max_attempts == 1 else "attempt limit")
+            else:
+                new = self._look(context, status)
+        if new is not status:
+            state.get_mutable_abstract_state(self._status).set_value(new)
 
     def _calc_desired_state(self, context, output):
         status: ExecutiveStatus = context.get_abstract_state(self._status).get_value()

@@ -41,6 +41,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
     Box,
     CollisionFilterDeclaration,
+    ProximityProperties,
     Convex,
     Cylinder,
     GeometrySet,
@@ -63,14 +64,17 @@ REASON_OUT_OF_REACH = "out of reach"
 REASON_TABLE_GRASP = "in collision with the table at the grasp"
 REASON_OBJECT_GRASP = "arm in collision with the object at the grasp"
 REASON_SELF_GRASP = "self-collision at the grasp"
+REASON_OBSTACLE_GRASP = "in collision with another object at the grasp"
 REASON_PREGRASP_REACH = "pregrasp out of reach"
 REASON_TABLE_PREGRASP = "in collision with the table at the pregrasp"
 REASON_OBJECT_PREGRASP = "in collision with the object at the pregrasp"
 REASON_SELF_PREGRASP = "self-collision at the pregrasp"
+REASON_OBSTACLE_PREGRASP = "in collision with another object at the pregrasp"
 REASON_APPROACH = "approach collides"
 REASON_LIFT = "lift infeasible"
 REASON_SIDE = "move to the side infeasible"
 REASON_TRANSIT = "transit collides"
+REASON_DROP = "the drop zone is unreachable"
 REASON_NO_IK = "no IK solution"
 
 #: The arm's nominal configurations tried first as IK seeds (side and overhead reaches, elbow out).
@@ -86,7 +90,7 @@ NOMINAL_SEEDS = np.array([
 _TRANSIT_STAGE = 6
 
 # Contact categories of a geometry pair, for failure reasons.
-_TABLE, _OBJECT, _SELF = "table", "object", "self"
+_TABLE, _OBJECT, _OBSTACLE, _SELF = "table", "object", "obstacle", "self"
 
 
 @dc.dataclass(frozen=True)
@@ -115,6 +119,9 @@ class IkParams:
     max_collision_ik: int = 3
     transit_raise: float = 0.15  # height of the raised waypoint tried when the direct transit collides
     object_points: int = 2000  # surface samples of the object for the gripper check
+    #: Table clearing: after the move to the side, carry the object in joint space to the arm's home
+    #: configuration (the hand above the drop zone beside the table, out of the camera's view).
+    drop: bool = False
 
 
 @dc.dataclass
@@ -225,8 +232,27 @@ def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int = 0) -> np.ndarr
 # --- the planning world ---------------------------------------------------------------------------
 
 
+@dc.dataclass
+class _SceneObject:
+    """An object of the planning scene: its collision geometries and the points of the gripper check."""
+
+    geometry_ids: list
+    points_W: np.ndarray
+
+
 class PlanningScene:
-    """The PR2, the table and (optionally) one object welded at its estimated pose, for planning.
+    """The PR2, a table and objects, for planning: the kinematic world the IK filter checks against.
+
+    Two ways to build one:
+
+    * ``PlanningScene(scenario, object_sdf, X_WO)``: known geometry (the scenario's table, one object model
+      welded at ``X_WO``); for tests and for experiments on known objects;
+    * :meth:`from_world_model`: what the robot perceived (:class:`~drake_grasp.execution.world_model.WorldModel`):
+      the estimated table slab and each object's solid as convex obstacles, and each object's points for
+      the gripper check. This is what the station plans with.
+
+    One object at a time is the **target** (the one being grasped, :meth:`select_target`): the hand may
+    touch it at the grasp and carries it afterwards; every other object is an obstacle like the table.
 
     Parameters
     ----------
@@ -243,9 +269,9 @@ class PlanningScene:
 
     Notes
     -----
-    Three contexts hold three collision-filter settings of the same world: ``full`` (every pair),
-    ``grasp`` (the hand may touch the object: hand-object pairs are filtered and left to the point
-    check) and ``carry`` (the object moves with the hand: every robot-object pair is filtered).
+    Three contexts per target hold three collision-filter settings of the same world: ``full`` (every
+    pair), ``grasp`` (the hand may touch the target: hand-target pairs are filtered and left to the point
+    check) and ``carry`` (the target moves with the hand: every robot-target pair is filtered).
     """
 
     def __init__(
@@ -256,36 +282,76 @@ class PlanningScene:
         object_points_W: np.ndarray | None = None,
         params: IkParams = IkParams(),
     ):
-        from drake_grasp.perception.scene import add_table  # scene pulls in the camera stack; import lazily
+        from drake_grasp.world import add_table
 
-        self.scenario = scenario
-        self.params = params
-        builder = DiagramBuilder()
-        # Discrete so the model's PD gains are accepted; only kinematics and geometry are used.
-        plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.001), builder)
-        self.pr2 = pr2_model.add_pr2(plant, scenario.torso_height, couple_fingers=False)
-        add_table(plant, scenario)
-        self.object_body = None
-        if object_sdf is not None:
+        def add_world(plant):
+            add_table(plant, scenario)
+            if object_sdf is None:
+                return [], None
             if X_WO is None:
                 raise ValueError("X_WO is required with object_sdf")
-            X_WO = X_WO if isinstance(X_WO, RigidTransform) else RigidTransform(np.asarray(X_WO))
+            X = X_WO if isinstance(X_WO, RigidTransform) else RigidTransform(np.asarray(X_WO))
             parser = Parser(plant)
             parser.SetAutoRenaming(True)
             (instance,) = parser.AddModels(str(object_sdf))
             (body_index,) = plant.GetBodyIndices(instance)
-            self.object_body = plant.get_body(body_index)
-            plant.WeldFrames(plant.world_frame(), self.object_body.body_frame(), X_WO)
+            body = plant.get_body(body_index)
+            plant.WeldFrames(plant.world_frame(), body.body_frame(), X)
+            return [body], X
+
+        self.scenario = scenario
+        self._build(scenario.torso_height, params, add_world, object_points_W)
+
+    @classmethod
+    def from_world_model(cls, world, torso_height: float, params: IkParams = IkParams()) -> "PlanningScene":
+        """The planning scene of a perceived :class:`~drake_grasp.execution.world_model.WorldModel`.
+
+        The table is its estimated slab, each object the convex hull of its solid; no true geometry.
+        """
+        scene = cls.__new__(cls)
+        scene.scenario = None
+        registered = {}
+
+        def add_world(plant):
+            world_body = plant.world_body()
+            if world.table is not None:
+                slab = world.table_slab()
+                plant.RegisterCollisionGeometry(world_body, RigidTransform(), Convex(slab.T, "perceived_table"),
+                                                "perceived_table", ProximityProperties())
+            for i, obj in enumerate(world.objects):
+                gid = plant.RegisterCollisionGeometry(
+                    world_body, RigidTransform(), Convex(np.asarray(obj.solid, float).T, f"perceived_object_{i}"),
+                    f"perceived_object_{i}", ProximityProperties())
+                registered[i] = gid
+            return [], None
+
+        scene._build(torso_height, params, add_world, None)
+        scene._world_ids = [g for g in scene._world_ids if g not in set(registered.values())]
+        scene._objects = [_SceneObject([registered[i]], np.asarray(o.gripper_points, float))
+                          for i, o in enumerate(world.objects)]
+        scene._set_categories()
+        scene.select_target(0 if scene._objects else -1)
+        return scene
+
+    def _build(self, torso_height: float, params: IkParams, add_world, object_points_W) -> None:
+        self.params = params
+        builder = DiagramBuilder()
+        # Discrete so the model's PD gains are accepted; only kinematics and geometry are used.
+        plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.001), builder)
+        self.pr2 = pr2_model.add_pr2(plant, torso_height, couple_fingers=False)
+        bodies, X_WO = add_world(plant)
         plant.Finalize()
         self.plant, self.scene_graph = plant, scene_graph
         self.diagram = builder.Build()
         self.X_WO = X_WO
+        self.object_body = bodies[0] if bodies else None
 
         inspector = scene_graph.model_inspector()
-        self._category = {}
         robot_bodies = set(self.pr2.robot_bodies())
         hand = set(self.pr2.gripper_bodies())
-        self._robot_ids, self._hand_ids, self._object_ids = [], [], []
+        self._robot_ids, self._hand_ids = [], []
+        self._world_ids = []  # the table and perceived obstacles
+        body_ids = {b.index(): [] for b in bodies}
         shapes_O = []
         for gid in inspector.GetAllGeometryIds(Role.kProximity):
             body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
@@ -293,38 +359,81 @@ class PlanningScene:
                 self._robot_ids.append(gid)
                 if body.index() in hand:
                     self._hand_ids.append(gid)
-            elif self.object_body is not None and body.index() == self.object_body.index():
-                self._object_ids.append(gid)
+            elif body.index() in body_ids:
+                body_ids[body.index()].append(gid)
                 shapes_O.append((inspector.GetShape(gid), inspector.GetPoseInFrame(gid)))
             else:
-                self._category[gid] = _TABLE
-        for gid in self._object_ids:
+                self._world_ids.append(gid)
+        self._objects = []
+        for body in bodies:
+            if object_points_W is not None:
+                points = np.asarray(object_points_W, float).reshape(-1, 3)
+            else:
+                per = max(1, params.object_points // max(1, len(shapes_O)))
+                pts = []
+                for k, (shape, X_OS) in enumerate(shapes_O):
+                    mesh = shape_to_trimesh(shape)
+                    if mesh is not None:
+                        pts.append(RigidTransform(X_WO.GetAsMatrix4() @ X_OS.GetAsMatrix4()).multiply(
+                            sample_surface(mesh, per, seed=k).T).T)
+                points = np.vstack(pts) if pts else np.zeros((0, 3))
+            self._objects.append(_SceneObject(body_ids[body.index()], points))
+        self._set_categories()
+        self._contexts_by_target = {}
+        self.select_target(0 if self._objects else -1)
+        self._init_kinematics()
+
+    def _set_categories(self) -> None:
+        self._object_ids_all = {gid for o in self._objects for gid in o.geometry_ids}
+        self._contexts_by_target = {}
+
+    @property
+    def n_objects(self) -> int:
+        return len(self._objects)
+
+    @property
+    def target(self) -> int:
+        return self._target
+
+    def nearest_object(self, p_W) -> int:
+        """Index of the object whose points come nearest ``p_W`` (3,), or -1 without objects."""
+        best, best_d = -1, np.inf
+        for k, obj in enumerate(self._objects):
+            if len(obj.points_W):
+                d = float(np.min(np.linalg.norm(obj.points_W - np.asarray(p_W, float), axis=1)))
+                if d < best_d:
+                    best, best_d = k, d
+        return best
+
+    def select_target(self, index: int) -> None:
+        """Make object ``index`` the target (-1: none, every object an obstacle)."""
+        if not -1 <= index < len(self._objects):
+            raise IndexError(f"target {index} requested, the scene has {len(self._objects)} objects")
+        self._target = int(index)
+        target_ids = self._objects[index].geometry_ids if index >= 0 else []
+        self._object_ids = list(target_ids)
+        self._category = {gid: _TABLE for gid in self._world_ids}
+        for gid in self._object_ids_all:
+            self._category[gid] = _OBSTACLE
+        for gid in target_ids:
             self._category[gid] = _OBJECT
+        self.object_points_W = self._objects[index].points_W if index >= 0 else np.zeros((0, 3))
+        if index not in self._contexts_by_target:
+            contexts = {}
+            for mode in ("full", "grasp", "carry"):
+                ctx = self.diagram.CreateDefaultContext()
+                if target_ids and mode != "full":
+                    others = self._hand_ids if mode == "grasp" else self._robot_ids
+                    manager = self.scene_graph.collision_filter_manager(
+                        self.scene_graph.GetMyMutableContextFromRoot(ctx))
+                    manager.Apply(CollisionFilterDeclaration().ExcludeBetween(
+                        GeometrySet(others), GeometrySet(target_ids)))
+                contexts[mode] = ctx
+            self._contexts_by_target[index] = contexts
+        self.contexts = self._contexts_by_target[index]
 
-        self.contexts = {}
-        for mode in ("full", "grasp", "carry"):
-            ctx = self.diagram.CreateDefaultContext()
-            if self._object_ids and mode != "full":
-                others = self._hand_ids if mode == "grasp" else self._robot_ids
-                manager = scene_graph.collision_filter_manager(scene_graph.GetMyMutableContextFromRoot(ctx))
-                manager.Apply(CollisionFilterDeclaration().ExcludeBetween(
-                    GeometrySet(others), GeometrySet(self._object_ids)))
-            self.contexts[mode] = ctx
-
-        if object_points_W is not None:
-            self.object_points_W = np.asarray(object_points_W, float).reshape(-1, 3)
-        elif shapes_O:
-            per = max(1, params.object_points // len(shapes_O))
-            pts = []
-            for k, (shape, X_OS) in enumerate(shapes_O):
-                mesh = shape_to_trimesh(shape)
-                if mesh is not None:
-                    pts.append(RigidTransform(X_WO.GetAsMatrix4() @ X_OS.GetAsMatrix4()).multiply(
-                        sample_surface(mesh, per, seed=k).T).T)
-            self.object_points_W = np.vstack(pts) if pts else np.zeros((0, 3))
-        else:
-            self.object_points_W = np.zeros((0, 3))
-
+    def _init_kinematics(self) -> None:
+        plant = self.plant
         self._q_index = self.pr2.arm_position_indices()
         self._finger_index = self.pr2.finger_position_indices()
         self.q_lower = plant.GetPositionLowerLimits()[self._q_index]
@@ -369,7 +478,7 @@ class PlanningScene:
             if pair.distance >= clearance:
                 continue
             cats = {self._category.get(pair.id_A, _SELF), self._category.get(pair.id_B, _SELF)}
-            cat = _TABLE if _TABLE in cats else (_OBJECT if _OBJECT in cats else _SELF)
+            cat = next((c for c in (_TABLE, _OBSTACLE, _OBJECT) if c in cats), _SELF)
             out.append((cat, float(pair.distance)))
         return sorted(out, key=lambda c: c[1])
 
@@ -461,8 +570,10 @@ class PlanningScene:
 
 def _reason_for(collisions: list[tuple[str, float]], where: str) -> str:
     reasons = {
-        "grasp": {_TABLE: REASON_TABLE_GRASP, _OBJECT: REASON_OBJECT_GRASP, _SELF: REASON_SELF_GRASP},
-        "pregrasp": {_TABLE: REASON_TABLE_PREGRASP, _OBJECT: REASON_OBJECT_PREGRASP, _SELF: REASON_SELF_PREGRASP},
+        "grasp": {_TABLE: REASON_TABLE_GRASP, _OBJECT: REASON_OBJECT_GRASP, _OBSTACLE: REASON_OBSTACLE_GRASP,
+                  _SELF: REASON_SELF_GRASP},
+        "pregrasp": {_TABLE: REASON_TABLE_PREGRASP, _OBJECT: REASON_OBJECT_PREGRASP,
+                     _OBSTACLE: REASON_OBSTACLE_PREGRASP, _SELF: REASON_SELF_PREGRASP},
     }[where]
     return reasons[collisions[0][0]] if collisions else REASON_NO_IK
 
@@ -515,8 +626,27 @@ def _check_path(scene: PlanningScene, knots: np.ndarray, opening: float, mode: s
                     return "leaves the straight line"
         hits = scene.collisions(mode, q, opening, p.path_clearance)
         if hits:
-            return "with the " + hits[0][0] if hits[0][0] != _SELF else "self-collision"
+            return {_SELF: "self-collision", _OBSTACLE: "with another object"}.get(hits[0][0], "with the " + hits[0][0])
     return ""
+
+
+def _drop_path(scene: PlanningScene, q_side: np.ndarray, X_side: np.ndarray, width: float) -> np.ndarray | None:
+    """Joint knots carrying the target from the side pose to the home configuration, or None.
+
+    Straight in joint space if that is clear of the table and the other objects, else through a waypoint
+    raised above the side pose.
+    """
+    p = scene.params
+    q_home = scene.unwrap(pr2_model.HOME_Q_ARM, q_side)
+    direct = np.array([q_side, q_home])
+    if not _check_path(scene, direct, width, "carry"):
+        return direct
+    X_up = offset_pose(X_side, d_W=(0.0, 0.0, p.transit_raise))
+    q_up = scene.solve_ik(X_up, q_side, width, mode="carry", q_nominal=q_side)
+    if q_up is None:
+        return None
+    raised = np.array([q_side, scene.unwrap(q_up, q_side), q_home])
+    return None if _check_path(scene, raised, width, "carry") else raised
 
 
 def _plan_one(scene: PlanningScene, X_WG: np.ndarray, width: float, q_start: np.ndarray,
@@ -609,6 +739,12 @@ def _plan_one(scene: PlanningScene, X_WG: np.ndarray, width: float, q_start: np.
                 continue
         segments = {"transit": transit, "approach": approach, "lift": lift, "side": side}
         q = {"pregrasp": q_p, "grasp": approach[-1], "lift": lift[-1], "side": side[-1]}
+        if p.drop:
+            drop = _drop_path(scene, side[-1], X_side, width)
+            if drop is None:
+                fail(f"{REASON_DROP}: the carry to the arm's home configuration collides", _TRANSIT_STAGE)
+                continue
+            segments["drop"], q["drop"] = drop, drop[-1]
         return GraspPlan(True, "", np.array(X_WG), width=width, opening=opening, segments=segments, q=q)
     raise best
 
@@ -703,6 +839,8 @@ class FilterResult:
     failures : list of (int, str)
         (index, reason) of every infeasible grasp checked.
     ik_s : float
+    target : int
+        The scene object the feasible grasp is for (-1 if none).
     """
 
     plan: GraspPlan | None
@@ -710,6 +848,7 @@ class FilterResult:
     tried: int
     failures: list
     ik_s: float
+    target: int = -1
 
 
 def first_feasible(
@@ -721,6 +860,7 @@ def first_feasible(
     q_start: np.ndarray | None = None,
     seed: int = 0,
     max_tries: int | None = None,
+    object_ids: np.ndarray | None = None,
 ) -> FilterResult:
     """Check grasps in decreasing confidence (input order if none) and stop at the first feasible one.
 
@@ -734,6 +874,9 @@ def first_feasible(
         Grasp i uses the IK seed sequence (seed, i), so its plan does not depend on the others.
     max_tries : int, optional
         Stop after this many grasps.
+    object_ids : ndarray, shape (N,), optional
+        The scene object each grasp is for (its target; -1: the object nearest the grasp). Without it the
+        scene's current target is used for every grasp.
     """
     start = time.perf_counter()
     X_WG = np.asarray(X_WG, float).reshape(-1, 4, 4)
@@ -743,9 +886,12 @@ def first_feasible(
         order = np.argsort(-np.asarray(confidence, float), kind="stable")
     failures = []
     for tried, i in enumerate(order[: max_tries or len(order)], start=1):
+        if object_ids is not None and scene.n_objects:
+            k = int(object_ids[i])
+            scene.select_target(k if 0 <= k < scene.n_objects else scene.nearest_object(X_WG[i][:3, 3]))
         plan = plan_grasp(scene, X_WG[i], float(widths[i]), q_start=q_start, seed=(seed, int(i)))
         if plan.feasible:
-            return FilterResult(plan, int(i), tried, failures, time.perf_counter() - start)
+            return FilterResult(plan, int(i), tried, failures, time.perf_counter() - start, scene.target)
         failures.append((int(i), plan.reason))
     return FilterResult(None, -1, len(failures), failures, time.perf_counter() - start)
 
@@ -759,35 +905,127 @@ def grasp_arrays(grasps) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         np.asarray(rest[0], float) if rest else None)
 
 
+@dc.dataclass(frozen=True, eq=False)
+class GraspChoice:
+    """What the IK filter decided at one look.
+
+    Attributes
+    ----------
+    grasps : GraspSet
+        The ranked grasps it checked (``object_id``: the perceived object of each).
+    result : FilterResult
+        The first feasible grasp (``result.index`` into ``grasps``, ``result.target`` its object) or none.
+    world : WorldModel
+        The perceived world the plans were checked against.
+    plan : object
+        The planner's plan (a ``ScenePlan``: why objects without grasps have none), or None.
+    scene_s : float
+        Wall time to build the planning scene (s).
+    """
+
+    grasps: object
+    result: FilterResult
+    world: object
+    plan: object = None
+    scene_s: float = 0.0
+
+    def object_reasons(self) -> list[str]:
+        """Why each perceived object was not grasped at this look ("" for the one that is)."""
+        n = len(self.world.objects) if self.world is not None else 0
+        reasons = [""] * n
+        planner_reasons = tuple(getattr(self.plan, "reasons", ()) or ())
+        ids = np.asarray(getattr(self.grasps, "object_id", np.zeros(0, int)))
+        for k in range(n):
+            if k == self.result.target:
+                continue
+            mine = [r for i, r in self.result.failures if 0 <= i < len(ids) and ids[i] == k]
+            if mine:
+                reasons[k] = f"no feasible grasp ({len(mine)} checked: {_common(mine)})"
+            elif not np.any(ids == k):
+                reasons[k] = planner_reasons[k] if k < len(planner_reasons) and planner_reasons[k] else "no grasp proposed"
+            else:
+                reasons[k] = "not tried (a more confident grasp of another object was feasible)"
+        return reasons
+
+
+def _common(reasons: list[str]) -> str:
+    """The most frequent failure reason (its first phrase), with how often it occurred."""
+    heads = [r.split(":")[0] for r in reasons]
+    best = max(set(heads), key=heads.count)
+    return best if len(heads) == 1 else f"{heads.count(best)}x {best}"
+
+
 class IkFeasibilityFilter(LeafSystem):
-    """Thin adapter of :func:`first_feasible`: ranked grasps in, the first feasible plan out.
+    """Ranked grasps in, the first one the PR2 can execute out, checked against the perceived world.
 
     .. pydrake_system::
 
         name: IkFeasibilityFilter
         input_ports:
         - grasps
+        - world_model
         - arm_position
+        - plan
         output_ports:
-        - result
+        - choice
 
-    ``grasps`` (abstract) holds a ``GraspSet`` or a tuple (X (N,4,4), width (N,)[, confidence (N,)])
-    in the world frame; ``arm_position`` (7,) is where the transit starts. ``result`` is a
-    :class:`FilterResult`, computed when evaluated (planning takes seconds of wall time).
+    ``grasps``: a :class:`~drake_grasp.core.GraspSet` in the world frame (``object_id`` names each grasp's
+    perceived object, its target in the planning scene). ``world_model``: a
+    :class:`~drake_grasp.execution.world_model.WorldModel`, from which the planning scene is built
+    (:meth:`PlanningScene.from_world_model`). ``arm_position`` (7,): where the transit starts. ``plan``
+    (optional): the planner's plan, for the reasons of objects without grasps. ``choice``: a
+    :class:`GraspChoice`, computed when evaluated (planning takes seconds of wall time), so the
+    :class:`~drake_grasp.execution.executive.GraspExecutive` evaluates it only when it looks.
+
+    Parameters
+    ----------
+    torso_height : the PR2's torso lift (m).
+    params : IkParams
+    seed : IK seeds (grasp i uses (seed, i)).
+    max_tries : check at most this many grasps per look.
     """
 
-    def __init__(self, scene: PlanningScene, seed: int = 0):
+    def __init__(self, torso_height: float, params: IkParams = IkParams(), *, seed: int = 0,
+                 max_tries: int | None = 20):
         super().__init__()
-        self._scene, self._seed = scene, seed
+        self._torso, self._params, self._seed, self._max_tries = float(torso_height), params, int(seed), max_tries
         self.grasps_input_port = self.DeclareAbstractInputPort("grasps", AbstractValue.Make(object()))
+        self.world_model_input_port = self.DeclareAbstractInputPort("world_model", AbstractValue.Make(object()))
         self.arm_position_input_port = self.DeclareVectorInputPort("arm_position", 7)
-        self.result_output_port = self.DeclareAbstractOutputPort(
-            "result", lambda: AbstractValue.Make(FilterResult(None, -1, 0, [], 0.0)), self._calc_result,
-            prerequisites_of_calc={self.all_input_ports_ticket()},
+        self.plan_input_port = self.DeclareAbstractInputPort("plan", AbstractValue.Make(object()))
+        self.choice_output_port = self.DeclareAbstractOutputPort(
+            "choice", lambda: AbstractValue.Make(GraspChoice(None, FilterResult(None, -1, 0, [], 0.0), None)),
+            self._calc_choice, prerequisites_of_calc={self.all_input_ports_ticket()},
         )
 
-    def _calc_result(self, context, output):
-        X, width, confidence = grasp_arrays(self.grasps_input_port.Eval(context))
-        q_start = self.arm_position_input_port.Eval(context)
-        output.set_value(first_feasible(self._scene, X, width, confidence=confidence,
-                                        q_start=q_start, seed=self._seed))
+    def _calc_choice(self, context, output):
+        grasps = self.grasps_input_port.Eval(context)
+        world = self.world_model_input_port.Eval(context)
+        plan = self.plan_input_port.Eval(context) if self.plan_input_port.HasValue(context) else None
+        output.set_value(choose_grasp(grasps, world, self.arm_position_input_port.Eval(context), self._torso,
+                                      self._params, seed=self._seed, max_tries=self._max_tries, plan=plan))
+
+
+def _nearest_perceived(world, p_W: np.ndarray) -> int:
+    d = [float(np.min(np.linalg.norm(o.points - p_W, axis=1))) if len(o.points) else np.inf for o in world.objects]
+    return int(np.argmin(d))
+
+
+def choose_grasp(grasps, world, q_start: np.ndarray, torso_height: float, params: IkParams = IkParams(), *,
+                 seed: int = 0, max_tries: int | None = 20, plan=None) -> GraspChoice:
+    """The first feasible grasp of a ranked set in the planning scene of a perceived world."""
+    X, width, confidence = grasp_arrays(grasps)
+    if len(X) == 0 or world is None or not world.objects:
+        return GraspChoice(grasps, FilterResult(None, -1, 0, [], 0.0), world, plan)
+    object_ids = np.asarray(getattr(grasps, "object_id", np.full(len(X), -1))).copy()
+    unknown = object_ids < 0
+    if np.any(unknown):  # grasps for no particular object: the perceived object each one is nearest
+        object_ids[unknown] = [_nearest_perceived(world, X[i][:3, 3]) for i in np.flatnonzero(unknown)]
+        if hasattr(grasps, "with_object_id"):
+            grasps = grasps.with_object_id(object_ids)
+    start = time.perf_counter()
+    scene = PlanningScene.from_world_model(world, torso_height, params)
+    scene_s = time.perf_counter() - start
+    result = first_feasible(scene, X, width, confidence=confidence, q_start=np.asarray(q_start, float), seed=seed,
+                            max_tries=max_tries, object_ids=object_ids)
+    return GraspChoice(grasps, result, world, plan, scene_s)

@@ -1,8 +1,8 @@
 """Physics check of the robot: each test object at one pose, grasped with its simple grasp.
 
 ``drake-grasp bench execute [--objects ...] [--json FILE]`` executes, for every test object, the
-ranked grasps of :func:`drake_grasp.planning.simple_grasps.simple_grasps` (the first IK-feasible one runs)
-with the PR2 in hydroelastic physics and
+ranked grasps of :func:`drake_grasp.planning.simple_grasps.simple_grasps` (computed on the true model at
+its true pose; the first IK-feasible one runs) with the PR2 through the station and
 reports how many are lifted and moved, why the others failed, and the real-time factor.
 """
 
@@ -20,7 +20,9 @@ DEFAULT_POSE = (0.64, -0.05, 0.4)
 
 def run_execution_benchmark(names: list[str], pose=DEFAULT_POSE, seed: int = 0,
                             progress: bool = True) -> dict:
-    from drake_grasp.execution.run import execute_grasps
+    """Each named object at ``pose``, its ranked simple grasps tried by the PR2 through the station."""
+    from drake_grasp.core import GraspSet
+    from drake_grasp.station import execute_grasps
 
     rows = []
     for name in tqdm(names, desc="executions", disable=not progress):
@@ -31,19 +33,20 @@ def run_execution_benchmark(names: list[str], pose=DEFAULT_POSE, seed: int = 0,
         scenario.seed = seed
         X_WO = RigidTransform(RollPitchYaw(0, 0, yaw), [x, y, scenario.table.height]).GetAsMatrix4()
         candidates = simple_grasps(model, X_WO)  # ranked; the robot skips infeasible ones
-        report = execute_grasps(scenario, np.array([g.X_WG for g in candidates]),
-                                [g.width for g in candidates], seed=seed)
-        ran = candidates[report["executed_index"]] if report["executed_index"] >= 0 else candidates[0]
+        grasps = GraspSet(np.array([g.X_WG for g in candidates]), [g.width for g in candidates],
+                          np.linspace(1.0, 0.5, len(candidates)), "simple")
+        report = execute_grasps(scenario, grasps)
+        attempt = report.attempts[0] if report.attempts else None
+        ran = candidates[attempt.grasp["rank"]] if attempt else candidates[0]
         rows.append({
-            "object": name, "class": model.object_class, "grasp": ran.kind,
-            "candidates": len(candidates), "tried": report["tried"],
-            "section_width": round(ran.section_width, 4),
-            "success": bool(report["success"]), "reason": report["reason"],
-            "ik_failures": report["ik_failures"], "lift_height": report["lift_height"],
-            "realtime_factor": report["timings"].get("realtime_factor"),
-            "sim_time_s": report["timings"]["sim_time_s"], "execute_s": report["timings"]["execute_s"],
+            "object": name, "class": model.object_class, "grasp": ran.kind, "candidates": len(candidates),
+            "tried": attempt.tried if attempt else len(candidates), "section_width": round(ran.section_width, 4),
+            "success": bool(report.success), "reason": report.reason,
+            "ik_failures": attempt.ik_failures if attempt else [], "lift_height": attempt.lift_height if attempt else None,
+            "realtime_factor": report.timings.get("realtime_factor"), "sim_time_s": report.timings["sim_time_s"],
+            "wall_s": report.timings["wall_s"],
         })
-    executed = [r for r in rows if r["realtime_factor"] and r["sim_time_s"] > 1.0]
+    executed = [r for r in rows if r["realtime_factor"] and r["lift_height"] is not None]
     summary = {
         "objects": len(rows),
         "lifted_and_moved": sum(r["success"] for r in rows),

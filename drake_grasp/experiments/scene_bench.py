@@ -8,14 +8,8 @@ Run with ``drake-grasp bench scene [--poses 3] [--seed 0] [--json FILE]``.
 import numpy as np
 from tqdm import tqdm
 
+from drake_grasp.experiments.trials import random_poses
 from drake_grasp.scenario import ObjectPlacement, load_scenario
-
-
-def random_poses(n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) object poses (x, y, yaw) spread over the robot's usual workspace on the table."""
-    return np.column_stack([
-        rng.uniform(0.58, 0.75, n), rng.uniform(-0.15, 0.15, n), rng.uniform(-np.pi, np.pi, n)
-    ])
 
 
 def run_scene_benchmark(names: list[str], poses_per_object: int = 3, seed: int = 0,
@@ -26,7 +20,7 @@ def run_scene_benchmark(names: list[str], poses_per_object: int = 3, seed: int =
     -------
     dict with per-scene ``rows`` and a ``summary`` (medians, counts).
     """
-    from drake_grasp.perception.scene import build_scene, observe
+    from drake_grasp.station import look
 
     rng = np.random.default_rng(seed)
     rows = []
@@ -35,7 +29,7 @@ def run_scene_benchmark(names: list[str], poses_per_object: int = 3, seed: int =
         scenario = load_scenario()
         scenario.objects = [ObjectPlacement(model=name, x=float(x), y=float(y), yaw=float(yaw))]
         scenario.seed = seed
-        obs, _ = observe(build_scene(scenario))
+        obs, _, _ = look(scenario)
         seg = obs.segmentation
         p_WO = obs.true_poses[0].translation()
         offsets = [float(np.hypot(*(c.centroid[:2] - p_WO[:2]))) for c in seg.clusters]

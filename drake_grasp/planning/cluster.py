@@ -36,16 +36,14 @@ default opening (8.6 cm) are retried at the maximum (9 cm). Accepted grasps are 
   opening just ahead of the fingertips (a tapering part squeezed out), and every colliding point.
 
 The raw score maps to a success probability through the calibration curve
-(``models/calibration/cluster.json``, :func:`load_calibration`; fitted by
+(``models/calibration/cluster.json``, :func:`drake_grasp.curves.load_cluster_calibration`; fitted by
 :func:`drake_grasp.calibration.cluster.run_cluster_calibration`); without one, the original's sigmoid
 centred at 50 (0.95 at 200) is used.
 
-Pure functions: :func:`plan_cluster_grasps`, :func:`score_on_cluster`, :func:`evaluate_on_cluster`,
-:func:`cluster_evaluator`. Drake system: :class:`ClusterGraspPlanner`. Pipeline API for the command
-line: :func:`plan_report`, :func:`plan_source`, :func:`run_cluster_pipeline`; drawing:
-:func:`drake_grasp.grasp_drawing.draw_grasps`; evaluations: :mod:`drake_grasp.calibration.cluster`
-(:func:`~drake_grasp.calibration.cluster.evaluate_pipeline`,
-:func:`~drake_grasp.calibration.cluster.benchmark_planner`).
+Pure functions: :func:`plan_cluster_grasps`, :func:`plan_segmentation`, :func:`score_on_cluster`,
+:func:`evaluate_on_cluster`, :func:`cluster_evaluator`. The Drake system is
+:class:`drake_grasp.planning.systems.ClusterGraspPlanner`; drawing:
+:func:`drake_grasp.grasp_drawing.draw_grasps`; the calibration: :mod:`drake_grasp.calibration.cluster`.
 
 Conventions: world frame W (z up), grasp frame G (+x approach, +y closing, origin midway between
 the pads; DESIGN.md 3); poses are (N, 4, 4) arrays.
@@ -56,12 +54,9 @@ from __future__ import annotations
 import dataclasses as dc
 import math
 import time
-from pathlib import Path
 from typing import Callable, Mapping
 
 import numpy as np
-from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import LeafSystem, ValueProducer
 
 from drake_grasp.execution import robot as pr2
 from drake_grasp.core import GraspSet, merge_near_duplicates
@@ -971,7 +966,22 @@ def cluster_evaluator(cluster: Cluster, table: TablePlane, *, advance: bool = Fa
     def evaluate(X_WG: np.ndarray) -> np.ndarray:
         return evaluate_on_cluster(X_WG, cluster, table, advance=advance, params=params, calibration=calibration)
 
+    # The combiner's bound (drake_grasp.core.combine, lazy): no grasp can score more than the score's
+    # largest possible value, so its confidence is at most that value's probability.
+    evaluate.max_confidence = _max_confidence(params, calibration)
     return evaluate
+
+
+def _max_confidence(params: ClusterPlannerParams, calibration: ScoreCalibration) -> float:
+    """Probability of the largest raw score any grasp can get: every reward term at its cap, every
+    penalty 0 (the calibration is increasing); the calibration's ceiling if a weight is negative."""
+    w = params.weights
+    rewards = (w.per_point * w.point_cap, w.overhead, w.fit, w.edge, w.alignment)
+    penalties = (w.widens_ahead, w.palm_per_mm, w.palm_cap, w.side_per_mm, w.side_cap, w.centre_per_mm,
+                 w.centre_cap, w.per_colliding_point)
+    if min(*rewards, *penalties) < 0 or w.point_cap < 0:
+        return float(calibration.parameters["k"])
+    return float(calibration.probability(float(sum(rewards))))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -1020,267 +1030,3 @@ def plan_segmentation(segmentation: SegmentationResult,
         reason = "" if len(grasps) else "; ".join(f"cluster {i}: {p.reason}" for i, p in enumerate(plans))
     return SegmentationPlan(grasps[order], index[order], raw[order], kinds[order], section[order], plans, reason)
 
-
-class ClusterGraspPlanner(LeafSystem):
-    """Proposes grasps on every segmented cluster (the cluster representation's planner).
-
-    .. pydrake_system::
-
-        name: ClusterGraspPlanner
-        input_ports:
-        - segmentation
-        output_ports:
-        - grasps
-        - plan
-
-    ``segmentation`` is a :class:`~drake_grasp.perception.segmentation.SegmentationResult` (abstract value);
-    ``grasps`` a :class:`~drake_grasp.core.GraspSet` (world frame, sorted, ``source="cluster"``);
-    ``plan`` the full :class:`SegmentationPlan` (per-cluster plans, raw scores, reasons).
-    """
-
-    def __init__(self, params: ClusterPlannerParams = ClusterPlannerParams(),
-                 calibration: ScoreCalibration | None = None):
-        super().__init__()
-        self._params = params
-        self._calibration = calibration if calibration is not None else load_cluster_calibration()
-        self.segmentation_input_port = self.DeclareAbstractInputPort(
-            "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected")))
-        # Both outputs come from one cached plan.
-        self._plan_cache = self.DeclareCacheEntry(
-            "plan_cache",
-            ValueProducer(allocate=lambda: AbstractValue.Make(_EMPTY_SEGMENTATION_PLAN), calc=self._calc_plan_cache),
-            prerequisites_of_calc={self.input_port_ticket(self.segmentation_input_port.get_index())})
-        self.grasps_output_port = self.DeclareAbstractOutputPort(
-            "grasps", lambda: AbstractValue.Make(GraspSet.empty()), self._calc_grasps,
-            prerequisites_of_calc={self._plan_cache.ticket()})
-        self.plan_output_port = self.DeclareAbstractOutputPort(
-            "plan", lambda: AbstractValue.Make(_EMPTY_SEGMENTATION_PLAN), self._calc_plan,
-            prerequisites_of_calc={self._plan_cache.ticket()})
-
-    def _calc_plan_cache(self, context, value):
-        value.set_value(plan_segmentation(self.segmentation_input_port.Eval(context), self._params,
-                                          self._calibration))
-
-    def _calc_grasps(self, context, output):
-        output.set_value(self._plan_cache.Eval(context).grasps)
-
-    def _calc_plan(self, context, output):
-        output.set_value(self._plan_cache.Eval(context))
-
-
-_EMPTY_SEGMENTATION_PLAN = SegmentationPlan(GraspSet.empty(), np.zeros(0, int), np.zeros(0), np.zeros(0, "<U10"),
-                                            np.zeros(0), [], "not evaluated")
-
-
-# ---------------------------------------------------------------------------------------------------
-# Pipeline: render or read a cloud, segment, plan (and execute)
-
-
-@dc.dataclass
-class PlannedScene:
-    """What :func:`plan_source` saw and planned.
-
-    Attributes
-    ----------
-    points : (N, 3) the cloud (world frame, finite points).
-    segmentation : the segmenter's result.
-    plan : grasps of the target cluster (a scenario) or of every cluster (a cloud file).
-    target : index of the target cluster, or None (every cluster).
-    timings : {render_s, settle_s (scenario only), segment_s, plan_s}.
-    source : "scenario" or "cloud"; name : the object's model or the file's name.
-    true_pose : {x, y, z, yaw} of the object after settling (scenario only).
-    """
-
-    points: np.ndarray
-    segmentation: SegmentationResult
-    plan: SegmentationPlan
-    target: int | None
-    timings: dict
-    source: str
-    name: str
-    true_pose: dict | None = None
-
-
-def read_cloud(path) -> np.ndarray:
-    """(N, 3) finite points of a PLY or PCD file (open3d), world frame, metres, z up."""
-    import open3d as o3d
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"cloud file not found: {path}")
-    if path.suffix.lower() not in (".ply", ".pcd"):
-        raise ValueError(f"{path}: expected a .ply or .pcd point cloud")
-    points = np.asarray(o3d.io.read_point_cloud(str(path)).points, float)
-    points = points[np.all(np.isfinite(points), axis=1)] if len(points) else points.reshape(0, 3)
-    if len(points) == 0:
-        raise ValueError(f"{path}: no points read (empty or unreadable cloud)")
-    return points
-
-
-def nearest_cluster(segmentation: SegmentationResult, xy) -> int | None:
-    """Index of the cluster whose box centre is nearest to ``xy`` (2,) in the table plane, or None."""
-    if not segmentation.clusters:
-        return None
-    d = [float(np.hypot(*(np.asarray(c.X_WB)[:2, 3] - np.asarray(xy, float)[:2]))) for c in segmentation.clusters]
-    return int(np.argmin(d))
-
-
-def plan_source(source, seed: int = 0, *, params: ClusterPlannerParams = ClusterPlannerParams(),
-                calibration: ScoreCalibration | None = None) -> PlannedScene:
-    """Render (a :class:`~drake_grasp.scenario.Scenario`) or read (a PLY/PCD path, or (N, 3) points) a
-    tabletop cloud, segment it and plan cluster grasps.
-
-    Parameters
-    ----------
-    source : Scenario, str/Path of a .ply/.pcd file, or (N, 3) array of world-frame points.
-    seed : the scenario's stereo-noise seed (a copy is rendered), or the segmenter's RANSAC seed for
-        clouds.
-
-    Returns
-    -------
-    PlannedScene. For a scenario the target is the cluster nearest the first object's placement.
-    """
-    from drake_grasp.scenario import Scenario
-    from drake_grasp.perception.segmentation import SegmenterParams, segment_cloud
-
-    calibration = calibration if calibration is not None else load_cluster_calibration()
-    timings = {}
-    if isinstance(source, Scenario):
-        from drake_grasp.reports import pose_summary
-        from drake_grasp.perception.scene import build_scene, observe
-
-        scenario = dc.replace(source, seed=int(seed))
-        obs, _ = observe(build_scene(scenario))
-        points, seg = obs.points, obs.segmentation
-        timings.update(settle_s=round(obs.settle_s, 4), render_s=round(obs.render_s, 4),
-                       segment_s=round(obs.segment_s, 4))
-        placement = scenario.objects[0]
-        target = nearest_cluster(seg, (placement.x, placement.y))
-        name = placement.model or Path(placement.mesh).stem
-        kind, true_pose = "scenario", pose_summary(obs.true_poses[0])
-    else:
-        if isinstance(source, (str, Path)):
-            name, points = Path(source).name, read_cloud(source)
-        else:
-            name, points = "points", np.asarray(source, float).reshape(-1, 3)
-        t0 = time.perf_counter()
-        seg = segment_cloud(points, SegmenterParams(seed=int(seed)))
-        timings["segment_s"] = round(time.perf_counter() - t0, 4)
-        target, kind, true_pose = None, "cloud", None
-    t0 = time.perf_counter()
-    if target is None:
-        plan = plan_segmentation(seg, params, calibration)
-    else:
-        only = SegmentationResult(seg.table, [seg.clusters[target]], seg.reason, seg.n_input_points,
-                                  seg.n_valid_points)
-        plan = plan_segmentation(only, params, calibration)
-        plan = dc.replace(plan, cluster_index=np.full(len(plan.grasps), target))
-    if not seg.clusters:
-        plan = dc.replace(plan, reason=f"{REASON_NO_CLUSTER}: {seg.reason or 'nothing segmented'}")
-    timings["plan_s"] = round(time.perf_counter() - t0, 4)
-    return PlannedScene(points, seg, plan, target, timings, kind, name, true_pose)
-
-
-def grasp_rows(plan: SegmentationPlan, max_grasps: int | None = None) -> list[dict]:
-    """JSON-ready ranked grasps: rank, position, quaternion (w, x, y, z), width, confidence, raw score,
-    kind, cluster."""
-    g = plan.grasps if max_grasps is None else plan.grasps[:max_grasps]
-    rows = []
-    for i in range(len(g)):
-        rows.append({
-            "rank": i, "position": [round(float(v), 6) for v in g.positions[i]],
-            "quaternion_wxyz": [round(float(v), 6) for v in g.quaternions[i]],
-            "width": round(float(g.width[i]), 6), "confidence": round(float(g.confidence[i]), 6),
-            "raw_score": round(float(plan.raw_scores[i]), 3), "kind": str(plan.kinds[i]),
-            "cluster": int(plan.cluster_index[i]),
-        })
-    return rows
-
-
-def plan_report(source, seed: int = 0, *, meshcat=None, max_grasps: int | None = None,
-                params: ClusterPlannerParams = ClusterPlannerParams(),
-                calibration: ScoreCalibration | None = None) -> dict:
-    """Plan cluster grasps for a scenario or a cloud and report them (the ``drake-grasp plan --planner
-    cluster`` JSON).
-
-    Parameters
-    ----------
-    source : Scenario, PLY/PCD path or (N, 3) points (see :func:`plan_source`).
-    seed : stereo-noise seed of the rendered scenario, or the segmenter's seed for a cloud.
-    meshcat : optional Meshcat: draws the cloud, the clusters and the grasps coloured by confidence.
-    max_grasps : report at most this many (all by default).
-
-    Returns
-    -------
-    dict (JSON-ready): ``planner``, ``source``, ``object``, ``n_cloud_points``, ``segmentation``,
-    ``target_cluster``, ``n_grasps``, ``grasps`` (ranked: ``position``, ``quaternion_wxyz``,
-    ``width``, ``confidence``, ``raw_score``, ``kind``, ``cluster``), ``reason`` ("" unless there is no
-    grasp), ``rejections`` per cluster, ``calibration``, ``true_pose`` (scenario) and ``timings``
-    {segment_s, plan_s, ...}.
-    """
-    from drake_grasp.reports import segmentation_summary
-
-    calibration = calibration if calibration is not None else load_cluster_calibration()
-    scene = plan_source(source, seed, params=params, calibration=calibration)
-    if meshcat is not None:
-        from drake_grasp.grasp_drawing import draw_grasps
-        from drake_grasp.visualization import draw_segmentation
-
-        draw_segmentation(meshcat, scene.points, scene.segmentation)
-        draw_grasps(meshcat, scene.plan.grasps if max_grasps is None else scene.plan.grasps[:max_grasps])
-    return {
-        "planner": "cluster", "source": scene.source, "object": scene.name,
-        "n_cloud_points": int(len(scene.points)), "segmentation": segmentation_summary(scene.segmentation),
-        "target_cluster": scene.target, "n_grasps": int(len(scene.plan.grasps)),
-        "grasps": grasp_rows(scene.plan, max_grasps), "reason": scene.plan.reason,
-        "rejections": [{"n_candidates": p.n_candidates, **p.rejections} for p in scene.plan.plans],
-        "calibration": calibration.source, "true_pose": scene.true_pose, "timings": scene.timings,
-    }
-
-
-def run_cluster_pipeline(scenario, seed: int = 0, *, meshcat=None, max_tries: int = 20,
-                         params: ClusterPlannerParams = ClusterPlannerParams(),
-                         calibration: ScoreCalibration | None = None) -> dict:
-    """Render, segment, plan with the cluster planner and execute with the PR2 in physics.
-
-    The ranked grasps of the target cluster (at most ``max_tries``) go to
-    :func:`~drake_grasp.execution.run.execute_grasps`, which skips IK-infeasible ones and executes the
-    first feasible.
-
-    Returns
-    -------
-    dict (JSON-ready): the execution report's fields (``success``, ``reason``, ``tried``,
-    ``executed_index``, ``ik_failures``, ...) plus ``planner`` (the :func:`plan_report` dict) and
-    ``executed_grasp`` (that grasp's row, or None); ``timings`` gains ``segment_s`` and ``plan_s``.
-    """
-    from drake_grasp.execution.run import execute_grasps, nothing_to_try
-    from drake_grasp.reports import segmentation_summary
-
-    calibration = calibration if calibration is not None else load_cluster_calibration()
-    scene = plan_source(scenario, seed, params=params, calibration=calibration)
-    planner = {
-        "planner": "cluster", "object": scene.name, "n_cloud_points": int(len(scene.points)),
-        "segmentation": segmentation_summary(scene.segmentation), "target_cluster": scene.target,
-        "n_grasps": int(len(scene.plan.grasps)), "grasps": grasp_rows(scene.plan, max_tries),
-        "reason": scene.plan.reason,
-        "rejections": [{"n_candidates": p.n_candidates, **p.rejections} for p in scene.plan.plans],
-        "calibration": calibration.source, "timings": scene.timings,
-    }
-    grasps = scene.plan.grasps[:max_tries]
-    if meshcat is not None:
-        from drake_grasp.grasp_drawing import draw_grasps
-        from drake_grasp.visualization import draw_segmentation
-
-        draw_segmentation(meshcat, scene.points, scene.segmentation)
-        draw_grasps(meshcat, grasps)
-    run_scenario = dc.replace(scenario, seed=int(seed))
-    if len(grasps) == 0:
-        report = nothing_to_try(scene.name, f"no cluster grasp: {scene.plan.reason}")
-    else:
-        report = execute_grasps(run_scenario, grasps.X, grasps.width, seed=seed, meshcat=meshcat)
-    i = report.get("executed_index", -1)
-    report["executed_grasp"] = planner["grasps"][i] if i is not None and i >= 0 else None
-    report["planner"] = planner
-    report["timings"] = {**report.get("timings", {}), "segment_s": scene.timings.get("segment_s"),
-                         "plan_s": scene.timings.get("plan_s")}
-    return report

@@ -19,9 +19,9 @@ surface lies between the object's centre and the camera, and a thin-walled conta
 side fits almost as well one wall thickness closer to the camera, so the search runs along the
 viewing direction and open containers get a second start one wall further away.
 
-:func:`recognize_cluster` is the pure algorithm; :class:`ObjectRecognizer` its Drake system;
-:func:`recognize_report` the JSON report behind ``drake-grasp recognize``; :func:`draw_detections`
-shows the detections in Meshcat.
+:func:`recognize_cluster` is the pure algorithm, :func:`recognize_scene` runs it on every cluster of a
+segmentation; :class:`ObjectRecognizer` is the Drake system; :func:`draw_detections` shows the detections
+in Meshcat. The report behind ``drake-grasp recognize`` is :func:`drake_grasp.cli.recognize.recognize_report`.
 """
 
 from __future__ import annotations
@@ -176,6 +176,23 @@ class RecognitionResult:
     @property
     def ok(self) -> bool:
         return len(self.detections) > 0
+
+
+@dc.dataclass(frozen=True, eq=False)
+class SceneDetections:
+    """The recognition of every object of a scene: ``results[i]`` belongs to cluster i.
+
+    ``reason`` says why there are no results (nothing segmented).
+    """
+
+    results: tuple[RecognitionResult, ...]
+    reason: str = ""
+
+    def __len__(self) -> int:
+        return len(self.results)
+
+    def __getitem__(self, i: int) -> RecognitionResult:
+        return self.results[i]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -751,12 +768,27 @@ def recognize_segmentation(
     return RecognitionResult(tuple(dets), cluster_index, "")
 
 
+def recognize_scene(
+    segmentation: SegmentationResult, database: RecognitionDatabase | None = None, *, exclude: Iterable[str] = (),
+    top: int = 10, params: RecognizerParams = RecognizerParams(), calibration: RecognitionCalibration | None = None,
+) -> SceneDetections:
+    """Recognise every cluster of a segmentation (see :func:`recognize_segmentation`); never raises for bad
+    clouds."""
+    if not segmentation.clusters or segmentation.table is None:
+        return SceneDetections((), f"no cluster to recognise ({segmentation.reason or 'no table'})")
+    database = database if database is not None else default_database(params.field)
+    return SceneDetections(tuple(
+        recognize_segmentation(segmentation, database, cluster_index=i, exclude=exclude, top=top, params=params,
+                               calibration=calibration)
+        for i in range(len(segmentation.clusters))))
+
+
 # ---------------------------------------------------------------------------------------------------
 # Drake system
 
 
 class ObjectRecognizer(LeafSystem):
-    """Recognises the segmented object against the model database.
+    """Recognises every segmented object against the model database.
 
     .. pydrake_system::
 
@@ -767,14 +799,14 @@ class ObjectRecognizer(LeafSystem):
         - detections
 
     ``segmentation`` is a :class:`~drake_grasp.perception.segmentation.SegmentationResult`; ``detections`` a
-    :class:`RecognitionResult` (abstract values) for the cluster ``cluster_index`` (default 0, the
-    largest). The database is loaded, and ``exclude`` checked, when the system is built.
+    :class:`SceneDetections`: one :class:`RecognitionResult` per cluster, in the segmentation's order. The
+    database is loaded, and ``exclude`` checked, when the system is built; ``exclude`` removes models from
+    every query (the novel-object condition: the objects on the table are not in the database).
     """
 
     def __init__(
         self, database: RecognitionDatabase | None = None, *, exclude: Iterable[str] = (), top: int = 10,
         params: RecognizerParams = RecognizerParams(), calibration: RecognitionCalibration | None = None,
-        cluster_index: int = 0,
     ):
         super().__init__()
         self._database = database if database is not None else default_database(params.field)
@@ -783,12 +815,11 @@ class ObjectRecognizer(LeafSystem):
         self._top = int(top)
         self._params = params
         self._calibration = calibration if calibration is not None else load_recognition_calibration()
-        self._cluster_index = int(cluster_index)
         self.segmentation_input_port = self.DeclareAbstractInputPort(
             "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected"))
         )
         self.detections_output_port = self.DeclareAbstractOutputPort(
-            "detections", lambda: AbstractValue.Make(RecognitionResult((), -1, "not evaluated")),
+            "detections", lambda: AbstractValue.Make(SceneDetections((), "not evaluated")),
             self._calc_detections,
         )
 
@@ -798,11 +829,10 @@ class ObjectRecognizer(LeafSystem):
 
     def _calc_detections(self, context, output):
         segmentation = self.segmentation_input_port.Eval(context)
-        output.set_value(recognize_segmentation(
-            segmentation, self._database, cluster_index=self._cluster_index, exclude=self._exclude,
-            top=self._top, params=self._params, calibration=self._calibration,
+        output.set_value(recognize_scene(
+            segmentation, self._database, exclude=self._exclude, top=self._top, params=self._params,
+            calibration=self._calibration,
         ))
-
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -841,155 +871,3 @@ def draw_detections(meshcat, detections: Sequence[Detection], top: int = 3, *, p
         path = f"{prefix}/{rank}_{det.model}"
         meshcat.SetObject(path, Mesh(str(model.mesh_path)), Rgba(*colour, alpha))
         meshcat.SetTransform(path, RigidTransform(det.X_WO))
-
-
-# ---------------------------------------------------------------------------------------------------
-# Report for the command line
-
-
-def _read_cloud_file(path: Path) -> np.ndarray:
-    import open3d as o3d
-
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"point cloud file not found: {path}")
-    cloud = o3d.io.read_point_cloud(str(path))
-    points = np.asarray(cloud.points, float)
-    if len(points) == 0:
-        raise InvalidPointsError(f"{path}: no points read (is it a PLY/PCD point cloud?)")
-    return points
-
-
-def _nearest_cluster(segmentation: SegmentationResult, p_WO: np.ndarray | None) -> int:
-    if p_WO is None or len(segmentation.clusters) == 1:
-        return 0
-    offsets = [np.hypot(*(c.X_WB[:2, 3] - p_WO[:2])) for c in segmentation.clusters]
-    return int(np.argmin(offsets))
-
-
-def recognize_report(
-    scenario_or_points, *, exclude: Iterable[str] = (), exclude_self: bool = False, top: int = 10,
-    seed: int | None = 0, true_model: str | None = None, meshcat=None, draw_top: int = 3,
-    database: RecognitionDatabase | None = None, params: RecognizerParams | None = None,
-) -> dict:
-    """Recognise the object of a scenario or a cloud and return the JSON report.
-
-    Parameters
-    ----------
-    scenario_or_points : a :class:`~drake_grasp.scenario.Scenario` (rendered with the head camera and
-        segmented; its first object is the one recognised), an (N, 3) world-frame cloud, or the path
-        of a PLY/PCD cloud file (both segmented with the default segmenter).
-    exclude : model names left out of the database for this query.
-    exclude_self : also leave out the true model (the novel-object condition); needs the true model
-        (a scenario's database object, or ``true_model``); ignored for a user mesh.
-    top : number of detections reported.
-    seed : seeds the recognizer's point subsets and, for a scenario, the stereo noise (overriding
-        ``scenario.seed``); ``None`` keeps ``scenario.seed`` for both. Same seed, same report.
-    true_model : the true model's name for a cloud (a scenario knows its own).
-    meshcat : if given, the scene (for a scenario), the segmented cloud and the best ``draw_top``
-        detections (as ghosts) are shown in it.
-    database, params : recognizer database and parameters (defaults: the whole database); for a
-        scenario the viewpoint is its head camera's position.
-
-    Returns
-    -------
-    dict with ``detections`` (each ``model``, ``object_class``, ``pose`` {x, y, z, yaw}, ``score`` (m),
-    ``probability``), ``true_model`` and ``true_pose`` (or None), ``true_rank`` (1-based rank of the
-    true model among the detections, or None), ``excluded``, ``cluster`` (points, centroid),
-    ``calibration`` (its source) and ``timings`` {recognize_s, render_s, segment_s}.
-
-    Raises
-    ------
-    NoClusterError
-        Segmentation found no object.
-    InvalidPointsError, ClusterTooSmallError, UnknownModelError, EmptyDatabaseError
-        As :func:`recognize_cluster`.
-    FileNotFoundError
-        A cloud file that does not exist.
-    """
-    from drake_grasp.scenario import Scenario
-    from drake_grasp.perception.segmentation import segment_cloud
-
-    params = params if params is not None else RecognizerParams()
-    timings = {"render_s": None, "segment_s": None, "recognize_s": None}
-    true_pose = None
-    user_mesh = False
-    scene = None
-    if isinstance(scenario_or_points, Scenario):
-        from drake_grasp.perception.scene import build_scene, observe
-
-        from drake_grasp.scenario import camera_pose
-
-        scenario = dc.replace(scenario_or_points)
-        if seed is not None:
-            scenario.seed = int(seed)
-        else:
-            seed = int(scenario.seed)
-        params = dc.replace(params, viewpoint=tuple(float(v) for v in camera_pose(scenario)[:3, 3]))
-        scene = build_scene(scenario, meshcat=meshcat)
-        obs, simulator = observe(scene)
-        if meshcat is not None:
-            scene.diagram.ForcedPublish(simulator.get_context())
-        points, segmentation = obs.points, obs.segmentation
-        timings["render_s"], timings["segment_s"] = round(obs.render_s, 4), round(obs.segment_s, 4)
-        placed = scene.objects[0]
-        user_mesh = not scenario.objects[0].model
-        true_model = true_model or placed.model.name
-        X = obs.true_poses[0]
-        yaw = float(math.atan2(X.rotation().matrix()[1, 0], X.rotation().matrix()[0, 0]))
-        p = X.translation()
-        true_pose = {"x": round(float(p[0]), 6), "y": round(float(p[1]), 6), "z": round(float(p[2]), 6),
-                     "yaw": round(yaw, 6)}
-    else:
-        if isinstance(scenario_or_points, (str, Path)):
-            points = _read_cloud_file(Path(scenario_or_points))
-        else:
-            points = np.asarray(scenario_or_points, float)
-            if points.ndim != 2 or points.shape[1] != 3:
-                raise InvalidPointsError(f"cloud must have shape (N, 3), got {points.shape}")
-        seed = 0 if seed is None else int(seed)
-        start = time.perf_counter()
-        segmentation = segment_cloud(points)
-        timings["segment_s"] = round(time.perf_counter() - start, 4)
-        points = points[np.all(np.isfinite(points), axis=1)]
-    params = dc.replace(params, seed=int(seed))
-
-    if not segmentation.clusters:
-        raise NoClusterError(f"no object cluster to recognise: {segmentation.reason or 'segmentation failed'}")
-    database = database if database is not None else default_database(params.field)
-    excluded = [exclude] if isinstance(exclude, str) else list(exclude)
-    if exclude_self:
-        if user_mesh:
-            pass  # the user's mesh is not in the database: nothing to leave out
-        elif true_model is None:
-            raise RecognitionError("exclude_self needs the true model (a scenario object or true_model=...)")
-        elif true_model not in excluded:
-            excluded.append(true_model)
-    p_WO = None if true_pose is None else np.array([true_pose["x"], true_pose["y"]])
-    index = _nearest_cluster(segmentation, p_WO)
-    cluster = segmentation.clusters[index]
-    calibration = load_recognition_calibration()
-    start = time.perf_counter()
-    detections = recognize_cluster(
-        cluster, segmentation.table, database, exclude=excluded, top=top, params=params, calibration=calibration,
-    )
-    timings["recognize_s"] = round(time.perf_counter() - start, 4)
-    if meshcat is not None:
-        from drake_grasp.visualization import draw_segmentation
-
-        draw_segmentation(meshcat, points, segmentation)
-        draw_detections(meshcat, detections, draw_top, database=database)
-    names = [d.model for d in detections]
-    return {
-        "detections": [d.to_dict() for d in detections],
-        "true_model": true_model,
-        "true_pose": true_pose,
-        "true_rank": names.index(true_model) + 1 if true_model in names else None,
-        "excluded": excluded,
-        "cluster": {"index": index, "n_points": cluster.n_points,
-                    "centroid": [round(float(v), 6) for v in cluster.centroid]},
-        "n_models": int(database.active_mask(excluded).sum()),
-        "calibration": calibration.source,
-        "seed": seed,
-        "timings": timings,
-    }

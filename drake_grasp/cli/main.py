@@ -1,0 +1,740 @@
+"""The ``drake-grasp`` command line.
+
+Every command prints a short human summary on standard error. ``--json`` prints its JSON report on
+standard output; ``--json FILE`` writes it to FILE instead. Options that do not apply to the chosen
+planner are errors, not silently ignored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_X, DEFAULT_Y, DEFAULT_YAW = 0.65, 0.0, 0.0
+PLANNERS = ("collaborative", "naive", "cluster", "database")
+DETECTION_PLANNERS = ("collaborative", "naive", "database")
+#: The demo's default table: three test objects to clear.
+DEMO_SCENARIO = "three_objects.yaml"
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+class CliError(Exception):
+    """A user-facing error: printed without a traceback, exit status 2."""
+
+
+# --- shared helpers ------------------------------------------------------------------------------
+
+
+def _emit(report, target: str | None) -> None:
+    """``--json [FILE]``: print the report (a dict or a report dataclass) to stdout, or write it to FILE."""
+    if target is None:
+        return
+    from drake_grasp.reports import write_json
+
+    data = report.to_dict() if hasattr(report, "to_dict") else report
+    text = write_json(data, None if target == "-" else target)
+    if target == "-":
+        print(text)
+    else:
+        _log(f"wrote {target}")
+
+
+def _add_json(p) -> None:
+    p.add_argument("--json", nargs="?", const="-", metavar="FILE",
+                   help="print the JSON report (or write it to FILE)")
+
+
+def scenarios_dir() -> Path:
+    """The shipped scenario files (``scenarios/`` of a checkout, or inside the installed package)."""
+    from drake_grasp import paths
+
+    for path in (paths._PACKAGE_DIR.parent / "scenarios", paths._PACKAGE_DIR / "scenarios"):
+        if path.is_dir():
+            return path
+    raise FileNotFoundError("the scenarios/ folder is not installed")
+
+
+def _resolve_scenario_file(name: str) -> Path:
+    path = Path(name)
+    if path.is_file():
+        return path
+    try:
+        shipped = scenarios_dir() / path.name
+    except FileNotFoundError:
+        shipped = None
+    if shipped is not None and shipped.is_file():
+        return shipped
+    raise CliError(f"scenario file not found: {name}")
+
+
+def _scenario_from_args(args):
+    from drake_grasp.scenario import ObjectPlacement, load_scenario, validate_scenario
+
+    scenario_file = getattr(args, "scenario", None)
+    scenario = load_scenario(_resolve_scenario_file(scenario_file)) if scenario_file else load_scenario()
+    if getattr(args, "object", None) or getattr(args, "object_mesh", None):
+        if args.object_mesh and not Path(args.object_mesh).is_file():
+            raise CliError(f"mesh file not found: {args.object_mesh}")
+        scenario.objects = [ObjectPlacement(
+            model=args.object or "", mesh=str(args.object_mesh or ""),
+            x=DEFAULT_X if args.x is None else args.x,
+            y=DEFAULT_Y if args.y is None else args.y,
+            yaw=DEFAULT_YAW if args.yaw is None else args.yaw,
+        )]
+    elif any(getattr(args, k, None) is not None for k in ("x", "y", "yaw")):
+        raise CliError("--x, --y and --yaw place --object or --object-mesh; a scenario file places its own objects")
+    if not scenario.objects:
+        raise CliError("give --object NAME, --object-mesh PATH or a --scenario file with objects")
+    if getattr(args, "seed", None) is not None:
+        scenario.seed = args.seed  # otherwise a scenario file keeps its own seed
+    validate_scenario(scenario)
+    return scenario
+
+
+def _start_meshcat(args):
+    if not getattr(args, "meshcat", False):
+        if getattr(args, "html", None):
+            raise CliError("--html saves the Meshcat page: give --meshcat too")
+        return None
+    from pydrake.geometry import Meshcat
+
+    meshcat = Meshcat()
+    _log(f"Meshcat: {meshcat.web_url()}")
+    return meshcat
+
+
+def _finish_meshcat(meshcat, html: str | Path | None) -> None:
+    if meshcat is None:
+        return
+    if html:
+        Path(html).parent.mkdir(parents=True, exist_ok=True)
+        Path(html).write_text(meshcat.StaticHtml())
+        _log(f"saved the Meshcat page to {html}")
+    if sys.stdin.isatty():
+        input(f"Meshcat is serving {meshcat.web_url()}; press Enter to exit. ")
+
+
+def _condition(args) -> str:
+    """The detection condition from --oracle / --novel, which only detection-based planners take."""
+    if args.oracle and args.novel:
+        raise CliError("--oracle and --novel exclude each other")
+    condition = "oracle" if args.oracle else ("novel" if args.novel else "database")
+    if condition != "database" and args.planner not in DETECTION_PLANNERS:
+        raise CliError(f"--{condition} selects the detections, which the {args.planner} planner does not use")
+    return condition
+
+
+def _add_object_options(p, required: bool = False) -> None:
+    group = p.add_mutually_exclusive_group(required=required)
+    group.add_argument("--object", metavar="NAME", help="a database model (see `drake-grasp models`)")
+    group.add_argument("--object-mesh", metavar="PATH", help="your own mesh (OBJ, STL, PLY, glTF; metres, z up)")
+    p.add_argument("--x", type=float, help=f"object position on the table (default {DEFAULT_X})")
+    p.add_argument("--y", type=float, help=f"(default {DEFAULT_Y})")
+    p.add_argument("--yaw", type=float, help=f"object yaw in radians (default {DEFAULT_YAW})")
+    p.add_argument("--scenario", metavar="FILE.yaml",
+                   help="a scenario file (several objects, camera, table); shipped ones by name, e.g. "
+                        "three_objects.yaml")
+
+
+def _add_meshcat(p, what: str) -> None:
+    p.add_argument("--meshcat", action="store_true", help=what)
+    p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
+
+
+def _add_planner(p) -> None:
+    p.add_argument("--planner", choices=PLANNERS, default="collaborative",
+                   help="collaborative (default; cluster + detections, Eq. 1), naive (the top detection's "
+                        "grasps above 0.9), cluster (the point cluster alone), database (the top detection's "
+                        "grasps with their Eq. 4 confidences)")
+    p.add_argument("--oracle", action="store_true", help="detection planners: the true model at its true pose")
+    p.add_argument("--novel", action="store_true",
+                   help="detection planners: the objects' own models left out of recognition (novel objects)")
+
+
+# --- models, scene, recognize ------------------------------------------------------------------
+
+
+def cmd_models(args) -> int:
+    from drake_grasp.objects import models as object_models
+
+    if args.out and not args.regenerate:
+        raise CliError("--out is where --regenerate writes")
+    if args.regenerate:
+        start = time.perf_counter()
+        models = object_models.generate_database(Path(args.out)) if args.out else object_models.generate_database()
+        _log(f"regenerated {len(models)} models in {time.perf_counter() - start:.1f} s")
+        return 0
+    database = object_models.load_database()
+    rows = [{"name": m.name, "class": m.object_class, "dimensions": [round(d, 4) for d in m.dimensions],
+             "symmetric": m.symmetric, "mass": round(m.mass, 4), "test_set": m.test_set}
+            for m in (database[n] for n in sorted(database))]
+    if args.json is not None:
+        _emit({"models": rows}, args.json)
+        return 0
+    print(f"{'name':<22} {'class':<11} {'dx':>6} {'dy':>6} {'dz':>6} {'sym':>4} {'mass':>6} test")
+    for r in rows:
+        dx, dy, dz = r["dimensions"]
+        print(f"{r['name']:<22} {r['class']:<11} {dx:6.3f} {dy:6.3f} {dz:6.3f} "
+              f"{'yes' if r['symmetric'] else 'no':>4} {r['mass']:6.3f} {'*' if r['test_set'] else ''}")
+    n_test = sum(r["test_set"] for r in rows)
+    print(f"{len(rows)} models, {len({r['class'] for r in rows})} classes, {n_test} in the test set")
+    return 0
+
+
+def scene_report(scenario, *, meshcat=None, save_cloud=None, plot=None) -> dict:
+    """Settle the station, render the head camera's cloud, segment it; the JSON report of ``drake-grasp scene``."""
+    from drake_grasp.reports import pose_summary, segmentation_summary
+    from drake_grasp.station import look
+
+    start = time.perf_counter()
+    obs, station, _ = look(scenario, meshcat=meshcat)
+    total_s = time.perf_counter() - start
+    if meshcat is not None:
+        from drake_grasp.visualization import draw_segmentation
+
+        draw_segmentation(meshcat, obs.points, obs.segmentation)
+    if save_cloud:
+        import open3d as o3d
+
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obs.points))
+        if not o3d.io.write_point_cloud(str(save_cloud), pcd):
+            raise CliError(f"could not write the cloud to {save_cloud}")
+    if plot:
+        from drake_grasp.visualization import plot_segmentation
+
+        plot_segmentation(obs.points, obs.segmentation, plot, title=", ".join(o.name for o in station.objects))
+    report = {"objects": [o.name for o in station.objects], "true_poses": [pose_summary(p) for p in obs.true_poses],
+              "seed": scenario.seed, "n_cloud_points": int(len(obs.points)), "table_height": scenario.table.height}
+    report.update(segmentation_summary(obs.segmentation))
+    report["timings"] = {"build_s": round(station.build_s, 4), "settle_s": round(obs.settle_s, 4),
+                         "render_s": round(obs.render_s, 4), "segment_s": round(obs.segment_s, 4),
+                         "total_s": round(total_s, 4)}
+    return report
+
+
+def cmd_scene(args) -> int:
+    scenario = _scenario_from_args(args)
+    meshcat = _start_meshcat(args)
+    report = scene_report(scenario, meshcat=meshcat, save_cloud=args.save_cloud, plot=args.plot)
+    _emit(report, args.json)
+    _log(f"{', '.join(report['objects'])}: {report['n_cloud_points']} cloud points, {len(report['clusters'])} "
+         f"cluster(s)" + (f" ({report['reason']})" if report["reason"] else ""))
+    _finish_meshcat(meshcat, args.html)
+    return 0
+
+
+def cmd_recognize(args) -> int:
+    from drake_grasp.cli.recognize import recognize_report
+
+    if args.cloud:
+        if args.scenario or args.object_mesh or any(getattr(args, k) is not None for k in ("x", "y", "yaw")):
+            raise CliError("--cloud is the input: --scenario, --object-mesh and a pose do not apply "
+                           "(--object names the cloud's true model)")
+        if not Path(args.cloud).is_file():
+            raise CliError(f"cloud file not found: {args.cloud}")
+        source = args.cloud
+    else:
+        source = _scenario_from_args(args)
+    meshcat = _start_meshcat(args)
+    report = recognize_report(source, exclude_self=args.exclude_self, top=args.top, seed=args.seed,
+                              true_model=args.object if args.cloud else None, meshcat=meshcat)
+    report.pop("cluster", None)  # the points are for drawing, not for the report
+    _emit(report, args.json)
+    if report["detections"]:
+        best = report["detections"][0]
+        _log(f"best: {best['model']} (score {best['score'] * 1000:.2f} mm, P = {best['probability']:.2f})"
+             + (f"; true model {report['true_model']} ranked {report['true_rank']}" if report.get("true_model") else ""))
+    else:
+        _log(f"nothing recognised ({report.get('reason', '')})")
+    _finish_meshcat(meshcat, args.html)
+    return 0
+
+
+# --- plan, run, execute ---------------------------------------------------------------------------
+
+
+def _log_plan(report) -> None:
+    _log(f"{report.planner} planner: {report.n_grasps} grasps over {len(report.objects)} object(s)"
+         + (f" ({report.reason})" if report.reason else "") + f" in {report.timings.get('plan_s', 0.0):.3f} s")
+    for o in report.objects:
+        best = o["detections"][0]["model"] if o["detections"] else "-"
+        _log(f"  object {o['index']}: {o['n_points']} points, top detection {best}, {o['n_grasps']} grasps"
+             + (f" ({o['reason']})" if o["reason"] else ""))
+
+
+def cmd_plan(args) -> int:
+    meshcat = _start_meshcat(args)
+    if args.cloud:
+        from drake_grasp.perception.clouds import read_cloud
+        from drake_grasp.station import plan_cloud
+
+        if args.oracle:
+            raise CliError("--oracle needs the true objects: plan a scenario, not a cloud")
+        if args.object or args.object_mesh or args.scenario:
+            raise CliError("--cloud is the input: --object, --object-mesh and --scenario do not apply")
+        if args.exclude and args.planner not in DETECTION_PLANNERS:
+            raise CliError(f"--exclude removes models from recognition, which the {args.planner} planner does not use")
+        if args.novel:
+            raise CliError("for a cloud, name the models to leave out with --exclude NAME ...")
+        points = read_cloud(args.cloud)
+        report, plan = plan_cloud(points, planner=args.planner, exclude=args.exclude or (), max_grasps=args.show)
+        if meshcat is not None:
+            from drake_grasp.grasp_drawing import draw_grasps
+            from drake_grasp.perception.segmentation import segment_cloud
+            from drake_grasp.visualization import draw_segmentation
+
+            draw_segmentation(meshcat, points, segment_cloud(points))
+            draw_grasps(meshcat, plan.grasps)
+    else:
+        from drake_grasp.station import plan_scenario
+
+        if args.exclude:
+            raise CliError("--exclude is for --cloud; a scenario's novel condition is --novel")
+        condition = _condition(args)
+        report, plan = plan_scenario(_scenario_from_args(args), planner=args.planner, condition=condition,
+                                     max_grasps=args.show, meshcat=meshcat)
+    if args.save_grasps:
+        plan.grasps.save(args.save_grasps)
+        _log(f"saved {len(plan.grasps)} grasps to {args.save_grasps}")
+    _emit(report, args.json)
+    _log_plan(report)
+    _finish_meshcat(meshcat, args.html)
+    return 0 if report.n_grasps else 1
+
+
+def _log_run(report) -> None:
+    for a in report.attempts:
+        _log(f"  attempt {a.index + 1}: {a.object or '?'} (object {a.perceived_object}), grasp {a.grasp['rank']} "
+             f"confidence {a.grasp['confidence']:.2f} from {a.grasp['source']}, {a.tried} checked: "
+             + ("LIFTED" if a.success else f"failed ({a.reason})")
+             + ("" if a.cleared is None else (", cleared" if a.cleared else ", not cleared")))
+    for left in report.left:
+        _log(f"  left on the table: {left['object']} ({left['reason']})")
+    t = report.timings
+    _log(f"{'SUCCESS' if report.success else 'FAILURE'}" + (f" ({report.reason})" if report.reason else "")
+         + f"; {report.n_lifted} lifted, {report.n_cleared} cleared; {t['sim_time_s']:.1f} s simulated in "
+         f"{t['wall_s']:.1f} s (real-time factor {t['realtime_factor']:.2f})")
+
+
+def cmd_run(args) -> int:
+    from drake_grasp.station import run_scenario
+
+    scenario = _scenario_from_args(args)
+    condition = _condition(args)
+    meshcat = _start_meshcat(args)
+    report = run_scenario(scenario, planner=args.planner, condition=condition, meshcat=meshcat,
+                          record=meshcat is not None, clear_table=args.clear, max_attempts=args.max_attempts,
+                          progress=_log)
+    _emit(report, args.json)
+    _log_run(report)
+    _finish_meshcat(meshcat, args.html)
+    return 0 if report.success else 1
+
+
+def cmd_execute(args) -> int:
+    from drake_grasp.cli.inputs import load_grasps, parse_grasp
+    from drake_grasp.station import execute_grasps
+
+    scenario = _scenario_from_args(args)
+    grasps = load_grasps(args.grasps) if args.grasps else parse_grasp(args.grasp)
+    meshcat = _start_meshcat(args)
+    report = execute_grasps(scenario, grasps, meshcat=meshcat, record=meshcat is not None)
+    _emit(report, args.json)
+    _log_run(report)
+    _finish_meshcat(meshcat, args.html)
+    return 0 if report.success else 1
+
+
+# --- grasp database, calibrations --------------------------------------------------------------------
+
+
+def cmd_db(args) -> int:
+    from drake_grasp.planning import grasp_database
+
+    if args.action == "build":
+        if args.json is not None:
+            raise CliError("--json is for `db status`")
+        out = grasp_database.build_database(args.models, workers=args.workers, scheduler=args.scheduler,
+                                            force=args.force)
+        _log(f"built {len(out['built'])}, relabelled {len(out['relabelled'])}, "
+             f"up to date {len(out['skipped'])} (in {out['out_dir']})")
+        return 0
+    if args.force or args.scheduler or args.workers != 1:
+        raise CliError("--force, --workers and --scheduler are for `db build`")
+    rows = grasp_database.database_status(args.models)
+    if args.json is not None:
+        _emit({"models": rows}, args.json)
+        return 0
+    print(f"{'model':<22} {'grasps':>6} {'hash':<14} up to date")
+    for r in rows:
+        print(f"{r['model']:<22} {r['grasps']:>6} {str(r['config_hash'])[:12]:<14} "
+              f"{'yes' if r['up_to_date'] else 'no (' + r['needs'] + ')'}")
+    print(f"{sum(r['up_to_date'] for r in rows)} of {len(rows)} up to date")
+    return 0
+
+
+def _jsonable(out: dict) -> dict:
+    return {k: str(v) if isinstance(v, Path) else v for k, v in out.items()}
+
+
+def cmd_calibrate_recognition(args) -> int:
+    from drake_grasp.calibration.recognition import run_recognition_calibration
+
+    out = run_recognition_calibration(clouds_per_object=args.clouds_per_object, seed=args.seed, workers=args.workers,
+                                      scheduler=args.scheduler, rerecognize=args.rerecognize,
+                                      include_novel=not args.database_only)
+    _emit(_jsonable(out), args.json or "-")
+    return 0
+
+
+def cmd_calibrate_cluster(args) -> int:
+    from drake_grasp.calibration.cluster import run_cluster_calibration
+
+    out = run_cluster_calibration(scenes_per_object=args.scenes_per_object, seed=args.seed, workers=args.workers,
+                                  scheduler=args.scheduler, executions_per_scene=args.executions_per_scene,
+                                  analyse_only=args.analyse_only)
+    _emit(_jsonable(out), args.json or "-")
+    return 0
+
+
+def cmd_calibrate_grasps(args) -> int:
+    from drake_grasp.calibration.grasps import run_grasp_calibration
+
+    if args.grasps < 20:
+        raise CliError("--grasps must be at least 20 (ten quality bins need a few grasps each)")
+    out = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler, seed=args.seed)
+    _emit({k: out[k] for k in ("parameters", "n_grasps", "success_rate", "success_rate_q0")}, args.json or "-")
+    return 0
+
+
+# --- benchmarks ------------------------------------------------------------------------------------
+
+
+def _test_set(args) -> list[str]:
+    from drake_grasp.objects.models import test_set
+
+    return list(args.objects) if args.objects else test_set()
+
+
+def _bench_done(result: dict, args) -> int:
+    if args.json and args.json != "-":
+        _emit(result, args.json)
+    print(_summary_text(result.get("summary", result)))
+    return 0
+
+
+def _summary_text(summary) -> str:
+    from drake_grasp.reports import write_json
+
+    return write_json(summary, None)
+
+
+def bench_core(args) -> int:
+    from drake_grasp.core import bench
+
+    rows = bench.run_core_benchmark()
+    bench.print_table(rows)
+    if args.json:
+        _emit({"rows": rows}, args.json)
+    return 0
+
+
+def bench_scene(args) -> int:
+    from drake_grasp.experiments.scene_bench import print_summary, run_scene_benchmark
+
+    result = run_scene_benchmark(_test_set(args), poses_per_object=args.poses, seed=args.seed)
+    print_summary(result["summary"])
+    if args.json:
+        _emit(result, args.json)
+    return 0
+
+
+def bench_execute(args) -> int:
+    from drake_grasp.experiments.execution_bench import print_summary, run_execution_benchmark
+
+    result = run_execution_benchmark(_test_set(args), seed=args.seed)
+    print_summary(result["summary"])
+    if args.json:
+        _emit(result, args.json)
+    return 0
+
+
+def bench_recognition(args) -> int:
+    from drake_grasp.calibration.recognition import evaluate_recognition
+
+    result = evaluate_recognition(names=args.objects, poses_per_object=args.poses, seed=args.seed, workers=args.workers,
+                                  json_path=Path(args.json) if args.json and args.json != "-" else None)
+    print(_summary_text(result["summary"]))
+    return 0
+
+
+def bench_cluster(args) -> int:
+    from drake_grasp.calibration.cluster import benchmark_planner
+
+    return _bench_done(benchmark_planner(args.objects, seed=args.seed), args)
+
+
+def bench_cluster_pipeline(args) -> int:
+    from drake_grasp.experiments.planners import compare_planners
+
+    return _bench_done(compare_planners(args.objects, seed=args.seed, planners=("cluster",), conditions=("database",),
+                                        workers=args.workers, scheduler=args.scheduler), args)
+
+
+def bench_planners(args) -> int:
+    from drake_grasp.experiments.planners import compare_planners
+
+    return _bench_done(compare_planners(args.objects, seed=args.seed, planners=tuple(args.planners),
+                                        conditions=tuple(args.conditions), poses_per_object=args.poses,
+                                        workers=args.workers, scheduler=args.scheduler), args)
+
+
+def bench_database(args) -> int:
+    from drake_grasp.experiments.database_bench import compare_regression_explicit
+
+    result = compare_regression_explicit(_test_set(args), seed=args.seed)
+    result["summary"] = {k: result[k] for k in ("pooled", "regression_ms_per_grasp", "explicit_ms_per_grasp")}
+    return _bench_done(result, args)
+
+
+def bench_database_physics(args) -> int:
+    from drake_grasp.experiments.database_bench import physics_check
+
+    return _bench_done(physics_check(args.objects, seed=args.seed), args)
+
+
+def bench_latency(args) -> int:
+    try:
+        from drake_grasp.experiments import latency
+    except ImportError as exc:  # the latency benchmark is optional in a trimmed install
+        raise CliError(f"the latency benchmark is not available: {exc}") from None
+    result = latency.run_latency_benchmark(args.objects)
+    latency.print_summary(result)
+    if args.json:
+        _emit(result, args.json)
+    return 0
+
+
+# --- demo ----------------------------------------------------------------------------------------------
+
+
+def cmd_demo(args) -> int:
+    """Clear a table of test objects with the collaborative planner, printing each attempt."""
+    from drake_grasp.reports import write_json
+    from drake_grasp.scenario import ObjectPlacement, load_scenario
+    from drake_grasp.station import build_station, run_report, run_station
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.object:
+        scenario = load_scenario()
+        scenario.objects = [ObjectPlacement(model=args.object, x=DEFAULT_X, y=-0.05, yaw=0.4)]
+    else:
+        scenario = load_scenario(_resolve_scenario_file(args.scenario or DEMO_SCENARIO))
+    if args.seed is not None:
+        scenario.seed = args.seed
+    meshcat = _start_meshcat(args)
+    names = ", ".join(o.model or Path(o.mesh).name for o in scenario.objects)
+    _log(f"the PR2 looks at the table ({names}) with its head stereo camera; the {args.planner} planner plans, "
+         "the PR2 grasps in decreasing confidence and clears the table")
+    station = build_station(scenario, planner=args.planner, meshcat=meshcat)
+    (out / "station.dot").write_text(station.graphviz())
+    _log(f"   station built in {station.build_s:.2f} s ({len(station.diagram.GetSystems())} systems) -> "
+         f"{out / 'station.dot'}")
+
+    def picture(station, context):
+        from drake_grasp.visualization import plot_segmentation
+
+        points = station.point_cloud(context)
+        segmentation = station.segmentation(context)
+        plot_segmentation(points[np.all(np.isfinite(points), axis=1)], segmentation, out / "segmentation.png",
+                          title=names)
+        _log(f"   first look: {len(segmentation.clusters)} objects segmented -> {out / 'segmentation.png'}")
+
+    run = run_station(station, record=meshcat is not None, progress=lambda m: _log("   " + m), on_settled=picture)
+    report = run_report(run)
+    write_json(report.to_dict(), out / "report.json")
+    _log_run(report)
+    files = ["report.json", "segmentation.png", "station.dot"]
+    if meshcat is not None:
+        html = Path(args.html) if args.html else out / "run.html"
+        html.write_text(meshcat.StaticHtml())
+        files.append(str(html.relative_to(out)) if html.parent == out else str(html))
+    _log(f"wrote {', '.join(files)} in {out}")
+    return 0 if report.success else 1
+
+
+# --- the parser ------------------------------------------------------------------------------------------
+
+
+def _add_workers(p) -> None:
+    p.add_argument("--workers", type=int, default=1,
+                   help="local worker processes (dask.distributed when > 1; default 1: in this process)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing dask scheduler instead")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="drake-grasp", description="Collaborative grasp planning with multiple object representations, in Drake.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("models", help="list the object model database")
+    _add_json(p)
+    p.add_argument("--regenerate", action="store_true", help="regenerate the database deterministically")
+    p.add_argument("--out", metavar="DIR", help="with --regenerate: write here instead of models/objects")
+    p.set_defaults(func=cmd_models)
+
+    p = sub.add_parser("scene", help="settle a tabletop scene, render the head camera's cloud, segment it")
+    _add_object_options(p)
+    p.add_argument("--seed", type=int, help="stereo-noise seed (default: the scenario's, else 0)")
+    _add_meshcat(p, "show the scene, cloud and clusters in Meshcat")
+    p.add_argument("--save-cloud", metavar="FILE.ply", help="write the noisy cloud (PLY or PCD)")
+    p.add_argument("--plot", metavar="FILE.png", help="write a top/side view of the segmentation")
+    _add_json(p)
+    p.set_defaults(func=cmd_scene)
+
+    p = sub.add_parser("recognize", help="fit every database model to the object's cluster")
+    _add_object_options(p)
+    p.add_argument("--cloud", metavar="FILE.ply", help="your own tabletop cloud (PLY or PCD, world frame, z up)")
+    p.add_argument("--exclude-self", action="store_true", help="leave the true model out (novel-object condition)")
+    p.add_argument("--top", type=int, default=10, help="detections reported (default 10)")
+    p.add_argument("--seed", type=int, help="stereo noise seed (default: the scenario's, else 0)")
+    _add_meshcat(p, "show the detected models as ghosts")
+    _add_json(p)
+    p.set_defaults(func=cmd_recognize)
+
+    p = sub.add_parser("plan", help="perceive and plan grasps for every object, without executing")
+    _add_planner(p)
+    _add_object_options(p)
+    p.add_argument("--cloud", metavar="FILE.ply", help="your own tabletop cloud (PLY or PCD, world frame, z up)")
+    p.add_argument("--exclude", nargs="+", metavar="NAME", help="with --cloud: models left out of recognition")
+    p.add_argument("--seed", type=int, help="stereo-noise seed (default: the scenario's, else 0)")
+    p.add_argument("--show", type=int, default=20, help="grasps listed in the report (default 20)")
+    p.add_argument("--save-grasps", metavar="FILE.npz", help="save the ranked GraspSet (world frame)")
+    _add_meshcat(p, "draw the grasps as grippers coloured by confidence")
+    _add_json(p)
+    p.set_defaults(func=cmd_plan)
+
+    p = sub.add_parser("run", help="the station: perceive, plan, grasp with the PR2; clear a table of several objects")
+    _add_planner(p)
+    _add_object_options(p)
+    p.add_argument("--seed", type=int, help="stereo noise and IK seed (default: the scenario's, else 0)")
+    p.add_argument("--clear", action=argparse.BooleanOptionalAction, default=None,
+                   help="carry each object to the drop zone and look again (default: with several objects)")
+    p.add_argument("--max-attempts", type=int, help="attempts at most (default: objects + 2 when clearing, else 1)")
+    _add_meshcat(p, "show the run and record it")
+    _add_json(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("execute", help="try your own world-frame grasps with the PR2 through the station")
+    _add_object_options(p)
+    grasps = p.add_mutually_exclusive_group(required=True)
+    grasps.add_argument("--grasps", metavar="FILE.npz", help="a saved GraspSet (or an npz with X, width)")
+    grasps.add_argument("--grasp", metavar='"x y z qw qx qy qz width"', help="one grasp frame X_WG")
+    p.add_argument("--seed", type=int, help="stereo noise and IK seed (default 0); the same seed, the same outcome")
+    _add_meshcat(p, "show the execution and record it")
+    _add_json(p)
+    p.set_defaults(func=cmd_execute)
+
+    p = sub.add_parser("db", help="the offline grasp database (models/database)")
+    p.add_argument("action", choices=["build", "status"])
+    p.add_argument("--models", nargs="+", metavar="NAME", help="only these models (default: all)")
+    _add_workers(p)
+    p.add_argument("--force", action="store_true", help="build: replan models that are up to date")
+    _add_json(p)
+    p.set_defaults(func=cmd_db)
+
+    cal = sub.add_parser("calibrate", help="the calibration experiments (long)").add_subparsers(
+        dest="target", required=True, metavar="TARGET")
+    p = cal.add_parser("recognition", help="recognition score -> P(correct) (Fig. 3; renders 806 clouds)")
+    p.add_argument("--clouds-per-object", type=int, default=13, help="clouds per training model (default 13)")
+    p.add_argument("--rerecognize", action="store_true", help="redo recognition on the saved clusters")
+    p.add_argument("--database-only", action="store_true",
+                   help="fit on the database condition alone (default: database and novel pooled)")
+    p.set_defaults(func=cmd_calibrate_recognition)
+    p = cal.add_parser("cluster", help="cluster planner score -> P(success) from PR2 executions")
+    p.add_argument("--scenes-per-object", type=int, default=2, help="random poses per training model (default 2)")
+    p.add_argument("--executions-per-scene", type=int, default=3, help="grasps executed per scene (default 3)")
+    p.add_argument("--analyse-only", action="store_true", help="refit from the executions already made")
+    p.set_defaults(func=cmd_calibrate_cluster)
+    p = cal.add_parser("grasps", help="database grasp quality -> P(success) (Fig. 5), floating-gripper executions")
+    p.add_argument("--grasps", type=int, default=440, help="executions (default 440; the paper: 490)")
+    p.set_defaults(func=cmd_calibrate_grasps)
+    for p in cal.choices.values():
+        p.add_argument("--seed", type=int, default=0)
+        _add_workers(p)
+        _add_json(p)
+
+    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="target", required=True, metavar="TARGET")
+    targets = {
+        "core": (bench_core, "regression speed (1,000 queries vs 1k/10k/100k grasps)", ()),
+        "scene": (bench_scene, "render and segment every test object at random poses", ("poses", "objects")),
+        "execute": (bench_execute, "a simple grasp of every test object, executed by the PR2", ("objects",)),
+        "recognition": (bench_recognition, "top-1/top-5 accuracy, novel-condition siblings, speed",
+                        ("poses", "objects", "workers")),
+        "cluster": (bench_cluster, "cluster planner: planning and explicit evaluation times", ("objects",)),
+        "cluster-pipeline": (bench_cluster_pipeline, "each test object perceived, planned by the cluster planner "
+                             "and grasped through the station", ("objects", "workers")),
+        "database": (bench_database, "database planner: regression versus explicit evaluation", ("objects",)),
+        "database-physics": (bench_database_physics, "the true model's database grasps, executed by the PR2",
+                             ("objects",)),
+        "planners": (bench_planners, "planners compared through the station, database and novel conditions "
+                     "(Table I)", ("poses", "objects", "workers", "planners")),
+        "latency": (bench_latency, "per-stage planning latency, cloud to ranked grasps", ("objects",)),
+    }
+    for name, (func, help_text, options) in targets.items():
+        p = bench.add_parser(name, help=help_text)
+        p.add_argument("--seed", type=int, default=0)
+        if "poses" in options:
+            p.add_argument("--poses", type=int, default={"scene": 3, "recognition": 4}.get(name, 1),
+                           help="random poses per object")
+        if "objects" in options:
+            p.add_argument("--objects", nargs="+", metavar="NAME", help="models (default: the test set)")
+        if "workers" in options:
+            _add_workers(p)
+        if "planners" in options:
+            p.add_argument("--planners", nargs="+", choices=PLANNERS, default=["collaborative", "naive"])
+            p.add_argument("--conditions", nargs="+", choices=("database", "novel", "oracle"),
+                           default=["database", "novel"])
+        _add_json(p)
+        p.set_defaults(func=func)
+
+    p = sub.add_parser("demo", help="the main job: clear a table of three test objects with the collaborative planner")
+    p.add_argument("--scenario", metavar="FILE.yaml", help=f"the table to clear (default {DEMO_SCENARIO})")
+    p.add_argument("--object", metavar="NAME", help="a single database object instead")
+    p.add_argument("--planner", choices=PLANNERS, default="collaborative")
+    p.add_argument("--seed", type=int, help="stereo noise and IK seed (default: the scenario's)")
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    _add_meshcat(p, "show the run and save its recording (out/demo/run.html unless --html)")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except CliError as e:
+        _log(f"error: {e}")
+        return 2
+    except (KeyError, ValueError, FileNotFoundError, OSError) as e:
+        # Library errors are written for users (unknown model, bad mesh, bad scenario);
+        # DRAKE_GRASP_DEBUG=1 shows the traceback instead.
+        if os.environ.get("DRAKE_GRASP_DEBUG"):
+            raise
+        message = e.args[0] if isinstance(e, KeyError) and e.args else e
+        _log(f"error: {message}")
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
