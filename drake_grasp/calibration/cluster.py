@@ -197,65 +197,46 @@ def process_scene(job: SceneJob, *, executions_per_scene: int = 3, max_tries_per
 # Running jobs (resumable, optionally distributed)
 
 
+def _current_row(row: dict) -> bool:
+    """A saved row of this :data:`ROW_VERSION` (rows without a version, e.g. the planner comparison's,
+    count as current)."""
+    return row.get("v", ROW_VERSION) == ROW_VERSION
+
+
 def _read_rows(path: Path) -> dict[str, dict]:
-    rows = {}
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut short by an interrupted run
-            if row.get("v") == ROW_VERSION:
-                rows[row["key"]] = row
-    return rows
+    from drake_grasp.jobs import read_results
+
+    return read_results(path, reuse=_current_row)
+
+
+def _jsonable_call(function, job, **kwargs) -> dict:
+    return _jsonable(function(job, **kwargs))
 
 
 def run_jobs(jobs: Sequence, results_path: Path, function, *, workers: int = 1, scheduler: str | None = None,
              progress: bool = True, desc: str = "scenes", **kwargs) -> list[dict]:
     """Run ``function(job, **kwargs)`` for jobs not yet in ``results_path`` (JSON lines, appended as
-    results arrive); return the rows of every job in job order.
+    results arrive); return the rows of every job in job order (:func:`drake_grasp.jobs.run_jobs`).
 
     Parameters
     ----------
     jobs : objects with a ``key``.
-    results_path : result rows; rows already there are reused (resume).
+    results_path : result rows; rows already there (of this :data:`ROW_VERSION`) are reused (resume).
     function : a picklable module-level function returning a JSON-ready dict with ``key``.
-    workers : local processes (1: run here, no dask); ignored with ``scheduler``.
+    workers : local processes (<= 1: run here, no dask); ignored with ``scheduler``.
     scheduler : address of a running dask.distributed scheduler instead of a local cluster.
+
+    Raises
+    ------
+    drake_grasp.jobs.JobError
+        After the other jobs have finished and been saved, if some jobs raised.
     """
-    from tqdm import tqdm
+    import functools
 
-    results_path = Path(results_path)
-    results_path.parent.mkdir(parents=True, exist_ok=True)
-    done = _read_rows(results_path)
-    todo = [j for j in jobs if j.key not in done]
-    with open(results_path, "a") as out, tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=desc,
-                                              disable=not progress) as bar:
-        def record(row):
-            row = _jsonable(row)  # what a resumed run reads back
-            done[row["key"]] = row
-            out.write(json.dumps(row) + "\n")
-            out.flush()  # resumable: every finished job is on disk
-            bar.update(1)
+    from drake_grasp import jobs as runner
 
-        if todo and (workers > 1 or scheduler):
-            from dask.distributed import Client, LocalCluster, as_completed
-
-            cluster = None if scheduler else LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
-            client = Client(scheduler or cluster)
-            try:
-                futures = [client.submit(function, j, pure=False, **kwargs) for j in todo]
-                for future in as_completed(futures):
-                    record(future.result())
-            finally:
-                client.close()
-                if cluster is not None:
-                    cluster.close()
-        else:
-            for job in todo:
-                record(function(job, **kwargs))
-    return [done[j.key] for j in jobs if j.key in done]
+    return runner.run_jobs(functools.partial(_jsonable_call, function), jobs, results_path, kwargs=kwargs,
+                           reuse=_current_row, workers=workers, scheduler=scheduler, progress=progress, desc=desc)
 
 
 # ---------------------------------------------------------------------------------------------------

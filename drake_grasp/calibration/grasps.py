@@ -502,8 +502,7 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
     dict
         What ``grasps.json`` holds: ``kind``, ``parameters`` {a, m, s}, ``bins``, ``raw``, ``method``, ...
     """
-    from tqdm import tqdm
-
+    from drake_grasp.jobs import run_jobs
     from drake_grasp.planning.grasp_quality import QualityParams
 
     items = calibration_grasps(models, n_grasps, n_bins, seed=seed)
@@ -512,40 +511,8 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
     tag = hashlib.sha256(json.dumps({"grasps": items, "params": dc.asdict(params), "robot": pr2_model.model_digest(),
                                      "version": CALIBRATION_VERSION}, sort_keys=True).encode()).hexdigest()[:12]
     work = Path(work_file) if work_file is not None else default_work_file(tag)
-    done = {}
-    if work.is_file():
-        for line in work.read_text().splitlines():
-            if line.strip():
-                row = json.loads(line)
-                done[row["id"]] = row
-    todo = [i for i in items if i["id"] not in done]
-    bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="grasp calibration", unit="grasp",
-               disable=not progress)
-
-    def record(row: dict) -> None:
-        done[row["id"]] = row
-        with work.open("a") as f:
-            f.write(json.dumps(row, sort_keys=True) + "\n")
-        bar.update()
-
-    if todo and workers <= 1 and scheduler is None:
-        for item in todo:
-            record(_execute(item, params))
-    elif todo:
-        from dask.distributed import Client, LocalCluster, as_completed
-
-        cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None)
-        client = Client(scheduler or cluster)
-        try:
-            for future in as_completed([client.submit(_execute, i, params, pure=False) for i in todo]):
-                record(future.result())
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    bar.close()
-
-    raw = [done[i["id"]] for i in items]
+    raw = run_jobs(_execute, items, work, key=lambda item: item["id"], key_field="id", kwargs={"params": params},
+                   workers=workers, scheduler=scheduler, progress=progress, desc="grasp calibration")
     q = np.array([r["quality"] for r in raw])
     y = np.array([bool(r["success"]) for r in raw])
     cal = fit_curve(q, y)

@@ -273,28 +273,27 @@ def rerecognize_rows(rows: list[dict], cloud_dir: Path, *, top: int = 10, params
     return out
 
 
+def _current_row(row: dict) -> bool:
+    return row.get("v") == ROW_VERSION
+
+
 def _read_rows(path: Path) -> dict[str, dict]:
-    rows = {}
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut short by an interrupted run
-            if row.get("v") == ROW_VERSION:
-                rows[row["key"]] = row
-    return rows
+    from drake_grasp.jobs import read_results
+
+    return read_results(path, reuse=_current_row)
 
 
 def run_jobs(jobs: Sequence[CloudJob], results_path: Path, *, workers: int = 1, scheduler: str | None = None,
              progress: bool = True, top: int = 10, cloud_dir: Path | None = None) -> list[dict]:
-    """Process jobs not yet in ``results_path`` (JSON lines, appended as results arrive).
+    """Process jobs not yet in ``results_path`` (JSON lines, appended as results arrive), with
+    :func:`drake_grasp.jobs.run_jobs`.
 
     Parameters
     ----------
     jobs : clouds to process.
-    results_path : result rows, one JSON object per line; rows already there are reused (resume).
-    workers : local processes (1: run here, no dask); ignored with ``scheduler``.
+    results_path : result rows, one JSON object per line; rows already there (of this
+        :data:`ROW_VERSION`) are reused (resume).
+    workers : local processes (<= 1: run here, no dask); ignored with ``scheduler``.
     scheduler : address of a running dask.distributed scheduler to use instead of a local cluster.
     progress : tqdm bar.
     top : detections computed per recognition.
@@ -303,41 +302,18 @@ def run_jobs(jobs: Sequence[CloudJob], results_path: Path, *, workers: int = 1, 
     Returns
     -------
     rows of every job, in job order.
+
+    Raises
+    ------
+    drake_grasp.jobs.JobError
+        After the other jobs have finished and been saved, if some jobs raised.
     """
-    from tqdm import tqdm
+    from drake_grasp import jobs as runner
 
-    results_path = Path(results_path)
-    results_path.parent.mkdir(parents=True, exist_ok=True)
-    done = _read_rows(results_path)
-    todo = [j for j in jobs if j.key not in done]
     cdir = None if cloud_dir is None else str(cloud_dir)
-    with open(results_path, "a") as out, tqdm(total=len(jobs), initial=len(jobs) - len(todo),
-                                              desc="clouds", disable=not progress) as bar:
-        def record(row):
-            done[row["key"]] = row
-            out.write(json.dumps(row) + "\n")
-            out.flush()  # resumable: every finished cloud is on disk
-            bar.update(1)
-
-        if todo and (workers > 1 or scheduler):
-            from dask.distributed import Client, LocalCluster, as_completed
-
-            cluster = None if scheduler else LocalCluster(
-                n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
-            )
-            client = Client(scheduler or cluster)
-            try:
-                futures = [client.submit(process_job, j, top=top, cloud_dir=cdir, pure=False) for j in todo]
-                for future in as_completed(futures):
-                    record(future.result())
-            finally:
-                client.close()
-                if cluster is not None:
-                    cluster.close()
-        else:
-            for job in todo:
-                record(process_job(job, top=top, cloud_dir=cdir))
-    return [done[j.key] for j in jobs if j.key in done]
+    return runner.run_jobs(process_job, jobs, results_path, kwargs={"top": top, "cloud_dir": cdir},
+                           reuse=_current_row, workers=workers, scheduler=scheduler, progress=progress,
+                           desc="clouds")
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -268,7 +268,7 @@ def _relabel(name: str, out: Path, calibration: GraspCalibration, entry: dict) -
 # Build
 
 
-def build_database(models: Sequence[str] | None = None, workers: int | None = None, scheduler: str | None = None,
+def build_database(models: Sequence[str] | None = None, workers: int | None = 1, scheduler: str | None = None,
                    progress: bool = True, *, params: PlannerParams = PlannerParams(),
                    out_dir: Path | None = None, force: bool = False,
                    calibration: GraspCalibration | None = None) -> dict:
@@ -277,8 +277,9 @@ def build_database(models: Sequence[str] | None = None, workers: int | None = No
     Parameters
     ----------
     models : names to build (default: every model of the object database).
-    workers : local dask worker processes (one thread each); default ``os.cpu_count()``. ``0`` plans in
-        this process without dask. Ignored with ``scheduler``.
+    workers : local worker processes, as everywhere (:func:`drake_grasp.jobs.run_jobs`): ``<= 1`` (the
+        default; None too) plans in this process without dask, ``> 1`` on a dask LocalCluster of that many
+        single-threaded processes. Ignored with ``scheduler``.
     scheduler : address of an existing dask scheduler (``tcp://HOST:PORT``) to scale out; its workers
         need this package and the model database. Workers return the file bytes; this process writes them.
     progress : show a tqdm progress bar.
@@ -293,7 +294,7 @@ def build_database(models: Sequence[str] | None = None, workers: int | None = No
         ``built`` (names planned), ``relabelled``, ``skipped`` (up to date), ``timings`` {name: {wall_s, cpu_s}},
         ``out_dir``.
     """
-    from tqdm import tqdm
+    from drake_grasp.jobs import run_jobs
 
     out = Path(out_dir or database_dir())
     out.mkdir(parents=True, exist_ok=True)
@@ -327,36 +328,11 @@ def build_database(models: Sequence[str] | None = None, workers: int | None = No
         timings[name] = result["timing"]
         commit({name: result["entry"]}, {name: result["timing"]})  # after every model: resumable
 
-    bar = tqdm(total=len(todo), desc="grasp database", unit="model", disable=not progress)
-    if todo and workers == 0 and scheduler is None:
-        for name in todo:
-            bar.set_postfix_str(name)
-            accept(build_model(name, params, calibration))
-            bar.update()
-    elif todo:
-        from dask.distributed import Client, LocalCluster, as_completed
-
-        cluster = None
-        if scheduler is None:
-            n = workers or os.cpu_count() or 1
-            cluster = LocalCluster(n_workers=min(n, len(todo)), threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
-            client = Client(cluster)
-        else:
-            client = Client(scheduler)
-        try:
-            futures = [client.submit(build_model, name, params, calibration, key=f"grasp-db-{name}-{params.digest()}",
-                                     pure=False) for name in todo]
-            for future in as_completed(futures):
-                result = future.result()
-                accept(result)
-                bar.set_postfix_str(result["model"])
-                bar.update()
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    bar.close()
+    # Each model is written and committed as it arrives (resumable); the manifest is the record of what
+    # is done, so the runner keeps no results file.
+    run_jobs(build_model, todo, key=str, kwargs={"params": params, "calibration": calibration},
+             on_result=lambda name, result: accept(result), workers=1 if workers is None else workers,
+             scheduler=scheduler, progress=progress, desc="grasp database")
     if not todo and not relabel and not (out / MANIFEST).is_file():
         commit({}, {})
     return {"built": todo, "relabelled": relabel, "skipped": skipped,
