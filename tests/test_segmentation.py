@@ -180,3 +180,25 @@ def test_cloud_outside_workspace():
 def test_wrong_shape_raises():
     with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
         segment_cloud(np.zeros((10, 2)))
+
+
+def test_the_table_plane_does_not_depend_on_where_ransac_landed():
+    """Open3D's RANSAC is multithreaded and its best hypothesis can vary between runs with the same seed;
+    the refit to a fixed point makes the table the same from any nearby starting plane, bit for bit."""
+    from drake_grasp.perception.segmentation import _converge_plane
+
+    rng = np.random.default_rng(3)
+    xy = rng.uniform([0.45, -0.5], [1.05, 0.5], (20000, 2))
+    z = 0.72 + 0.0008 * xy[:, 0] + rng.normal(0, 0.002, len(xy))
+    clutter = rng.uniform([0.6, -0.1, 0.72], [0.7, 0.0, 0.85], (2000, 3))
+    points = np.vstack([np.column_stack([xy, z]), clutter])
+    starts = [(np.array([0.0, 0.0, 1.0]), -0.72), (np.array([0.003, -0.002, 1.0]), -0.7215),
+              (np.array([-0.002, 0.001, 1.0]), -0.7185)]
+    fits = []
+    for n, o in starts:
+        n = n / np.linalg.norm(n)
+        fits.append(_converge_plane(points, n, o, 0.01))
+    for normal, offset in fits[1:]:
+        np.testing.assert_array_equal(normal, fits[0][0])
+        assert offset == fits[0][1]
+    assert abs(fits[0][1] + 0.72) < 0.002

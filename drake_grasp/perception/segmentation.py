@@ -164,6 +164,21 @@ def _refit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
     return normal, float(-normal @ centre)
 
 
+def _converge_plane(points: np.ndarray, normal: np.ndarray, offset: float, band: float,
+                    max_iterations: int = 20) -> tuple[np.ndarray, float]:
+    """Refit the plane by least squares to the points within ``band`` of it until that set stops changing."""
+    near = np.abs(points @ normal + offset) < band
+    for _ in range(max_iterations):
+        if near.sum() < 3:
+            break
+        normal, offset = _refit_plane(points[near])
+        again = np.abs(points @ normal + offset) < band
+        if np.array_equal(again, near):
+            break
+        near = again
+    return normal, offset
+
+
 def _find_table(points: np.ndarray, params: SegmenterParams):
     """Largest near-horizontal plane of table size: (normal, offset, inliers (K, 3)) or None.
 
@@ -189,7 +204,11 @@ def _find_table(points: np.ndarray, params: SegmenterParams):
         normal = np.asarray(model[:3], float)
         normal /= np.linalg.norm(normal)
         if abs(normal[2]) >= cos_tilt:
-            normal, offset = _refit_plane(coarse[inliers])
+            # Open3D's RANSAC is multithreaded: with the same seed its best hypothesis can still differ
+            # from run to run. Refitting to a fixed point of "the points near the plane" makes the result
+            # depend on that set of points only, so every run that lands near the same plane returns
+            # exactly the same one.
+            normal, offset = _converge_plane(coarse, *_refit_plane(coarse[inliers]), params.plane_distance)
             on_plane = coarse[np.abs(coarse @ normal + offset) < params.plane_distance]
             try:
                 area = ConvexHull(on_plane[:, :2]).volume  # a 2D hull's "volume" is its area
@@ -197,8 +216,7 @@ def _find_table(points: np.ndarray, params: SegmenterParams):
                 area = 0.0
             if area >= params.min_table_area:
                 for band in (params.plane_distance, params.plane_distance / 2):
-                    near = points[np.abs(points @ normal + offset) < band]
-                    normal, offset = _refit_plane(near)
+                    normal, offset = _converge_plane(points, normal, offset, band)
                 return normal, offset, on_plane
         coarse = np.delete(coarse, inliers, axis=0)  # a wall or an object's side: look again
     return None
