@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ._validation import as_poses, as_vector, positive_scalar
 from .grasp_set import GraspSet
@@ -62,6 +61,20 @@ def pair_overlap(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.clip((1.0 + xx + np.abs(w)) * 0.25, 0.0, 1.0)
 
 
+#: Grasps examined per chunk of the greedy merge.
+_MERGE_CHUNK = 256
+
+
+def _close(P, X, YZ, Pb, Xb, YZb, r2: float, s_min: float) -> np.ndarray:
+    """(len(P), len(Pb)) bool: within sqrt(r2) and with half-turn-symmetric overlap >= s_min."""
+    d = P[:, None, :] - Pb[None, :, :]
+    d2 = np.einsum("ijk,ijk->ij", d, d)
+    xx = X @ Xb.T
+    w = YZ @ YZb.T
+    overlap = np.clip((1.0 + xx + np.abs(w)) * 0.25, 0.0, 1.0)
+    return (d2 <= r2) & (overlap >= s_min - 1e-12)
+
+
 def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
                           merge_angle: float = np.deg2rad(15), max_grasps: int | None = None
                           ) -> np.ndarray:
@@ -76,34 +89,50 @@ def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
     ndarray of int
         Indices into ``grasps`` of the kept grasps, by decreasing confidence (ties: original
         order); at most ``max_grasps`` of them.
+
+    Notes
+    -----
+    The grasps are examined in that order, a chunk at a time: each chunk is tested against the
+    grasps kept so far and against itself (dense distance and orientation tests), and the walk
+    stops as soon as ``max_grasps`` are kept, so the cost grows with the grasps examined, not with
+    every close pair of the whole set.
     """
     n = len(grasps)
     order = np.argsort(-grasps.confidence, kind="stable")
     limit = n if max_grasps is None else int(max_grasps)
     if n == 0 or limit <= 0:
         return np.zeros(0, dtype=np.intp)
-    # Near pairs, once: positions by k-d tree, then the orientation test on those pairs only.
-    pairs = cKDTree(grasps.positions).query_pairs(merge_distance, output_type="ndarray")
-    if len(pairs):
-        R = grasps.rotations
-        s_min = np.cos(0.5 * min(merge_angle, np.pi)) ** 2
-        close = pair_overlap(R[pairs[:, 0]], R[pairs[:, 1]]) >= s_min - 1e-12
-        pairs = pairs[close]
-    # Adjacency lists in CSR form (both directions).
-    a = np.concatenate([pairs[:, 0], pairs[:, 1]]).astype(np.intp)
-    b = np.concatenate([pairs[:, 1], pairs[:, 0]]).astype(np.intp)
-    srt = np.argsort(a, kind="stable")
-    nbr = b[srt]
-    start = np.searchsorted(a[srt], np.arange(n + 1))
-    suppressed = np.zeros(n, dtype=bool)
-    kept = []
-    for g in order:  # stops after `limit` kept grasps; suppressed ones cost one test
-        if suppressed[g]:
-            continue
-        kept.append(g)
-        if len(kept) == limit:
-            break
-        suppressed[nbr[start[g]:start[g + 1]]] = True
+    P = grasps.positions
+    R = grasps.rotations
+    r2 = float(merge_distance) ** 2
+    s_min = np.cos(0.5 * min(merge_angle, np.pi)) ** 2
+    kept: list[int] = []
+    KP, KX, KYZ = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 6))
+    for s in range(0, n, _MERGE_CHUNK):
+        idx = order[s:s + _MERGE_CHUNK]
+        Pc, Rc = P[idx], R[idx]
+        Xc = np.ascontiguousarray(Rc[:, :, 0])
+        YZc = np.concatenate([Rc[:, :, 1], Rc[:, :, 2]], axis=1)
+        blocked = (_close(Pc, Xc, YZc, KP, KX, KYZ, r2, s_min).any(axis=1) if kept
+                   else np.zeros(len(idx), bool))
+        inner = None
+        new = []
+        for a in np.flatnonzero(~blocked):
+            if blocked[a]:
+                continue
+            new.append(a)
+            if len(kept) + len(new) == limit:
+                break
+            if inner is None:
+                inner = _close(Pc, Xc, YZc, Pc, Xc, YZc, r2, s_min)
+            blocked |= inner[a]
+        if new:
+            kept.extend(idx[new].tolist())
+            if len(kept) >= limit:
+                break
+            KP = np.concatenate([KP, Pc[new]])
+            KX = np.concatenate([KX, Xc[new]])
+            KYZ = np.concatenate([KYZ, YZc[new]])
     return np.asarray(kept, dtype=np.intp)
 
 
@@ -134,7 +163,8 @@ class CombinedGrasps:
 def combine(proposals: Sequence[GraspSet], evaluators: Sequence[Evaluator], weights,
             min_weight: float = 0.001, min_confidence: float = 0.3,
             merge_distance: float = 0.01, merge_angle: float = np.deg2rad(15),
-            max_grasps: int = 100, return_components: bool = False):
+            max_grasps: int = 100, return_components: bool = False, lazy: bool = True,
+            skip_bound: float = 0.0):
     """Collaborative grasp ranking over several object representations (Eq. 1).
 
     Parameters
@@ -160,6 +190,20 @@ def combine(proposals: Sequence[GraspSet], evaluators: Sequence[Evaluator], weig
         At most this many grasps are returned.
     return_components : bool, default False
         Also return the per-representation confidences (see :class:`CombinedGrasps`).
+    lazy : bool, default True
+        Evaluate only what can change the answer (:func:`_lazy_consensus`): with per-grasp upper
+        bounds from the evaluators (an ``upper_bound(X) -> (N,)`` method or a
+        ``max_confidence`` attribute; evaluators without either are evaluated on every pooled
+        grasp first), a pooled grasp is dropped as soon as its consensus provably cannot reach
+        the last returned grasp's. The returned grasps, their order and their components are
+        those of the eager evaluation (``lazy=False``), up to the evaluators' own rounding when
+        called on a subset of the pool.
+    skip_bound : float, default 0.0
+        Approximation, off by default: representations whose largest possible term
+        ``weight * max_confidence`` is smallest are not evaluated as long as those terms sum
+        to at most ``skip_bound`` (their proposals are still pooled and evaluated by the
+        others). Every consensus is then low by at most ``skip_bound`` and never high; the
+        skipped representations' components are NaN and ``evaluated`` is False for them.
 
     Returns
     -------
@@ -185,28 +229,206 @@ def combine(proposals: Sequence[GraspSet], evaluators: Sequence[Evaluator], weig
     if max_grasps < 0:
         raise ValueError(f"max_grasps must be >= 0, got {max_grasps}")
 
-    active = w > min_weight
-    pool = GraspSet.concatenate([p for p, a in zip(proposals, active) if a])
+    skip_bound = positive_scalar(skip_bound, "skip_bound", allow_zero=True)
+
+    pooled = w > min_weight
+    pool = GraspSet.concatenate([p for p, a in zip(proposals, pooled) if a])
+    active = pooled & ~_skipped(evaluators, w, pooled, skip_bound)
     n = len(pool)
-    comps = np.full((n, R), np.nan)
-    if n:
-        for r in np.flatnonzero(active):
-            c = np.asarray(evaluators[r](pool.X), dtype=np.float64)
-            if c.shape != (n,):
-                raise ValueError(f"evaluators[{r}] returned shape {c.shape}, expected ({n},)")
-            if not np.all(np.isfinite(c)):
-                raise ValueError(f"evaluators[{r}] returned non-finite confidences")
-            comps[:, r] = c
+    comps = None
+    if n and lazy:
+        comps = _lazy_consensus(pool, evaluators, w, active, min_confidence, merge_distance,
+                                merge_angle, max_grasps)
+    if comps is None:  # eager: every active representation on every pooled grasp
+        comps = np.full((n, R), np.nan)
+        if n:
+            for r in np.flatnonzero(active):
+                comps[:, r] = _evaluate(evaluators, r, pool.X)
     total = comps[:, active] @ w[active] if n else np.zeros(0)
-    scored = pool.with_confidence(total)
-    keep = np.flatnonzero(total >= min_confidence)
-    chosen = keep[merge_near_duplicates(scored[keep], merge_distance, merge_angle, max_grasps)]
-    result = scored[chosen]
+    keep = np.flatnonzero(total >= min_confidence)  # NaN (not needed by the lazy path) is False
+    scored = pool[keep].with_confidence(total[keep])
+    chosen_in_keep = merge_near_duplicates(scored, merge_distance, merge_angle, max_grasps)
+    chosen = keep[chosen_in_keep]
+    result = scored[chosen_in_keep]
     if not return_components:
         return result
     comps_out = comps[chosen]
     comps_out.flags.writeable = False
     return CombinedGrasps(result, comps_out, w.copy(), active.copy())
+
+
+def _evaluate(evaluators, r: int, X: np.ndarray) -> np.ndarray:
+    """evaluators[r](X), checked: shape (len(X),), finite."""
+    n = len(X)
+    c = np.asarray(evaluators[r](X), dtype=np.float64)
+    if c.shape != (n,):
+        raise ValueError(f"evaluators[{r}] returned shape {c.shape}, expected ({n},)")
+    if not np.all(np.isfinite(c)):
+        raise ValueError(f"evaluators[{r}] returned non-finite confidences")
+    return c
+
+
+def _max_confidence(evaluator) -> float | None:
+    """The evaluator's declared largest possible value (``max_confidence``), or None."""
+    m = getattr(evaluator, "max_confidence", None)
+    if m is None:
+        return None
+    m = float(m() if callable(m) else m)
+    return m if np.isfinite(m) else None
+
+
+def _skipped(evaluators, w, pooled, budget: float) -> np.ndarray:
+    """(R,) bool: representations left unevaluated under ``skip_bound``: the smallest largest
+    terms ``w_r * max_confidence_r`` whose sum stays within the budget."""
+    out = np.zeros(len(w), bool)
+    if budget <= 0:
+        return out
+    terms = []
+    for r in np.flatnonzero(pooled):
+        m = _max_confidence(evaluators[r])
+        if m is not None and m >= 0:
+            terms.append((w[r] * m, r))
+    used = 0.0
+    for term, r in sorted(terms):
+        if used + term > budget:
+            break
+        used += term
+        out[r] = True
+    return out
+
+
+def _bounds(evaluator, X: np.ndarray):
+    """Per-grasp upper bounds of ``evaluator`` on X (``upper_bound`` or ``max_confidence``), or None."""
+    f = getattr(evaluator, "upper_bound", None)
+    if callable(f):
+        b = np.asarray(f(X), dtype=np.float64)
+        if b.shape != (len(X),) or np.any(np.isnan(b)):
+            raise ValueError(f"upper_bound returned shape {b.shape} or NaN, expected ({len(X)},) values")
+        return b
+    m = _max_confidence(evaluator)
+    return None if m is None else np.full(len(X), m)
+
+
+#: The lazy path's first guess of the last returned grasp's consensus is this much below the
+#: guess from the seeds (a lower guess costs evaluations, a higher one a second round).
+_GUESS_MARGIN = 0.02
+#: Each failed check lowers the guess by at least this much.
+_GUESS_STEP = 0.05
+#: Grasps evaluated in full for the first guess, per returned grasp.
+_SEEDS = 2
+
+
+class _BoundViolated(Exception):
+    """An evaluator returned more than its bound (or a negative value)."""
+
+
+def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge_distance, merge_angle,
+                    max_grasps):
+    """Components (P, R) of the pooled grasps, known (not NaN) for every grasp that can be returned.
+
+    Exact pruning by bounds (issue 13). Each active representation r bounds its confidence on
+    every pooled grasp, 0 <= C_r(g) <= B_r(g) (``upper_bound`` or ``max_confidence``), so each
+    grasp's consensus is at most up(g): the known terms w_r C_r plus w_r B_r for the others.
+    Given a guess T, every representation is evaluated, one at a time, on the grasps whose
+    up(g) is still >= T; then every grasp with up(g) >= T is fully evaluated (E) and every other
+    one has consensus < T. The greedy merge over E (in pool order) is certified to be the eager
+    one's if it keeps ``max_grasps`` grasps and the last one has consensus c >= T, or if T is
+    the threshold itself: the eager merge processes grasps by decreasing consensus, and every
+    grasp it processes before stopping (consensus >= c >= T) is in E, in the same order.
+    Otherwise T is lowered and the newly live grasps are evaluated, until certified (at the
+    threshold at the latest). The first guess comes from the most promising grasps (by up),
+    evaluated in full first.
+
+    Returns None (the caller evaluates eagerly) when an evaluator exceeds its bound or returns a
+    negative value, which the argument excludes.
+    """
+    X = pool.X
+    P, R = len(X), len(w)
+    reps = np.flatnonzero(active)
+    comps = np.full((P, R), np.nan)
+    if not len(reps):
+        return comps
+    bound = np.zeros((P, R))
+    unbounded = []
+    for r in reps:
+        b = _bounds(evaluators[r], X)
+        if b is None:
+            unbounded.append(r)
+            b = np.full(P, np.inf)
+        bound[:, r] = b
+    known = np.zeros((P, R), bool)
+    known[:, ~active] = True
+    wa = np.where(active, w, 0.0)
+
+    def up():
+        return np.where(known, np.nan_to_num(comps), bound) @ wa
+
+    def run(r, idx) -> bool:
+        if not len(idx):
+            return True
+        c = _evaluate(evaluators, r, X[idx])
+        if np.any(c < 0) or np.any(c > bound[idx, r] + 1e-9):
+            return False
+        comps[idx, r] = c
+        known[idx, r] = True
+        return True
+
+    def last_kept(cands):
+        """(number kept by the greedy merge over the fully known ``cands``, last kept consensus)."""
+        full = cands[known[cands].all(axis=1)]
+        total = comps[full][:, active] @ w[active]
+        full, total = full[total >= min_confidence], total[total >= min_confidence]
+        if not len(full):
+            return 0, -np.inf
+        kept = merge_near_duplicates(pool[full].with_confidence(total), merge_distance, merge_angle, max_grasps)
+        return len(kept), float(total[kept[-1]])
+
+    floor = float(min_confidence)
+    order = sorted((r for r in reps if r not in unbounded), key=lambda r: -w[r] * float(np.max(bound[:, r])))
+    for r in unbounded:  # no bound: evaluated everywhere, first
+        if not run(r, np.arange(P)):
+            return None
+    def guess(seed_count):
+        """Evaluate the most promising spread-out grasps (by the bounds) in full; the last of the
+        ``max_grasps`` the greedy merge keeps among them, less a margin, or None."""
+        u = up()
+        cand = np.flatnonzero(u >= floor)
+        if len(cand) <= max_grasps or max_grasps <= 0:
+            return None
+        # Spread out: the greedy merge by the bounds (near-duplicates of better ones would be
+        # suppressed anyway).
+        seeds = cand[merge_near_duplicates(pool[cand].with_confidence(u[cand]), merge_distance, merge_angle,
+                                           seed_count)]
+        for r in order:
+            if not run(r, seeds[~known[seeds, r]]):
+                raise _BoundViolated
+        n_kept, c = last_kept(np.flatnonzero(known.all(axis=1)))
+        return max(floor, c - _GUESS_MARGIN) if n_kept >= max_grasps else None
+
+    T = floor
+    try:
+        g = guess(_SEEDS * max_grasps)
+        if g is None and order:
+            # Uninformative bounds: the representation that can lower them most (the largest
+            # weight times bound), on every grasp that can reach the threshold, then guess again.
+            if not run(order[0], np.flatnonzero((up() >= floor) & ~known[:, order[0]])):
+                return None
+            g = guess(_SEEDS * max_grasps)
+    except _BoundViolated:
+        return None
+    if g is not None:
+        T = g
+    while True:
+        for r in order:
+            if not run(r, np.flatnonzero((up() >= T) & ~known[:, r])):
+                return None
+        live = np.flatnonzero(up() >= T)  # all fully known now
+        n_kept, c = last_kept(live)
+        if T <= floor or (n_kept >= max_grasps and c >= T):
+            break
+        T = max(floor, min(T, c if n_kept >= max_grasps else T) - _GUESS_STEP)
+    comps[up() < T] = np.nan  # cannot be returned; some of their columns are unknown anyway
+    return comps
 
 
 def naive_select(grasps: GraspSet, threshold: float = 0.9) -> GraspSet:

@@ -169,7 +169,8 @@ class GraspRegressor:
 
     def __init__(self, X_known, c_known=None, sigma_p: float = 0.01, kappa: float = 10.0,
                  symmetry_axis=None, cutoff_sigmas: float = 4.0, index: str = "auto",
-                 leafsize: int = 16, workers: int = 1, max_neighbors: int | None = None):
+                 leafsize: int = 16, workers: int = 1, max_neighbors: int | None = None,
+                 reuse_known: bool = True):
         if c_known is None:
             if not hasattr(X_known, "confidence"):
                 raise ValueError("c_known is required unless X_known is a GraspSet")
@@ -196,6 +197,10 @@ class GraspRegressor:
         self.max_neighbors = max_neighbors
         #: Diagnostics: (query, known) kernel pairs evaluated by the last call.
         self.last_pairs = 0
+        #: Queries equal to a known grasp take its cached value (see :meth:`known_values`).
+        self.reuse_known = bool(reuse_known)
+        self._known_values = None
+        self._match_keys = None
         self._built = False
         if self.symmetric:
             # The symmetry-reduced known set is built once: radius, height and the orientation
@@ -215,6 +220,71 @@ class GraspRegressor:
     def radius(self) -> float:
         """Positional truncation radius in metres (``cutoff_sigmas * sigma_p``)."""
         return self.cutoff_sigmas * self.sigma_p
+
+    @property
+    def max_confidence(self) -> float:
+        """The largest value the regression can take: max(0, max c_known) (L is an average of the
+        known confidences, c_h* N(g, h*) <= c_h*, and the result is 0 far from every known grasp)."""
+        return float(max(0.0, self.c_known.max())) if len(self) else 0.0
+
+    # -- reuse of the known grasps' own values -----------------------------------------------
+    #: A query whose every pose entry is within this of a known grasp's is that known grasp.
+    MATCH_TOL = 1e-9
+
+    def known_values(self) -> np.ndarray:
+        """The regression at each known grasp itself, (M,): computed once, then cached.
+
+        A collaborative plan pools every detected model's own grasps, moved to the world, and
+        evaluates them on that model again; with ``reuse_known`` (the default) such queries (every
+        pose entry within :attr:`MATCH_TOL` of a known grasp, i.e. the known grasp up to the
+        rounding of X_OW X_WO X_OG) take this cached value. It differs from evaluating the query
+        itself by the regression's change over 1e-9 in the pose (log N moves by at most
+        (cutoff / sigma_p * sqrt(3) + 9 kappa) * 1e-9 < 1e-6, so C by < 2e-6) plus, where a pair
+        lies exactly at the truncation cutoff, the truncation's own bound.
+        """
+        if self._known_values is None:
+            values, _ = self._evaluate(self.X_known, "truncated")
+            values.flags.writeable = False
+            self._known_values = values
+        return self._known_values
+
+    def match_known(self, X_query) -> np.ndarray:
+        """(N,) index of the known grasp each query equals (every pose entry within
+        :attr:`MATCH_TOL`), -1 where none."""
+        Xq = as_poses(X_query, "X_query")
+        n, M = len(Xq), len(self)
+        out = np.full(n, -1, dtype=np.intp)
+        if n == 0 or M == 0:
+            return out
+        if self._match_keys is None:
+            order = np.argsort(self.X_known[:, 0, 3], kind="stable")
+            self._match_keys = (order, self.X_known[order, 0, 3])
+        order, keys = self._match_keys
+        tol = self.MATCH_TOL
+        lo = np.searchsorted(keys, Xq[:, 0, 3] - tol, side="left")
+        hi = np.searchsorted(keys, Xq[:, 0, 3] + tol, side="right")
+        flat_q = Xq.reshape(n, 16)
+        flat_k = self.X_known.reshape(M, 16)
+        for off in range(int((hi - lo).max(initial=0))):
+            todo = np.flatnonzero((out < 0) & (lo + off < hi))
+            if not len(todo):
+                break
+            j = order[lo[todo] + off]
+            same = np.abs(flat_q[todo] - flat_k[j]).max(axis=1) <= tol
+            out[todo[same]] = j[same]
+        return out
+
+    def upper_bound(self, X_query) -> np.ndarray:
+        """(N,) upper bounds of the regression at the queries, cheap: the cached value where a query
+        is a known grasp (:meth:`known_values`), :attr:`max_confidence` elsewhere."""
+        Xq = as_poses(X_query, "X_query")
+        out = np.full(len(Xq), self.max_confidence)
+        if self.reuse_known and self.max_neighbors is None and len(Xq) and len(self):
+            j = self.match_known(Xq)
+            hit = j >= 0
+            if hit.any():
+                out[hit] = self.known_values()[j[hit]]
+        return out
 
     # -- index -------------------------------------------------------------------------------
     def build_index(self) -> "GraspRegressor":
@@ -262,8 +332,26 @@ class GraspRegressor:
             raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
         Xq = as_poses(X_query, "X_query")
         n = len(Xq)
-        bound = np.zeros(n)
         self.last_pairs = 0
+        if (self.reuse_known and method == "truncated" and self.max_neighbors is None and n
+                and len(self)):
+            j = self.match_known(Xq)
+            hit = j >= 0
+            if hit.any():
+                out = np.empty(n)
+                out[hit] = self.known_values()[j[hit]]
+                self.last_pairs = 0
+                rest = np.flatnonzero(~hit)
+                if len(rest):
+                    out[rest], _ = self._evaluate(Xq[rest], method)
+                return (out, np.zeros(n)) if return_bound else out
+        out, bound = self._evaluate(Xq, method)
+        return (out, bound) if return_bound else out
+
+    def _evaluate(self, Xq, method):
+        """(values, bounds) of validated queries Xq, computed (no reuse of known values)."""
+        n = len(Xq)
+        bound = np.zeros(n)
         if n == 0 or len(self) == 0:
             out = np.zeros(n)
         elif self.symmetric:
@@ -280,7 +368,7 @@ class GraspRegressor:
                     out[sl], bound[sl] = self._capped(Xq[sl])
                 else:
                     out[sl] = self._truncated(Xq[sl])
-        return (out, bound) if return_bound else out
+        return out, bound
 
     def pairs(self, X_query):
         """Truncated (query, known) pairs and squared index distances (non-symmetric path).

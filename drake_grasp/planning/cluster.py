@@ -52,6 +52,7 @@ the pads; DESIGN.md 3); poses are (N, 4, 4) arrays.
 from __future__ import annotations
 
 import dataclasses as dc
+import functools
 import math
 import time
 from typing import Callable, Mapping
@@ -875,6 +876,212 @@ def score_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=None, 
                        res["section_width"], res["n_between"], res["n_colliding"], advanced, res["terms"])
 
 
+def _float_threshold(f, x0: float, x1: float) -> float:
+    """The smallest float x in [x0, x1] with f(x) True, for f monotone (False, then True) on it.
+
+    Monotone float expressions such as ``(x - c) / step + 1e-9 >= 0`` reduce to one comparison with
+    this threshold, with exactly the same verdict for every float x (bisection over the floats)."""
+    lo, hi = float(x0), float(x1)
+    assert not f(lo) and f(hi)
+    while True:
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:  # lo and hi are adjacent floats
+            return hi
+        if f(mid):
+            hi = mid
+        else:
+            lo = mid
+
+
+@functools.lru_cache(maxsize=8)
+def _fixed_thresholds(step: float) -> tuple[float, float, float, float]:
+    """Depth thresholds of the collision test at the start pose (no advance), equal to
+    :func:`_score_candidates`' step-0 test: a point at depth x in a box's cross-section collides iff
+    floor((x - x_hi) / step + 1e-9) + 1 <= 0 and ceil((x - x_lo) / step - 1e-9) - 1 >= 0, i.e.
+    (x - x_hi) / step + 1e-9 < 0 and (x - x_lo) / step - 1e-9 > 0 (both monotone in x)."""
+    (p_lo, p_hi), f_lo_hi = pr2.PALM_BOX_G[0], FINGER_X
+    out = []
+    for x_lo, x_hi in ((p_lo, p_hi), f_lo_hi):
+        below = _float_threshold(lambda x, h=x_hi: not (x - h) / step + 1e-9 < 0, x_hi - 1.0, x_hi + 1.0)
+        above = _float_threshold(lambda x, l=x_lo: (x - l) / step - 1e-9 > 0, x_lo - 1.0, x_lo + 1.0)
+        out += [above, below]  # collides iff above <= x < below
+    return tuple(out)
+
+
+#: Grasp-point elements per block of the fixed-pose score (small enough to stay in cache).
+_FIXED_BLOCK = 1 << 15
+
+
+def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, box_axes: np.ndarray,
+                  extents: np.ndarray, R: np.ndarray, p0: np.ndarray, opening: np.ndarray,
+                  params: ClusterPlannerParams) -> tuple[np.ndarray, np.ndarray]:
+    """(outcome, score) of grasps judged where they are (no advance): the same verdicts and scores as
+    :func:`_score_candidates` with zero travel, computed on dense (grasp, point) blocks.
+
+    With no advance every step-dependent quantity of :func:`_score_candidates` is that of step 0: the
+    collision count is the number of points in the palm's or a finger's box at the start pose (depth
+    tests through :func:`_fixed_thresholds`), the advance never stops on contact, the final pose is the
+    start pose. The points, projections and per-grasp formulas are those of :func:`_score_candidates`
+    and :func:`_pairs_in_region` (same reference point, same products), term by term in the same order.
+    """
+    K, step, w = len(p0), params.step, params.weights
+    n = np.asarray(table.normal, float)
+    x_G, y_G = R[:, :, 0], R[:, :, 1]
+    M = np.zeros(K, np.int64)
+    # The table (as _score_candidates with M = 0).
+    corners = _box_corners_G(opening)
+    h_corner = corners @ (R.transpose(0, 2, 1) @ n)[:, :, None]
+    h_corner = h_corner[:, :, 0] + (table.height_above(p0))[:, None]
+    h0 = h_corner.min(axis=1)
+    rate = x_G @ n
+    table_start = h0 < params.table_clearance - 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        j_table = np.where(rate < -1e-12, np.floor((h0 - params.table_clearance) / (-rate * step) + 1e-9), np.inf)
+    j_limit = np.minimum(M, np.where(np.isfinite(j_table), np.maximum(j_table, -1), M)).astype(np.int64)
+
+    P = np.asarray(points, float)
+    N = len(P)
+    ref = P.mean(axis=0) if N else np.zeros(3)
+    Pc, pc = P - ref, p0 - ref
+    half_open = opening / 2
+    y_reach = np.maximum(_PALM_HALF_Y, half_open + pr2.FINGER_THICKNESS)
+    edge_window = pr2.FINGER_HALF_Z + w.edge_margin + 0.01
+    z_reach = max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
+    lo = pr2.PALM_BOX_G[0][0]
+    hi = FINGER_X[1] + params.ahead_lookahead + M * step  # as x_range of _score_candidates
+    fx0, fx1 = FINGER_X
+    ahead_hi = FINGER_X[1] + params.ahead_lookahead
+    palm_above, palm_below, finger_above, finger_below = _fixed_thresholds(step)
+    PT = np.ascontiguousarray(Pc.T)
+    offsets = np.einsum("kji,kj->ki", R, pc)
+    axes = [np.ascontiguousarray(R[:, :, i]) for i in range(3)]
+
+    n_col = np.zeros(K, np.int64)
+    n_between = np.zeros(K, np.int64)
+    n_ahead = np.zeros(K, np.int64)
+    y_min, y_max, x_min, z_lo, z_hi = (np.zeros(K) for _ in range(5))
+    inf = np.inf
+    chunk = int(max(1, _FIXED_BLOCK // max(N, 1)))
+    for start in range(0, K, chunk):
+        sl = slice(start, start + chunk)
+        Z = axes[2][sl] @ PT
+        Z -= offsets[sl, 2][:, None]
+        Y = axes[1][sl] @ PT
+        Y -= offsets[sl, 1][:, None]
+        X = axes[0][sl] @ PT
+        X -= offsets[sl, 0][:, None]
+        az, ay = np.abs(Z), np.abs(Y)
+        h = half_open[sl, None]
+        region = az < z_reach
+        region &= ay < y_reach[sl, None]
+        region &= X > lo
+        region &= X < hi[sl, None]
+        # Collisions at the start pose: the palm's and the fingers' boxes.
+        palm = region & (ay < _PALM_HALF_Y) & (az < PALM_HALF_Z) & (X >= palm_above) & (X < palm_below)
+        finger = (region & (ay > h) & (ay < h + pr2.FINGER_THICKNESS) & (az < pr2.FINGER_HALF_Z)
+                  & (X >= finger_above) & (X < finger_below))
+        n_col[sl] = np.count_nonzero(palm, axis=1) + np.count_nonzero(finger, axis=1)
+        # Between the fingers, the edge slab and just ahead of the fingertips.
+        inside = ay < h
+        enclosed = region & (X >= fx0) & (X <= fx1) & inside
+        between = enclosed & (az < pr2.FINGER_HALF_Z)
+        nb = np.count_nonzero(between, axis=1)
+        n_between[sl] = nb
+        has = nb > 0
+        y_min[sl] = np.where(has, np.where(between, Y, inf).min(axis=1), 0.0)
+        y_max[sl] = np.where(has, np.where(between, Y, -inf).max(axis=1), 0.0)
+        x_min[sl] = np.where(has, np.where(between, X, inf).min(axis=1), 0.0)
+        slab = enclosed & (az < edge_window)
+        hs = slab.any(axis=1)
+        z_lo[sl] = np.minimum(np.where(hs, np.where(slab, Z, inf).min(axis=1), 0.0), 0.0)
+        z_hi[sl] = np.maximum(np.where(hs, np.where(slab, Z, -inf).max(axis=1), 0.0), 0.0)
+        ahead = region & (X > fx1) & (X <= ahead_hi) & (az < pr2.FINGER_HALF_Z) & ~inside
+        n_ahead[sl] = np.count_nonzero(ahead, axis=1)
+
+    start_collision = n_col > params.max_colliding_points
+    stop = np.full(K, _STOP_END)
+    stop[j_limit < M] = _STOP_TABLE
+    n_colliding = n_col
+    has = n_between > 0
+    section = y_max - y_min
+    edge_extent = np.minimum(z_hi, -z_lo)
+    widens = n_ahead >= params.ahead_min_points
+    overhead = -(x_G @ n) >= math.cos(math.radians(params.overhead_angle_deg))
+
+    s = np.zeros(K) * step
+    p_final = p0 + s[:, None] * x_G
+    terms = {}
+    terms["points"] = w.per_point * np.minimum(n_between, w.point_cap)
+    terms["overhead"] = w.overhead * np.clip(-(x_G @ n), 0.0, 1.0)
+    clearance = np.where(has, (opening - section) / 2, 0.0)
+    terms["fit"] = w.fit * np.clip(clearance / w.fit_margin, 0.0, 1.0)
+    terms["edge"] = w.edge * np.clip(edge_extent / (pr2.FINGER_HALF_Z + w.edge_margin), 0.0, 1.0)
+
+    def horizontal(v):
+        return v - np.outer(v @ n, n)
+    y_h, x_h = horizontal(y_G), horizontal(x_G)
+    use_y = np.linalg.norm(y_h, axis=1) >= 0.5
+    v = np.where(use_y[:, None], y_h, x_h)
+    v_norm = np.linalg.norm(v, axis=1)
+    c1, c2 = np.abs(v @ box_axes[0]), np.abs(v @ box_axes[1])
+    cos_d = np.where(v_norm > 1e-9, np.maximum(c1, c2) / np.maximum(v_norm, 1e-12), 1.0)
+    aligned = np.clip(2 * cos_d**2 - 1, 0.0, 1.0) ** w.alignment_power
+    a, b = float(extents[0]), float(extents[1])
+    e = float(np.clip((a - b) / max(w.elongation * a, 1e-9), 0.0, 1.0))
+    terms["alignment"] = w.alignment * (e * aligned + (1.0 - e))
+    palm_gap = np.where(has, x_min - PALM_FACE_X, 0.0)
+    terms["palm"] = -np.minimum(w.palm_per_mm * 1000 * np.maximum(palm_gap - w.palm_free, 0.0), w.palm_cap)
+    side_offset = np.where(has, np.abs(y_max + y_min) / 2, 0.0)
+    terms["side"] = -np.minimum(w.side_per_mm * 1000 * side_offset, w.side_cap)
+    d_centre = np.linalg.norm(horizontal(p_final - centre_W), axis=1)
+    terms["centre"] = -np.minimum(w.centre_per_mm * 1000 * np.maximum(d_centre - w.centre_free, 0.0), w.centre_cap)
+    terms["widens_ahead"] = -w.widens_ahead * ((stop == _STOP_FINGER) | widens)
+    terms["collisions"] = -w.per_colliding_point * n_colliding
+    score = sum(terms.values())
+
+    outcome = np.full(K, OK)
+    few = n_between < params.min_points_between
+    outcome[few] = REJECT_FEW_POINTS
+    outcome[widens & ~overhead] = REJECT_WIDE
+    outcome[n_colliding > params.max_colliding_points] = REJECT_COLLISION
+    outcome[start_collision] = REJECT_COLLISION
+    outcome[table_start | (j_limit < 0)] = REJECT_TABLE
+    return outcome, np.where(outcome == OK, score, -np.inf)
+
+
+def _fixed_confidence(X: np.ndarray, cluster: Cluster, table: TablePlane, widths, params: ClusterPlannerParams,
+                      calibration: ScoreCalibration) -> np.ndarray:
+    """:func:`score_on_cluster`'s ``confidence`` without advance, through :func:`_fixed_scores` (the
+    openings as :func:`_score_with_openings` tries them when no widths are given)."""
+    N = len(X)
+    if N == 0:
+        return np.zeros(0)
+    if _check_cluster(cluster, table, params):
+        return np.zeros(N)
+    cand, opening0 = _evaluation_start(X, widths, False, params)
+    centre, axes = _box_geometry(cluster, table)
+    pts = np.asarray(cluster.points, float)
+    R, p = cand.R, cand.p0
+    if opening0 is None:
+        openings = list(params.openings)
+        opening = np.full(N, openings[0])
+        outcome, score = _fixed_scores(pts, table, centre, axes, cluster.extents, R, p, opening, params)
+        for o in openings[1:]:
+            retry = np.flatnonzero((outcome == REJECT_WIDE) & (opening < o - 1e-12))
+            if not len(retry):
+                break
+            out_w, score_w = _fixed_scores(pts, table, centre, axes, cluster.extents, R[retry], p[retry],
+                                           np.full(len(retry), o), params)
+            better = out_w == OK
+            idx = retry[better]
+            opening[idx] = o
+            outcome[idx], score[idx] = out_w[better], score_w[better]
+    else:
+        outcome, score = _fixed_scores(pts, table, centre, axes, cluster.extents, R, p, opening0, params)
+    ok = outcome == OK
+    return np.where(ok, calibration.probability(np.where(ok, score, 0.0)), 0.0)
+
+
 #: Margin (m) by which :func:`_surely_rejected` shrinks the gripper boxes (and grows the region between
 #: the fingers): far above float32 rounding of centimetre-scale coordinates (~1e-8 m), so its verdicts
 #: always agree with the exact test.
@@ -936,23 +1143,23 @@ def evaluate_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=Non
     Parameters and checks as :func:`score_on_cluster`; returns an (N,) array, equal to its
     ``confidence``. Grasps a cheaper conservative test finds certainly rejected (:func:`_surely_rejected`:
     points in the gripper at the start pose, or too few between the fingers) are set to 0 first; only
-    the rest are scored.
+    the rest are scored (without ``advance`` by :func:`_fixed_scores`, the same score on dense blocks).
     """
     X = _grasp_poses(X_WG)
     N = len(X)
     if cluster is None or N == 0:
         return score_on_cluster(X, cluster, table, widths=widths, advance=advance, params=params,
                                 calibration=calibration).confidence
-    cand, opening0 = _evaluation_start(X, widths, advance, params)
-    # Without widths the exact score starts at openings[0] (_score_with_openings).
-    opening = np.full(N, params.openings[0]) if opening0 is None else opening0
-    todo = np.flatnonzero(~_surely_rejected(np.asarray(cluster.points, float), cand.R, cand.p0, opening,
-                                            float(cand.travel.max()), params))
+    calibration = calibration if calibration is not None else load_cluster_calibration()
+    todo = np.flatnonzero(~_prefilter(X, cluster, widths, advance, params))
     confidence = np.zeros(N)
     if len(todo):
         wid = None if widths is None else np.broadcast_to(np.asarray(widths, float), (N,))[todo]
-        confidence[todo] = score_on_cluster(X[todo], cluster, table, widths=wid, advance=advance, params=params,
-                                            calibration=calibration).confidence
+        if advance:
+            confidence[todo] = score_on_cluster(X[todo], cluster, table, widths=wid, advance=True, params=params,
+                                                calibration=calibration).confidence
+        else:  # judged where they are: the dense fixed-pose score (same values)
+            confidence[todo] = _fixed_confidence(X[todo], cluster, table, wid, params, calibration)
     return confidence
 
 
@@ -960,16 +1167,46 @@ def cluster_evaluator(cluster: Cluster, table: TablePlane, *, advance: bool = Fa
                       params: ClusterPlannerParams = ClusterPlannerParams(),
                       calibration: ScoreCalibration | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """``f(X_WG (K, 4, 4)) -> (K,)``: :func:`evaluate_on_cluster` bound to one cluster, in the form the
-    combiner (``drake_grasp.core.combine``, ``robust``) expects."""
+    combiner (``drake_grasp.core.combine``, ``robust``) expects.
+
+    For the combiner's exact pruning it also offers ``max_confidence`` (the probability of the largest
+    score any grasp can get) and ``upper_bound(X_WG)``: 0 where the cheap conservative test of
+    :func:`evaluate_on_cluster` (:func:`_surely_rejected`) already rejects the grasp, ``max_confidence``
+    elsewhere."""
     calibration = calibration if calibration is not None else load_cluster_calibration()
+    return _ClusterEvaluator(cluster, table, advance, params, calibration)
 
-    def evaluate(X_WG: np.ndarray) -> np.ndarray:
-        return evaluate_on_cluster(X_WG, cluster, table, advance=advance, params=params, calibration=calibration)
 
-    # The combiner's bound (drake_grasp.core.combine, lazy): no grasp can score more than the score's
-    # largest possible value, so its confidence is at most that value's probability.
-    evaluate.max_confidence = _max_confidence(params, calibration)
-    return evaluate
+class _ClusterEvaluator:
+    """The callable of :func:`cluster_evaluator`."""
+
+    def __init__(self, cluster, table, advance, params, calibration):
+        self.cluster, self.table, self.advance = cluster, table, bool(advance)
+        self.params, self.calibration = params, calibration
+        self.max_confidence = _max_confidence(params, calibration)
+
+    def __call__(self, X_WG: np.ndarray) -> np.ndarray:
+        return evaluate_on_cluster(X_WG, self.cluster, self.table, advance=self.advance, params=self.params,
+                                   calibration=self.calibration)
+
+    def upper_bound(self, X_WG: np.ndarray) -> np.ndarray:
+        X = _grasp_poses(X_WG)
+        if self.cluster is None or _check_cluster(self.cluster, self.table, self.params):
+            return np.zeros(len(X))  # score_on_cluster rejects every grasp
+        out = np.full(len(X), self.max_confidence)
+        if len(X):
+            out[_prefilter(X, self.cluster, None, self.advance, self.params)] = 0.0
+        return out
+
+
+def _prefilter(X: np.ndarray, cluster: Cluster, widths, advance: bool, params: ClusterPlannerParams) -> np.ndarray:
+    """(N,) bool: grasps :func:`_surely_rejected` rejects at their evaluation start and opening."""
+    N = len(X)
+    cand, opening0 = _evaluation_start(X, widths, advance, params)
+    # Without widths the exact score starts at openings[0] (_score_with_openings).
+    opening = np.full(N, params.openings[0]) if opening0 is None else opening0
+    return _surely_rejected(np.asarray(cluster.points, float), cand.R, cand.p0, opening, float(cand.travel.max()),
+                            params)
 
 
 def _max_confidence(params: ClusterPlannerParams, calibration: ScoreCalibration) -> float:

@@ -44,9 +44,20 @@ def _model(name: str):
     return get_model(name)
 
 
+_MODEL_GRASP_SETS: dict[str, tuple[object, GraspSet]] = {}
+
+
 def model_grasps(name: str) -> GraspSet:
-    """The model's stored grasps in its frame O (best first), source = the model name."""
-    return load_model_grasps(name).grasp_set()
+    """The model's stored grasps in its frame O (best first), source = the model name.
+
+    The GraspSet (validated once) is cached while the database file is unchanged (the loader's own
+    cache returns the same object until then)."""
+    grasps = load_model_grasps(name)  # itself cached by file and modification time
+    hit = _MODEL_GRASP_SETS.get(name)
+    if hit is None or hit[0] is not grasps:
+        hit = (grasps, grasps.grasp_set())
+        _MODEL_GRASP_SETS[name] = hit
+    return hit[1]
 
 
 _REGRESSORS: dict[tuple, GraspRegressor] = {}

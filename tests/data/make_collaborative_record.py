@@ -32,8 +32,8 @@ OUT = Path(__file__).with_name("collaborative_record.npz")
 
 def perceive(name: str):
     """(cluster, table, render_s, segment_s) of the test object ``name`` at the default pose."""
+    from drake_grasp.experiments.latency import nearest_cluster
     from drake_grasp.perception.scene import build_scene, observe
-    from drake_grasp.planning.cluster import nearest_cluster
     from drake_grasp.scenario import ObjectPlacement, load_scenario
 
     scenario = load_scenario()
