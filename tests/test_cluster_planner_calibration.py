@@ -134,7 +134,7 @@ def test_cluster_planner_grasps_a_can_through_the_station():
 
 def test_execution_key_follows_how_grasps_are_executed(monkeypatch):
     from drake_grasp.execution import robot
-    from drake_grasp.calibration.cluster import execution_key
+    from drake_grasp.experiments.trials import execution_key
 
     before = execution_key()
     assert before == execution_key()

@@ -12,7 +12,8 @@ import pytest
 
 RUNTIME_MODULES = [
     "drake_grasp.perception.segmentation",
-    "drake_grasp.perception.scene",
+    "drake_grasp.station",
+    "drake_grasp.world",
     "drake_grasp.recognition.recognizer",
     "drake_grasp.planning.cluster",
     "drake_grasp.planning.database",

@@ -4,7 +4,7 @@ cluster-only pipeline.
 **Calibration** (:func:`run_cluster_calibration`): render the training models
 (``object_models.train_set()``, never the 25 test models) at random poses with the real scene (head
 camera, stereo noise, segmenter), plan cluster grasps on the object's cluster, and execute several
-distinct grasps per scene with the PR2 in hydroelastic physics (:func:`~drake_grasp.execution.run.execute_grasps`),
+distinct grasps per scene with the PR2 through the station (:func:`~drake_grasp.station.execute_grasps`),
 **one grasp per execution** so each outcome belongs to a known score. Per scene the planner's best
 grasp is tried first, then one grasp drawn from each stratum of the remaining scores (seeded), so the
 data spread over the score range. A grasp the IK filter finds infeasible is not an execution: it is
@@ -23,9 +23,9 @@ Executions take ~10 s each: results are appended to a JSON-lines file as scenes 
 interrupted run resumes where it stopped), progress is shown with tqdm, and scenes can be spread over
 ``dask.distributed`` workers (a local cluster by default, or a scheduler address).
 
-**Evaluation**: :func:`evaluate_pipeline` (render, segment, plan, execute each test object at one
-random pose; how many were grasped and why the others failed) and :func:`benchmark_planner`
-(planning time per rendered cluster, explicit evaluation time of 1,000 grasps).
+**Benchmark**: :func:`benchmark_planner` (planning time per rendered cluster, explicit evaluation time of
+1,000 grasps). The cluster planner's pipeline on the test set runs through the station:
+``drake-grasp bench cluster-pipeline`` (:mod:`drake_grasp.experiments.planners`).
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ import numpy as np
 from scipy import optimize, stats
 
 from drake_grasp import paths
+from drake_grasp.experiments.trials import SceneJob, execution_key, make_jobs
 
 #: Version of the result rows; bump when their meaning changes (old rows are then ignored).
 ROW_VERSION = 1
@@ -56,63 +57,6 @@ N_BINS = 12
 
 # ---------------------------------------------------------------------------------------------------
 # Jobs
-
-
-@dc.dataclass(frozen=True)
-class SceneJob:
-    """One scene: a model at a pose with a stereo-noise seed; ``key`` names it in result files."""
-
-    name: str
-    index: int
-    x: float
-    y: float
-    yaw: float
-    seed: int
-
-    @property
-    def key(self) -> str:
-        return f"{self.name}/{self.index}/{self.seed}"
-
-    def scenario(self):
-        from drake_grasp.scenario import ObjectPlacement, load_scenario
-
-        scenario = load_scenario()
-        scenario.objects = [ObjectPlacement(model=self.name, x=self.x, y=self.y, yaw=self.yaw)]
-        scenario.seed = self.seed
-        return scenario
-
-
-def make_jobs(names: Sequence[str], scenes_per_object: int, seed: int = 0) -> list[SceneJob]:
-    """Random poses (``bench_scene.random_poses``) for each model, each with its own noise seed.
-
-    A model's jobs depend only on (its name, ``seed``, ``scenes_per_object``), so adding models to a
-    run keeps the others' jobs.
-    """
-    from drake_grasp.experiments.scene_bench import random_poses
-
-    jobs = []
-    for name in names:
-        digest = int.from_bytes(hashlib.sha256(f"cluster:{name}:{seed}".encode()).digest()[:8], "little")
-        rng = np.random.default_rng([seed, digest])
-        poses = random_poses(scenes_per_object, rng)
-        noise = rng.integers(0, 2**31 - 1, scenes_per_object)
-        for i, ((x, y, yaw), s) in enumerate(zip(poses, noise)):
-            jobs.append(SceneJob(name, i, float(x), float(y), float(yaw), int(s)))
-    return jobs
-
-
-def execution_key() -> str:
-    """Identity of how grasps are executed (the PR2 model files, the executive's timing, the IK filter's
-    parameters, the grip force and the default scenario): physics result files are keyed by it too, so a
-    change there never reuses executions made before it."""
-    from drake_grasp.execution import robot
-    from drake_grasp.execution.executive import ExecutionTiming
-    from drake_grasp.execution.ik_filter import IkParams
-    from drake_grasp.scenario import load_scenario
-
-    text = json.dumps([robot.model_digest(), dc.asdict(ExecutionTiming()), dc.asdict(IkParams()),
-                       robot.DEFAULT_GRIP_FORCE, dc.asdict(load_scenario())], sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 def planner_key(params=None) -> str:
@@ -151,46 +95,64 @@ def grasp_order(raw_scores: np.ndarray, n_strata: int, rng: np.random.Generator)
 
 
 def process_scene(job: SceneJob, *, executions_per_scene: int = 3, max_tries_per_scene: int = 8) -> dict:
-    """Render, segment and plan one scene, then execute its chosen grasps one at a time.
+    """Perceive and plan one scene through the station, then execute its chosen grasps one at a time.
 
     Returns
     -------
     dict: a JSON-ready result row with ``executions`` (each: ``rank``, ``raw_score``, ``kind``,
-    ``confidence`` at planning time, ``success``, ``reason``, ``lift_height``, ``execute_s``) and
+    ``confidence`` at planning time, ``success``, ``reason``, ``lift_height``, ``wall_s``) and
     ``ik_infeasible`` (``rank``, ``raw_score``, ``kind``, ``reason``).
     """
-    from drake_grasp.planning.cluster import plan_source
-    from drake_grasp.execution.run import execute_grasps
+    from drake_grasp.core import GraspSet
+    from drake_grasp.reports import pose_summary
+    from drake_grasp.station import build_station, execute_grasps, observe
 
     start = time.perf_counter()
     scenario = job.scenario()
-    scene = plan_source(scenario, job.seed)
-    plan = scene.plan
+    station = build_station(scenario, planner="cluster")
+    _, context = observe(station)
+    scene_plan = station.plan(context)
+    target = _nearest_object(station.segmentation(context), (job.x, job.y))
+    plan = scene_plan.per_object[target] if target is not None else None
+    grasps = plan.grasps if plan is not None else GraspSet.empty()
     row = {
         "v": ROW_VERSION, "key": job.key, "object": job.name, "index": job.index, "x": job.x, "y": job.y,
-        "yaw": job.yaw, "seed": job.seed, "true_pose": scene.true_pose, "n_grasps": int(len(plan.grasps)),
-        "reason": plan.reason, "plan_s": scene.timings.get("plan_s"), "executions": [], "ik_infeasible": [],
+        "yaw": job.yaw, "seed": job.seed, "true_pose": pose_summary(station.object_poses(context)[0]),
+        "n_grasps": int(len(grasps)), "reason": plan.reason if plan is not None else scene_plan.reason,
+        "plan_s": round(scene_plan.plan_s, 4), "executions": [], "ik_infeasible": [],
     }
+    if plan is None:
+        row["wall_s"] = round(time.perf_counter() - start, 2)
+        return row
     rng = np.random.default_rng([job.seed, job.index, 7])
     order = grasp_order(plan.raw_scores, executions_per_scene - 1, rng)
     for i in order[:max_tries_per_scene]:
         if len(row["executions"]) >= executions_per_scene:
             break
-        g = plan.grasps[int(i)]
-        report = execute_grasps(scenario, g.X, g.width, seed=job.seed)
+        g = grasps[int(i)]
+        t0 = time.perf_counter()
+        report = execute_grasps(scenario, g)
         base = {"rank": int(i), "raw_score": round(float(plan.raw_scores[i]), 4), "kind": str(plan.kinds[i]),
                 "confidence": round(float(g.confidence[0]), 5)}
-        if report["executed_index"] < 0:
-            reasons = [f["reason"] for f in report["ik_failures"]] or [report["reason"]]
-            row["ik_infeasible"].append({**base, "reason": reasons[0]})
+        if not report.attempts:
+            reason = report.left[0]["reason"] if report.left else report.reason
+            row["ik_infeasible"].append({**base, "reason": reason})
             continue
+        (attempt,) = report.attempts
         row["executions"].append({
-            **base, "success": bool(report["success"]), "reason": report["reason"],
-            "lift_height": report["lift_height"], "held": report["held"], "collision": report["collision"],
-            "execute_s": report["timings"].get("execute_s"),
+            **base, "success": bool(attempt.success), "reason": attempt.reason, "lift_height": attempt.lift_height,
+            "held": attempt.held, "collision": attempt.collision, "wall_s": round(time.perf_counter() - t0, 2),
         })
     row["wall_s"] = round(time.perf_counter() - start, 2)
     return row
+
+
+def _nearest_object(segmentation, xy) -> int | None:
+    """Index of the cluster whose box centre is nearest ``xy`` in the table plane, or None."""
+    if not segmentation.clusters:
+        return None
+    d = [float(np.hypot(*(np.asarray(c.X_WB)[:2, 3] - np.asarray(xy, float)))) for c in segmentation.clusters]
+    return int(np.argmin(d))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -559,71 +521,6 @@ def calibration_document(result: dict, rows: list[dict], made: dict) -> dict:
 # Evaluation on the test set
 
 
-def pipeline_job(job: SceneJob, *, max_tries: int = 20) -> dict:
-    """Run the cluster-only pipeline on one scene; a JSON-ready row."""
-    from drake_grasp.planning.cluster import run_cluster_pipeline
-
-    start = time.perf_counter()
-    report = run_cluster_pipeline(job.scenario(), job.seed, max_tries=max_tries)
-    eg = report.get("executed_grasp")
-    return {
-        "v": ROW_VERSION, "key": job.key, "object": job.name, "x": job.x, "y": job.y, "yaw": job.yaw,
-        "seed": job.seed, "success": bool(report["success"]), "reason": report["reason"],
-        "tried": report.get("tried", 0), "executed_index": report.get("executed_index", -1),
-        "executed_grasp": eg, "ik_failures": report.get("ik_failures", []),
-        "n_grasps": report["planner"]["n_grasps"], "planner_reason": report["planner"]["reason"],
-        "lift_height": report.get("lift_height"), "held": report.get("held"), "collision": report.get("collision"),
-        "plan_s": report["timings"].get("plan_s"), "segment_s": report["timings"].get("segment_s"),
-        "wall_s": round(time.perf_counter() - start, 2),
-    }
-
-
-def evaluate_pipeline(names: Sequence[str] | None = None, seed: int = 0, *, workers: int = 1,
-                      scheduler: str | None = None, work_dir: Path | None = None, max_tries: int = 20,
-                      progress: bool = True, json_path: Path | None = None) -> dict:
-    """The cluster-only pipeline (render, segment, plan, execute) on each model at one random pose.
-
-    Parameters
-    ----------
-    names : models (default the 25 ``object_models.test_set()`` models).
-    seed : poses (``make_jobs(names, 1, seed)``) and stereo noise.
-    workers, scheduler, work_dir, progress : as :func:`run_cluster_calibration` (resumable).
-    max_tries : ranked grasps handed to the execution (IK-infeasible ones are skipped).
-    json_path : also write the report there.
-
-    Returns
-    -------
-    dict: ``summary`` {objects, grasped, failures [{object, reason, detail}], median plan_s} and ``rows``.
-    """
-    from drake_grasp.objects import models as object_models
-    names = list(names) if names is not None else object_models.test_set()
-    work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "cluster_evaluation"
-    jobs = make_jobs(names, 1, seed)
-    rows = run_jobs(jobs, work / f"pipeline-seed{seed}-{planner_key()}-x{execution_key()}-t{max_tries}.jsonl",
-                    pipeline_job,
-                    workers=workers, scheduler=scheduler, progress=progress, desc="pipeline",
-                    max_tries=max_tries)
-    failures = []
-    for r in rows:
-        if r["success"]:
-            continue
-        detail = r["planner_reason"] if not r["n_grasps"] else (
-            f"{len(r['ik_failures'])} IK-infeasible; " + "; ".join(sorted({f['reason'].split(':')[0]
-                                                                          for f in r['ik_failures']})))
-        failures.append({"object": r["object"], "reason": r["reason"], "detail": detail,
-                         "executed": r["executed_grasp"]})
-    plan_s = [r["plan_s"] for r in rows if r.get("plan_s") is not None]
-    summary = {"objects": len(rows), "grasped": sum(r["success"] for r in rows), "failures": failures,
-               "median_plan_s": float(np.median(plan_s)) if plan_s else None,
-               "median_tried": float(np.median([r["tried"] for r in rows])) if rows else None}
-    report = {"summary": summary, "rows": rows,
-              "made_by": {"function": "drake_grasp.calibration.cluster.evaluate_pipeline", "seed": seed,
-                          "max_tries": max_tries, "planner_key": planner_key(), "git_commit": _git_commit()}}
-    if json_path is not None:
-        Path(json_path).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
-    return _jsonable(report)
-
-
 def render_clusters(names: Sequence[str], seed: int = 0, work_dir: Path | None = None) -> dict:
     """Render each model at its :func:`make_jobs` pose and keep its cluster (cached as ``.npz``).
 
@@ -631,8 +528,8 @@ def render_clusters(names: Sequence[str], seed: int = 0, work_dir: Path | None =
     -------
     dict name -> (Cluster, TablePlane), for the models that gave a cluster.
     """
-    from drake_grasp.perception.scene import build_scene, observe
     from drake_grasp.perception.segmentation import Cluster, TablePlane
+    from drake_grasp.station import look
 
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "cluster_evaluation" / "clusters"
     work.mkdir(parents=True, exist_ok=True)
@@ -640,14 +537,11 @@ def render_clusters(names: Sequence[str], seed: int = 0, work_dir: Path | None =
     for job in make_jobs(names, 1, seed):
         path = work / f"{job.name}-{job.seed}.npz"
         if not path.is_file():
-            scenario = job.scenario()
-            obs, _ = observe(build_scene(scenario))
+            obs, _, _ = look(job.scenario())
             seg = obs.segmentation
             if not seg.clusters:
                 continue
-            from drake_grasp.planning.cluster import nearest_cluster
-
-            c = seg.clusters[nearest_cluster(seg, (job.x, job.y))]
+            c = seg.clusters[_nearest_object(seg, (job.x, job.y))]
             np.savez(path, points=c.points, centroid=c.centroid, X_WB=c.X_WB, extents=c.extents,
                      normal=seg.table.normal, offset=seg.table.offset)
         with np.load(path) as d:
@@ -777,48 +671,3 @@ def _jsonable(value):
 
 
 # ---------------------------------------------------------------------------------------------------
-# python -m drake_grasp.calibration.cluster {calibrate, evaluate, bench}
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry: ``calibrate`` (writes models/calibration/cluster.*), ``evaluate`` (the
-    cluster-only pipeline on the test set) and ``bench`` (planning and evaluation times)."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m drake_grasp.calibration.cluster")
-    sub = parser.add_subparsers(dest="command", required=True)
-    cal = sub.add_parser("calibrate", help="execute cluster grasps on the training models and fit the curve")
-    cal.add_argument("--scenes-per-object", type=int, default=2)
-    cal.add_argument("--executions-per-scene", type=int, default=3)
-    cal.add_argument("--analyse-only", action="store_true")
-    ev = sub.add_parser("evaluate", help="cluster-only pipeline on the test models, one pose each")
-    ev.add_argument("--max-tries", type=int, default=20)
-    bench = sub.add_parser("bench", help="planning time per cluster and evaluation time of 1,000 grasps")
-    bench.add_argument("--n-eval", type=int, default=1000)
-    for p in (cal, ev, bench):
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--json", default=None, help="also write the result here")
-    for p in (cal, ev):
-        p.add_argument("--workers", type=int, default=1)
-        p.add_argument("--scheduler", default=None, help="dask scheduler address (instead of local workers)")
-    args = parser.parse_args(argv)
-    if args.command == "calibrate":
-        out = run_cluster_calibration(scenes_per_object=args.scenes_per_object, seed=args.seed,
-                                      workers=args.workers, scheduler=args.scheduler,
-                                      executions_per_scene=args.executions_per_scene,
-                                      analyse_only=args.analyse_only)
-    elif args.command == "evaluate":
-        out = evaluate_pipeline(seed=args.seed, workers=args.workers, scheduler=args.scheduler,
-                                max_tries=args.max_tries)
-        out = {"summary": out["summary"], "rows": out["rows"]}
-    else:
-        out = benchmark_planner(seed=args.seed, n_eval=args.n_eval)
-    text = json.dumps(_jsonable(out), indent=1)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
-    print(json.dumps(_jsonable(out.get("summary", out)), indent=1))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

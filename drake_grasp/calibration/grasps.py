@@ -180,7 +180,7 @@ def simulate_grasp(model, X_OG, width: float, *, x: float = 0.65, y: float = 0.0
 
     from drake_grasp.objects.models import get_model
     from drake_grasp.scenario import load_scenario
-    from drake_grasp.perception.scene import add_table
+    from drake_grasp.world import add_table
 
     if isinstance(model, str):
         model = get_model(model)
@@ -547,22 +547,3 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
         (out / "grasps.json").write_text(json.dumps(result, sort_keys=True, indent=1) + "\n")
         plot_calibration(result, out / "grasps.png")
     return result
-
-
-def main(argv=None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(description="Grasp quality -> success calibration (Fig. 5) in physics")
-    parser.add_argument("--grasps", type=int, default=440)
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--scheduler", default=None)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    result = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler,
-                                   seed=args.seed)
-    print(json.dumps({k: result[k] for k in ("parameters", "n_grasps", "success_rate", "success_rate_q0")}))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -127,7 +127,7 @@ def synthetic_view_cluster(
 
 
 def render_cluster(name: str, x: float, y: float, yaw: float, seed: int) -> dict:
-    """Render one database model at a pose with the real scene and segment it.
+    """Render one database model at a pose with the station's head camera and segment it.
 
     Returns
     -------
@@ -136,13 +136,13 @@ def render_cluster(name: str, x: float, y: float, yaw: float, seed: int) -> dict
     ``n_clusters``, ``reason`` and ``render_s``.
     """
     from drake_grasp.scenario import ObjectPlacement, load_scenario
-    from drake_grasp.perception.scene import build_scene, observe
+    from drake_grasp.station import look
 
     start = time.perf_counter()
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model=name, x=float(x), y=float(y), yaw=float(yaw))]
     scenario.seed = int(seed)
-    obs, _ = observe(build_scene(scenario))
+    obs, _, _ = look(scenario)
     seg = obs.segmentation
     X = obs.true_poses[0]
     R, p = X.rotation().matrix(), X.translation()
@@ -835,7 +835,7 @@ def run_recognition_calibration(
         "clouds_without_cluster": sum(1 for r in rows if not r.get("n_points")),
         "recognizer_parameters": dc.asdict(params),
         "scene_key": scene, "recognizer_key": recognizer,
-        "scene": "drake_grasp.perception.scene default scenario (PR2 head stereo camera, stereo noise, segmenter)",
+        "scene": "drake_grasp.station default scenario (PR2 head stereo camera on the torso, stereo noise, segmenter)",
         "git_commit": _git_commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "platform": platform.platform(),
@@ -868,27 +868,21 @@ def run_recognition_calibration(
 
 def scene_key() -> str:
     """Identity of what a rendered cloud depends on: the default scenario, the segmenter's parameters,
-    the source of the scene, noise and segmentation modules, and the object meshes.
+    the source of the station, world, camera, noise and segmentation modules, and the object meshes.
 
     Rendered clouds are cached under it, so any change there renders afresh.
     """
     from pydrake.common.yaml import yaml_dump_typed
 
-    from drake_grasp import scenario
-
+    from drake_grasp import scenario, station, world
     from drake_grasp.objects import models as object_models
-
-    from drake_grasp.perception import scene
-
-    from drake_grasp.perception import segmentation
-
-    from drake_grasp.perception import stereo_noise
+    from drake_grasp.perception import camera, segmentation, stereo_noise
     from drake_grasp.perception.segmentation import SegmenterParams
 
     h = hashlib.sha256()
     h.update(yaml_dump_typed(scenario.load_scenario()).encode())
     h.update(json.dumps(dc.asdict(SegmenterParams()), sort_keys=True, default=str).encode())
-    for module in (scenario, scene, segmentation, stereo_noise):
+    for module in (scenario, station, world, camera, segmentation, stereo_noise):
         h.update(Path(module.__file__).read_bytes())
     for name, model in sorted(object_models.load_database().items()):
         h.update(name.encode())
@@ -1049,45 +1043,3 @@ def evaluate_recognition(
     if json_path is not None:
         Path(json_path).write_text(json.dumps(_jsonable(report), indent=1) + "\n")
     return report
-
-
-# ---------------------------------------------------------------------------------------------------
-# Command line (the drake-grasp CLI wraps the same functions)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m drake_grasp.calibration.recognition {calibrate,evaluate} [options]``."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m drake_grasp.calibration.recognition",
-                                     description="Recognition score calibration (Fig. 3) and evaluation.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    cal = sub.add_parser("calibrate", help="render the training models, fit and write models/calibration/recognition.*")
-    cal.add_argument("--clouds-per-object", type=int, default=13)
-    cal.add_argument("--rerecognize", action="store_true", help="redo recognition on the saved clusters")
-    cal.add_argument("--database-only", action="store_true", help="fit the database condition alone")
-    cal.add_argument("--out", type=Path, default=None, help="output folder (default models/calibration)")
-    ev = sub.add_parser("evaluate", help="accuracy, speed and memory on the test models")
-    ev.add_argument("--poses", type=int, default=4)
-    ev.add_argument("--json", type=Path, default=None)
-    for p in (cal, ev):
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--workers", type=int, default=1)
-        p.add_argument("--scheduler", default=None, help="address of a dask.distributed scheduler")
-    args = parser.parse_args(argv)
-    if args.command == "calibrate":
-        out = run_recognition_calibration(
-            clouds_per_object=args.clouds_per_object, seed=args.seed, workers=args.workers,
-            scheduler=args.scheduler, out_dir=args.out, rerecognize=args.rerecognize,
-            include_novel=not args.database_only,
-        )
-    else:
-        out = evaluate_recognition(poses_per_object=args.poses, seed=args.seed, workers=args.workers,
-                                   scheduler=args.scheduler, json_path=args.json)
-        out = {"summary": out["summary"]}
-    print(json.dumps(out, indent=1))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

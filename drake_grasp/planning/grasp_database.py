@@ -5,7 +5,7 @@ Layout (``models/database/``)::
     <name>.npz       one model's grasps (a GraspSet file, see below), by decreasing robust quality
     manifest.json    what was built, with which configuration (deterministic: no timings)
     timings.json     wall-clock and CPU seconds of the last build of each model (informational)
-    physics_check.json  the last :func:`drake_grasp.planning.database.physics_check` (informational; written by
+    physics_check.json  the last :func:`drake_grasp.experiments.database_bench.physics_check` (informational; written by
                      ``drake-grasp bench database-physics --json models/database/physics_check.json``)
 
 Each ``<name>.npz`` is a :class:`~drake_grasp.core.GraspSet` file (``GraspSet.load`` reads it) with extra
@@ -40,8 +40,8 @@ Command line (wired in :mod:`drake_grasp.cli`)::
         -> database_status()                        # [{model, grasps, positive, config_hash, built_hash,
                                                     #   up_to_date, needs}]
 
-``--workers 0`` plans in the calling process (no dask); without ``--workers`` a LocalCluster with one
-single-threaded worker per core is used.
+``--workers N`` (default 1) plans in the calling process when N <= 1, otherwise on a dask LocalCluster of
+N single-threaded workers; ``--scheduler`` uses an existing one (:func:`drake_grasp.jobs.run_jobs`).
 """
 
 from __future__ import annotations
