@@ -106,7 +106,6 @@ collaborative planner.""")
 code("""from drake_grasp.station import run_scenario
 
 report = run_scenario(scenario, planner="collaborative")
-print(report.reason, report.stopped, report.left, report.plan.get("object_reasons"))
 a = report.attempts[0]
 print(f"collaborative: {'lifted' if report.success else report.reason}; believed {a.detections[:2]}")
 print(sorted(s.get_name() for s in station.diagram.GetSystems())[:12], "...")""")

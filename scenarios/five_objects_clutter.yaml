@@ -4,5 +4,5 @@ objects:
   - {model: tumbler_water, x: 0.72, y: -0.20, yaw: 0.0}
   - {model: box_tea, x: 0.62, y: -0.06, yaw: 0.5}
   - {model: jar_jam, x: 0.76, y: 0.02, yaw: 0.0}
-  - {model: cup_paper, x: 0.60, y: 0.10, yaw: 0.0}
+  - {model: cup_paper, x: 0.60, y: 0.11, yaw: 0.0}
 seed: 0

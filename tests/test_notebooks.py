@@ -21,7 +21,7 @@ def test_notebook_runs(path, tmp_path):
     outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
-    assert "combined grasps" in text and "'success'" in text
+    assert "combined grasps" in text and "success True" in text and "collaborative: lifted" in text
 
 
 def test_committed_notebook_is_what_the_generator_writes():

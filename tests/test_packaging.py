@@ -48,3 +48,33 @@ def test_wheel_has_the_model_database(wheel):
     expected = {"drake_grasp/" + f for f in committed if not f.rsplit("/", 1)[-1].startswith(".")}
     assert "drake_grasp/models/objects/manifest.json" in expected
     assert expected <= wheel, sorted(expected - wheel)[:10]
+
+
+def test_wheel_has_the_scenario_files(wheel):
+    shipped = {"drake_grasp/scenarios/" + p.name for p in (ROOT / "scenarios").glob("*.yaml")}
+    assert "drake_grasp/scenarios/three_objects.yaml" in shipped
+    assert shipped <= wheel, sorted(shipped - wheel)
+
+
+def test_every_shipped_scenario_loads_and_is_valid():
+    from drake_grasp.scenario import load_scenario
+
+    for path in sorted((ROOT / "scenarios").glob("*.yaml")):
+        scenario = load_scenario(path)
+        assert scenario.objects, path.name
+
+
+def test_the_clutter_scenario_keeps_objects_three_centimetres_apart():
+    import itertools
+
+    import numpy as np
+
+    from drake_grasp.objects.models import get_model
+    from drake_grasp.scenario import load_scenario
+
+    scenario = load_scenario(ROOT / "scenarios" / "five_objects_clutter.yaml")
+    assert len(scenario.objects) == 5
+    # Each footprint's half diagonal bounds it whatever its yaw.
+    radius = {o.model: float(np.hypot(*get_model(o.model).dimensions[:2])) / 2 for o in scenario.objects}
+    for a, b in itertools.combinations(scenario.objects, 2):
+        assert np.hypot(a.x - b.x, a.y - b.y) - radius[a.model] - radius[b.model] >= 0.03, (a.model, b.model)

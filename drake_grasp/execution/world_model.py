@@ -9,10 +9,10 @@ outcome, :mod:`drake_grasp.execution.outcome`):
   together with their projection onto the table, which fills the unseen back and underside of a partial
   view down to the table;
 * where the planner **trusts a detection** (the database and naive planners always trust the top one; the
-  collaborative planner when its probability is at least :data:`TRUST_PROBABILITY`, i.e. when the detection
-  outweighs the cluster in Eq. 5-6), the detected model's convex hull at its fitted pose replaces the
-  cluster's solid, and points sampled on the model's surface join the segmented points for the gripper
-  check (the model fills in what the camera could not see).
+  collaborative planner when the top detection's weight C(r_d|o) of Eq. 6 exceeds the cluster's C(r_c|o) of
+  Eq. 5, i.e. when the combiner listens to it more than to the points), the detected model's convex hull at
+  its fitted pose replaces the cluster's solid, and points sampled on the model's surface join the
+  segmented points for the gripper check (the model fills in what the camera could not see).
 """
 
 from __future__ import annotations
@@ -24,13 +24,12 @@ import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 
+from drake_grasp.core import representation_weights
 from drake_grasp.perception.segmentation import SegmentationResult, TablePlane
 
-#: The collaborative planner trusts a detection from this probability on (the detection's weight then
-#: exceeds the cluster's, Eq. 5: C(r_c|o) = 1 - P).
-TRUST_PROBABILITY = 0.5
-#: Which detections each planner trusts for the planning scene.
-TRUST = {"cluster": "none", "given": "none", "database": "top", "naive": "top", "collaborative": "probable"}
+#: Which detections each planner trusts for the planning scene: none, always the top one, or the top one
+#: when it outweighs the cluster in the combination (Eq. 5, 6).
+TRUST = {"cluster": "none", "given": "none", "database": "top", "naive": "top", "collaborative": "outweighs"}
 TABLE_THICKNESS = 0.05
 #: Surface samples of a trusted model for the gripper check.
 MODEL_SURFACE_POINTS = 1500
@@ -108,18 +107,22 @@ def _in_world(X_WO: np.ndarray, p_O: np.ndarray) -> np.ndarray:
     return p_O @ X[:3, :3].T + X[:3, 3]
 
 
-def trusted_detection(result, trust: str, threshold: float = TRUST_PROBABILITY):
-    """The detection of one object the planner trusts, or None (``trust``: "none", "top", "probable")."""
+def trusted_detection(result, trust: str):
+    """The detection of one object the planner trusts, or None.
+
+    ``trust``: "none"; "top" (the top detection); "outweighs" (the top detection when its weight in the
+    combination, Eq. 6, exceeds the cluster's, Eq. 5).
+    """
     if trust == "none" or result is None or not getattr(result, "detections", ()):
         return None
     top = result.detections[0]
-    if trust == "top" or float(top.probability) >= threshold:
+    if trust == "top":
         return top
-    return None
+    w_cluster, w_detect = representation_weights([float(d.probability) for d in result.detections])
+    return top if w_detect[0] > w_cluster else None
 
 
-def estimate_world(segmentation: SegmentationResult, detections=None, *, trust: str = "probable",
-                   threshold: float = TRUST_PROBABILITY) -> WorldModel:
+def estimate_world(segmentation: SegmentationResult, detections=None, *, trust: str = "outweighs") -> WorldModel:
     """The world model from the segmentation and (optionally) the detections of each cluster.
 
     Parameters
@@ -127,17 +130,17 @@ def estimate_world(segmentation: SegmentationResult, detections=None, *, trust: 
     segmentation : the segmenter's result.
     detections : a :class:`~drake_grasp.recognition.recognizer.SceneDetections` aligned with the clusters,
         or None.
-    trust : "none" (the clusters only), "top" (always the top detection) or "probable" (the top detection
-        when its probability is at least ``threshold``).
+    trust : "none" (the clusters only), "top" (always the top detection) or "outweighs" (the top detection
+        when it outweighs the cluster, :func:`trusted_detection`).
     """
-    if trust not in ("none", "top", "probable"):
-        raise ValueError(f"trust must be 'none', 'top' or 'probable', got {trust!r}")
+    if trust not in ("none", "top", "outweighs"):
+        raise ValueError(f"trust must be 'none', 'top' or 'outweighs', got {trust!r}")
     if segmentation.table is None:
         return WorldModel(None, (), segmentation.reason or "no table")
     results = list(detections.results) if detections is not None else []
     objects = []
     for i, cluster in enumerate(segmentation.clusters):
-        det = trusted_detection(results[i] if i < len(results) else None, trust, threshold)
+        det = trusted_detection(results[i] if i < len(results) else None, trust)
         solid = object_solid(cluster.points, segmentation.table)
         model_points = np.zeros((0, 3))
         if det is not None:
@@ -168,9 +171,9 @@ class WorldModelEstimator(LeafSystem):
     clusters alone). ``world_model`` is a :class:`WorldModel`.
     """
 
-    def __init__(self, trust: str = "probable", threshold: float = TRUST_PROBABILITY):
+    def __init__(self, trust: str = "outweighs"):
         super().__init__()
-        self._trust, self._threshold = trust, float(threshold)
+        self._trust = trust
         estimate_world(SegmentationResult(None, []), trust=trust)  # check the arguments now
         self.segmentation_input_port = self.DeclareAbstractInputPort(
             "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected")))
@@ -182,5 +185,4 @@ class WorldModelEstimator(LeafSystem):
     def _calc_world(self, context, output):
         detections = (self.detections_input_port.Eval(context) if self.detections_input_port.HasValue(context)
                       else None)
-        output.set_value(estimate_world(self.segmentation_input_port.Eval(context), detections, trust=self._trust,
-                                        threshold=self._threshold))
+        output.set_value(estimate_world(self.segmentation_input_port.Eval(context), detections, trust=self._trust))
