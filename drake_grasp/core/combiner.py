@@ -235,21 +235,23 @@ def combine(proposals: Sequence[GraspSet], evaluators: Sequence[Evaluator], weig
     pool = GraspSet.concatenate([p for p, a in zip(proposals, pooled) if a])
     active = pooled & ~_skipped(evaluators, w, pooled, skip_bound)
     n = len(pool)
-    comps = None
+    lazy_result = None
     if n and lazy:
-        comps = _lazy_consensus(pool, evaluators, w, active, min_confidence, merge_distance,
-                                merge_angle, max_grasps)
-    if comps is None:  # eager: every active representation on every pooled grasp
+        lazy_result = _lazy_consensus(pool, evaluators, w, active, min_confidence, merge_distance,
+                                      merge_angle, max_grasps)
+    if lazy_result is not None:
+        comps, chosen, conf = lazy_result
+    else:  # eager: every active representation on every pooled grasp
         comps = np.full((n, R), np.nan)
         if n:
             for r in np.flatnonzero(active):
                 comps[:, r] = _evaluate(evaluators, r, pool.X)
-    total = comps[:, active] @ w[active] if n else np.zeros(0)
-    keep = np.flatnonzero(total >= min_confidence)  # NaN (not needed by the lazy path) is False
-    scored = pool[keep].with_confidence(total[keep])
-    chosen_in_keep = merge_near_duplicates(scored, merge_distance, merge_angle, max_grasps)
-    chosen = keep[chosen_in_keep]
-    result = scored[chosen_in_keep]
+        total = comps[:, active] @ w[active] if n else np.zeros(0)
+        keep = np.flatnonzero(total >= min_confidence)
+        chosen = keep[merge_near_duplicates(pool[keep].with_confidence(total[keep]), merge_distance,
+                                            merge_angle, max_grasps)]
+        conf = total[chosen]
+    result = pool[chosen].with_confidence(conf)
     if not return_components:
         return result
     comps_out = comps[chosen]
@@ -324,22 +326,27 @@ class _BoundViolated(Exception):
 
 def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge_distance, merge_angle,
                     max_grasps):
-    """Components (P, R) of the pooled grasps, known (not NaN) for every grasp that can be returned.
+    """(components (P, R), chosen) by exact pruning, or None; see below.
 
-    Exact pruning by bounds (issue 13). Each active representation r bounds its confidence on
-    every pooled grasp, 0 <= C_r(g) <= B_r(g) (``upper_bound`` or ``max_confidence``), so each
-    grasp's consensus is at most up(g): the known terms w_r C_r plus w_r B_r for the others.
-    Given a guess T, every representation is evaluated, one at a time, on the grasps whose
-    up(g) is still >= T; then every grasp with up(g) >= T is fully evaluated (E) and every other
-    one has consensus < T. The greedy merge over E (in pool order) is certified to be the eager
-    one's if it keeps ``max_grasps`` grasps and the last one has consensus c >= T, or if T is
-    the threshold itself: the eager merge processes grasps by decreasing consensus, and every
-    grasp it processes before stopping (consensus >= c >= T) is in E, in the same order.
-    Otherwise T is lowered and the newly live grasps are evaluated, until certified (at the
-    threshold at the latest). The first guess comes from the most promising grasps (by up),
-    evaluated in full first.
+    Each active representation r bounds its confidence on every pooled grasp, 0 <= C_r(g) <=
+    B_r(g) (``max_confidence``, refined by ``upper_bound``), so each grasp's consensus is at most
+    up(g): the known terms w_r C_r plus w_r B_r for the others. Given a guess T, every
+    representation is evaluated, one at a time, on the grasps whose up(g) is still >= T (its
+    ``upper_bound`` first, then the evaluator); then every grasp with up(g) >= T is fully
+    evaluated (E) and every other one has consensus < T. The greedy merge over E (in pool order)
+    is certified to be the eager one's if it keeps ``max_grasps`` grasps and the last one has
+    consensus c >= T, or if T is the threshold itself: the eager merge processes grasps by
+    decreasing consensus, and every grasp it processes before stopping (consensus >= c >= T) is in
+    E, in the same order. Otherwise T is lowered and the newly live grasps are evaluated, until
+    certified (at the threshold at the latest). The first guess comes from the most promising
+    grasps (by up), evaluated in full first.
 
-    Returns None (the caller evaluates eagerly) when an evaluator exceeds its bound or returns a
+    ``upper_bound`` is called on every pooled grasp at the start, except for evaluators that set
+    ``lazy_bound = True`` (a bound worth computing only where it can still matter): theirs is
+    called on the grasps live at their turn.
+
+    Returns (components with NaN where not needed, pool indices of the grasps the greedy merge
+    keeps), or None (the caller evaluates eagerly) when an evaluator exceeds its bound or returns a
     negative value, which the argument excludes.
     """
     X = pool.X
@@ -347,11 +354,18 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
     reps = np.flatnonzero(active)
     comps = np.full((P, R), np.nan)
     if not len(reps):
-        return comps
+        return comps, np.zeros(0, dtype=np.intp), np.zeros(0)
     bound = np.zeros((P, R))
+    refined = np.ones((P, R), bool)  # upper_bound applied (or none to apply)
     unbounded = []
     for r in reps:
-        b = _bounds(evaluators[r], X)
+        ev = evaluators[r]
+        m = _max_confidence(ev)
+        lazy_bound = bool(getattr(ev, "lazy_bound", False)) and m is not None
+        b = None if lazy_bound else _bounds(ev, X)
+        if b is None and m is not None:
+            b = np.full(P, m)
+            refined[:, r] = not callable(getattr(ev, "upper_bound", None))
         if b is None:
             unbounded.append(r)
             b = np.full(P, np.inf)
@@ -359,36 +373,35 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
     known = np.zeros((P, R), bool)
     known[:, ~active] = True
     wa = np.where(active, w, 0.0)
+    floor = float(min_confidence)
 
     def up():
         return np.where(known, np.nan_to_num(comps), bound) @ wa
 
-    def run(r, idx) -> bool:
+    def run(r, idx):
         if not len(idx):
-            return True
+            return
         c = _evaluate(evaluators, r, X[idx])
         if np.any(c < 0) or np.any(c > bound[idx, r] + 1e-9):
-            return False
+            raise _BoundViolated
         comps[idx, r] = c
         known[idx, r] = True
-        return True
 
-    def last_kept(cands):
-        """(number kept by the greedy merge over the fully known ``cands``, last kept consensus)."""
-        full = cands[known[cands].all(axis=1)]
-        total = comps[full][:, active] @ w[active]
-        full, total = full[total >= min_confidence], total[total >= min_confidence]
-        if not len(full):
-            return 0, -np.inf
-        kept = merge_near_duplicates(pool[full].with_confidence(total), merge_distance, merge_angle, max_grasps)
-        return len(kept), float(total[kept[-1]])
+    def refine(r, idx):
+        idx = idx[~refined[idx, r]]
+        if len(idx):
+            b = _bounds(evaluators[r], X[idx])
+            bound[idx, r] = np.minimum(bound[idx, r], b)
+            refined[idx, r] = True
 
-    floor = float(min_confidence)
-    order = sorted((r for r in reps if r not in unbounded), key=lambda r: -w[r] * float(np.max(bound[:, r])))
-    for r in unbounded:  # no bound: evaluated everywhere, first
-        if not run(r, np.arange(P)):
-            return None
-    def guess(seed_count):
+    def greedy(cands):
+        """Pool indices the greedy merge keeps among the fully known ``cands`` (pool order)."""
+        total = comps[cands][:, active] @ w[active]
+        cands, total = cands[total >= min_confidence], total[total >= min_confidence]
+        kept = merge_near_duplicates(pool[cands].with_confidence(total), merge_distance, merge_angle, max_grasps)
+        return cands[kept], total[kept]
+
+    def guess():
         """Evaluate the most promising spread-out grasps (by the bounds) in full; the last of the
         ``max_grasps`` the greedy merge keeps among them, less a margin, or None."""
         u = up()
@@ -398,37 +411,39 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
         # Spread out: the greedy merge by the bounds (near-duplicates of better ones would be
         # suppressed anyway).
         seeds = cand[merge_near_duplicates(pool[cand].with_confidence(u[cand]), merge_distance, merge_angle,
-                                           seed_count)]
+                                           _SEEDS * max_grasps)]
         for r in order:
-            if not run(r, seeds[~known[seeds, r]]):
-                raise _BoundViolated
-        n_kept, c = last_kept(np.flatnonzero(known.all(axis=1)))
-        return max(floor, c - _GUESS_MARGIN) if n_kept >= max_grasps else None
+            run(r, seeds[~known[seeds, r]])
+        kept, total = greedy(np.flatnonzero(known.all(axis=1)))
+        return max(floor, float(total[-1]) - _GUESS_MARGIN) if len(kept) >= max_grasps else None
 
-    T = floor
+    order = sorted((r for r in reps if r not in unbounded), key=lambda r: -w[r] * float(np.max(bound[:, r])))
     try:
-        g = guess(_SEEDS * max_grasps)
-        if g is None and order:
+        for r in unbounded:  # no bound: evaluated everywhere, first
+            run(r, np.arange(P))
+        T = guess()
+        if T is None and order:
             # Uninformative bounds: the representation that can lower them most (the largest
             # weight times bound), on every grasp that can reach the threshold, then guess again.
-            if not run(order[0], np.flatnonzero((up() >= floor) & ~known[:, order[0]])):
-                return None
-            g = guess(_SEEDS * max_grasps)
+            live = np.flatnonzero(up() >= floor)
+            refine(order[0], live)
+            run(order[0], live[(up()[live] >= floor) & ~known[live, order[0]]])
+            T = guess()
+        T = floor if T is None else T
+        while True:
+            for r in order:
+                live = np.flatnonzero((up() >= T) & ~known[:, r])
+                refine(r, live)
+                run(r, live[up()[live] >= T])
+            live = np.flatnonzero(up() >= T)  # all fully known now
+            chosen, total = greedy(live)
+            if T <= floor or (len(chosen) >= max_grasps and total[-1] >= T):
+                break
+            T = max(floor, min(T, float(total[-1]) if len(chosen) >= max_grasps else T) - _GUESS_STEP)
     except _BoundViolated:
         return None
-    if g is not None:
-        T = g
-    while True:
-        for r in order:
-            if not run(r, np.flatnonzero((up() >= T) & ~known[:, r])):
-                return None
-        live = np.flatnonzero(up() >= T)  # all fully known now
-        n_kept, c = last_kept(live)
-        if T <= floor or (n_kept >= max_grasps and c >= T):
-            break
-        T = max(floor, min(T, c if n_kept >= max_grasps else T) - _GUESS_STEP)
     comps[up() < T] = np.nan  # cannot be returned; some of their columns are unknown anyway
-    return comps
+    return comps, chosen, total
 
 
 def naive_select(grasps: GraspSet, threshold: float = 0.9) -> GraspSet:

@@ -909,7 +909,16 @@ def _fixed_thresholds(step: float) -> tuple[float, float, float, float]:
 
 
 #: Grasp-point elements per block of the fixed-pose score (small enough to stay in cache).
-_FIXED_BLOCK = 1 << 15
+_FIXED_BLOCK = 1 << 16
+
+
+def _row_counts(mask: np.ndarray) -> np.ndarray:
+    """(rows,) number of True per row of a 2-D bool array; cheap when most rows have none."""
+    out = np.zeros(len(mask), np.int64)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if len(rows):
+        out[rows] = np.count_nonzero(mask[rows], axis=1)
+    return out
 
 
 def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, box_axes: np.ndarray,
@@ -961,6 +970,11 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     n_ahead = np.zeros(K, np.int64)
     y_min, y_max, x_min, z_lo, z_hi = (np.zeros(K) for _ in range(5))
     inf = np.inf
+    # Each test below is _pairs_in_region's region (|z| < z_reach, |y| < y_reach, lo < x < hi) and a
+    # box; where the box lies inside the region the region test is left out (checked here).
+    assert (PALM_HALF_Z <= z_reach and pr2.FINGER_HALF_Z <= z_reach and lo < palm_above and finger_below < hi.min(initial=inf)
+            and lo < fx0 and fx1 < hi.min(initial=inf)) or K == 0
+    slab_is_region = edge_window >= z_reach
     chunk = int(max(1, _FIXED_BLOCK // max(N, 1)))
     for start in range(0, K, chunk):
         sl = slice(start, start + chunk)
@@ -972,31 +986,56 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
         X -= offsets[sl, 0][:, None]
         az, ay = np.abs(Z), np.abs(Y)
         h = half_open[sl, None]
-        region = az < z_reach
-        region &= ay < y_reach[sl, None]
-        region &= X > lo
-        region &= X < hi[sl, None]
-        # Collisions at the start pose: the palm's and the fingers' boxes.
-        palm = region & (ay < _PALM_HALF_Y) & (az < PALM_HALF_Z) & (X >= palm_above) & (X < palm_below)
-        finger = (region & (ay > h) & (ay < h + pr2.FINGER_THICKNESS) & (az < pr2.FINGER_HALF_Z)
-                  & (X >= finger_above) & (X < finger_below))
-        n_col[sl] = np.count_nonzero(palm, axis=1) + np.count_nonzero(finger, axis=1)
-        # Between the fingers, the edge slab and just ahead of the fingertips.
+        yr = y_reach[sl, None]
+        # Collisions at the start pose: the palm's and the fingers' boxes (y below y_reach: the palm's
+        # half width and the finger's outer face are the two terms of its maximum).
+        m = az < PALM_HALF_Z
+        m &= ay < _PALM_HALF_Y
+        m &= X >= palm_above
+        m &= X < palm_below
+        col = _row_counts(m)
+        m = az < pr2.FINGER_HALF_Z
+        fz = m.copy()
+        m &= ay > h
+        m &= ay < h + pr2.FINGER_THICKNESS
+        m &= X >= finger_above
+        m &= X < finger_below
+        n_col[sl] = col + _row_counts(m)
+        # Between the fingers (depth within the fingers, inside the opening), the edge slab and just
+        # ahead of the fingertips outside the opening.
         inside = ay < h
-        enclosed = region & (X >= fx0) & (X <= fx1) & inside
-        between = enclosed & (az < pr2.FINGER_HALF_Z)
-        nb = np.count_nonzero(between, axis=1)
-        n_between[sl] = nb
-        has = nb > 0
-        y_min[sl] = np.where(has, np.where(between, Y, inf).min(axis=1), 0.0)
-        y_max[sl] = np.where(has, np.where(between, Y, -inf).max(axis=1), 0.0)
-        x_min[sl] = np.where(has, np.where(between, X, inf).min(axis=1), 0.0)
-        slab = enclosed & (az < edge_window)
-        hs = slab.any(axis=1)
-        z_lo[sl] = np.minimum(np.where(hs, np.where(slab, Z, inf).min(axis=1), 0.0), 0.0)
-        z_hi[sl] = np.maximum(np.where(hs, np.where(slab, Z, -inf).max(axis=1), 0.0), 0.0)
-        ahead = region & (X > fx1) & (X <= ahead_hi) & (az < pr2.FINGER_HALF_Z) & ~inside
-        n_ahead[sl] = np.count_nonzero(ahead, axis=1)
+        enclosed = X >= fx0
+        enclosed &= X <= fx1
+        enclosed &= inside
+        between = enclosed & fz
+        if not slab_is_region:
+            enclosed &= az < edge_window
+        enclosed &= az < z_reach
+        # The extremes over these sparse sets: segment reductions over their elements (row-major
+        # order, so grouped by grasp; min and max are exact in any order).
+        idx = np.flatnonzero(between)
+        if len(idx):
+            rows = idx // N
+            n_between[sl] = np.bincount(rows, minlength=len(Z))
+            first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+            g = start + rows[first]
+            yb = Y.ravel()[idx]
+            y_min[g] = np.minimum.reduceat(yb, first)
+            y_max[g] = np.maximum.reduceat(yb, first)
+            x_min[g] = np.minimum.reduceat(X.ravel()[idx], first)
+        idx = np.flatnonzero(enclosed)
+        if len(idx):
+            rows = idx // N
+            first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+            g = start + rows[first]
+            zs = Z.ravel()[idx]
+            z_lo[g] = np.minimum(np.minimum.reduceat(zs, first), 0.0)
+            z_hi[g] = np.maximum(np.maximum.reduceat(zs, first), 0.0)
+        fz &= X > fx1
+        fz &= X < hi[sl, None]
+        fz &= ~inside
+        fz &= ay < yr
+        n_ahead[sl] = _row_counts(fz)
 
     start_collision = n_col > params.max_colliding_points
     stop = np.full(K, _STOP_END)
@@ -1178,24 +1217,54 @@ def cluster_evaluator(cluster: Cluster, table: TablePlane, *, advance: bool = Fa
 
 
 class _ClusterEvaluator:
-    """The callable of :func:`cluster_evaluator`."""
+    """The callable of :func:`cluster_evaluator`: :func:`evaluate_on_cluster`, remembering the prefilter's
+    verdict on the grasps :meth:`upper_bound` has seen (any verdict of the conservative prefilter is
+    safe to reuse: a grasp it rejects, the exact score rejects too)."""
+
+    #: The combiner computes this bound only on the grasps that can still matter at its turn.
+    lazy_bound = True
 
     def __init__(self, cluster, table, advance, params, calibration):
         self.cluster, self.table, self.advance = cluster, table, bool(advance)
         self.params, self.calibration = params, calibration
         self.max_confidence = _max_confidence(params, calibration)
+        self._rejected: dict[bytes, bool] = {}
+
+    def _trivial(self, X) -> bool:
+        return self.cluster is None or not len(X) or bool(_check_cluster(self.cluster, self.table, self.params))
 
     def __call__(self, X_WG: np.ndarray) -> np.ndarray:
-        return evaluate_on_cluster(X_WG, self.cluster, self.table, advance=self.advance, params=self.params,
-                                   calibration=self.calibration)
+        X = _grasp_poses(X_WG)
+        if self.advance or self._trivial(X):
+            return evaluate_on_cluster(X, self.cluster, self.table, advance=self.advance, params=self.params,
+                                       calibration=self.calibration)
+        rejected = self._prefilter(X)
+        out = np.zeros(len(X))
+        todo = np.flatnonzero(~rejected)
+        if len(todo):
+            out[todo] = _fixed_confidence(X[todo], self.cluster, self.table, None, self.params, self.calibration)
+        return out
+
+    def _prefilter(self, X) -> np.ndarray:
+        keys = [row.tobytes() for row in np.ascontiguousarray(X).reshape(len(X), 16)]
+        seen = [self._rejected.get(k) for k in keys]
+        new = np.array([v is None for v in seen], bool)
+        rejected = np.array([bool(v) for v in seen], bool)
+        if new.any():
+            idx = np.flatnonzero(new)
+            verdict = _prefilter(X[idx], self.cluster, None, self.advance, self.params)
+            rejected[idx] = verdict
+            for i, v in zip(idx, verdict):
+                self._rejected[keys[i]] = bool(v)
+        return rejected
 
     def upper_bound(self, X_WG: np.ndarray) -> np.ndarray:
+        """(N,) bounds: 0 where the prefilter rejects (or every grasp is rejected), else max_confidence."""
         X = _grasp_poses(X_WG)
-        if self.cluster is None or _check_cluster(self.cluster, self.table, self.params):
-            return np.zeros(len(X))  # score_on_cluster rejects every grasp
+        if self._trivial(X):
+            return np.zeros(len(X))  # score_on_cluster rejects every grasp (or there is none)
         out = np.full(len(X), self.max_confidence)
-        if len(X):
-            out[_prefilter(X, self.cluster, None, self.advance, self.params)] = 0.0
+        out[self._prefilter(X)] = 0.0
         return out
 
 
