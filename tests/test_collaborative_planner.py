@@ -64,16 +64,42 @@ def test_nothing_above_the_threshold_is_an_empty_set_with_the_reason(mug):
     assert "reached the confidence threshold" in plan.reason
 
 
+def _naive_plan(detections, **options):
+    """The station's NaiveGraspPlanner system on the representations of one object's detections."""
+    from drake_grasp.planning.systems import NaiveGraspPlanner
+
+    system = NaiveGraspPlanner(**options)
+    context = system.CreateDefaultContext()
+    system.representations_input_port.FixValue(context, (tuple(database_planner.representations(detections)),))
+    return system.plan_output_port.Eval(context)
+
+
 def test_naive_planner_trusts_the_top_detection(mug):
+    from drake_grasp.curves import GraspCalibration, load_grasp_calibration
+    from drake_grasp.planning.grasp_database import load_model_grasps
+
     _, _, X_WO, _ = mug
     wrong = dc.replace(oracle_detection("bottle_wine", X_WO), probability=0.7)
     right = dc.replace(oracle_detection("mug_tall", X_WO), probability=0.6)
-    naive = plan_naive([wrong, right])
-    stored = database_planner.model_grasps("bottle_wine")
-    assert len(naive) == int((stored.confidence > 0.9).sum()) > 0
-    assert set(naive.source) == {"bottle_wine"} and np.all(naive.confidence > 0.9)
-    assert np.all(np.diff(naive.confidence) <= 0)
-    assert len(plan_naive([])) == 0
+    stored = load_model_grasps("bottle_wine")  # X_OG, the nominal quality, the Eq. 4 confidence
+    # The paper's definition: the top detection's grasps whose success probability from their own quality
+    # (the Fig. 5 curve, no perturbation) exceeds 0.9, with that probability as the confidence, best first.
+    for calibration in (load_grasp_calibration(), GraspCalibration(0.97, 0.01, 0.005, "graded, for the test")):
+        p = calibration.probability(stored.quality)
+        expected = np.flatnonzero(p > 0.9)
+        expected = expected[np.argsort(-p[expected], kind="stable")]
+        plan = _naive_plan([wrong, right], calibration=calibration)
+        naive = plan.grasps
+        assert len(naive) == len(expected) > 0 and plan.reason == ""
+        assert set(naive.source) == {"bottle_wine"} and np.all(naive.object_id == 0)
+        np.testing.assert_allclose(naive.X, X_WO @ stored.X_OG[expected], atol=1e-12)  # exactly those grasps
+        np.testing.assert_array_equal(naive.confidence, p[expected])  # their probability, nothing else
+        assert np.all(naive.confidence > 0.9) and np.all(np.diff(naive.confidence) <= 0)
+    # Not the stored Eq. 4 confidences: those select another set (the old, wrong definition).
+    assert len(naive) != int((stored.confidence > 0.9).sum())
+    # The committed curve is a step at q = 0 (ceiling 0.993): every positive-quality grasp passes.
+    assert len(_naive_plan([wrong, right]).grasps) == int((stored.quality > 0).sum())
+    assert len(_naive_plan([]).grasps) == 0
 
 
 def test_planner_systems_read_each_others_ports(mug):
@@ -169,15 +195,28 @@ def test_station_grasps_the_object_in_the_novel_condition():
 
 
 def test_naive_planner_reports_a_top_model_without_confident_grasps():
+    from drake_grasp.curves import GraspCalibration, load_grasp_calibration
+    from drake_grasp.planning.grasp_database import load_model_grasps
     from drake_grasp.station import plan_scenario
 
-    # The oracle detection of a model whose stored grasps all stay below 0.9: the naive planner has
-    # nothing to offer, and says so; the collaborative one still plans.
+    # Through the station, the oracle detection of mug_tall: its grasps above 0.9 of the quality curve
+    # (none of its stored Eq. 4 confidences reaches 0.9, which left the old definition with nothing).
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model="mug_tall", x=0.66, y=-0.04, yaw=0.5)]
-    stored = database_planner.model_grasps("mug_tall")
+    stored = load_model_grasps("mug_tall")
     assert stored.confidence.max() <= 0.9
+    p = load_grasp_calibration().probability(stored.quality)
+    naive, plan = plan_scenario(scenario, condition="oracle", planner="naive")
+    assert len(plan.grasps) == naive.n_grasps == int((p > 0.9).sum()) > 0
+    # A world whose curve never reaches 0.9: the top model has no confident grasp, and the planner says so.
+    X_WO = plan.per_object[0][0].X_WO
+    low = _naive_plan([oracle_detection("mug_tall", X_WO)], calibration=GraspCalibration(0.85, 0.0, 0.01, "test"))
+    assert len(plan.grasps) > 0 and len(low.grasps) == 0
+    assert "above 0.9" in low.reasons[0] and "mug_tall" in low.reasons[0] and "above 0.9" in low.reason
+    # A model without database grasps at all (too wide for the gripper) as the top detection.
+    scenario.objects = [ObjectPlacement(model="box_large", x=0.66, y=-0.04, yaw=0.5)]
     naive, plan = plan_scenario(scenario, condition="oracle", planner="naive")
     assert len(plan.grasps) == 0 and naive.n_grasps == 0 and "above 0.9" in naive.objects[0]["reason"]
+    scenario.objects = [ObjectPlacement(model="mug_tall", x=0.66, y=-0.04, yaw=0.5)]
     collaborative, plan = plan_scenario(scenario, condition="oracle")
     assert len(plan.grasps) > 0 and plan.per_object[0].representations == ("cluster", "mug_tall")

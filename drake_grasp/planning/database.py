@@ -190,26 +190,55 @@ def _detections(value) -> list:
 
 @dc.dataclass(frozen=True, eq=False)
 class DetectionRepresentation:
-    """One detection as a representation for the combiner: its proposals, evaluator and probability."""
+    """One detection as a representation for the combiner: its proposals, evaluator and probability.
+
+    ``quality`` is the nominal quality metric of each proposal (the database's ``quality`` column: the
+    grasp itself, no perturbations), aligned with ``proposals``; the naive planner reads it
+    (:meth:`nominal_probability`, :meth:`naive_grasps`). ``proposals.confidence`` are the stored Eq. 4
+    (robust) confidences the combiner and the database planner use.
+    """
 
     model: str
     X_WO: np.ndarray
     probability: float
     proposals: GraspSet
     evaluator: ModelEvaluator
+    quality: np.ndarray | None = None
+
+    def nominal_probability(self, calibration: GraspCalibration | None = None) -> np.ndarray:
+        """(N,) P(success) of each proposal from its own quality: the Fig. 5 curve (the committed one by
+        default) at the nominal quality, no perturbations."""
+        if self.quality is None:
+            raise ValueError(f"the representation of {self.model} carries no nominal qualities")
+        return (calibration or load_grasp_calibration()).probability(self.quality)
+
+    def naive_grasps(self, threshold: float = 0.9, calibration: GraspCalibration | None = None) -> GraspSet:
+        """The paper's naive planner on this detection: the proposals whose :meth:`nominal_probability`
+        exceeds ``threshold`` (strictly), with that probability as their confidence, by decreasing
+        probability (ties in the database's order), not merged."""
+        p = self.nominal_probability(calibration)
+        keep = np.flatnonzero(p > float(threshold))
+        order = keep[np.argsort(-p[keep], kind="stable")]
+        return self.proposals[order].with_confidence(p[order])
 
 
 def representations(detections, *, explicit: bool = False, top: int | None = None) -> list[DetectionRepresentation]:
     """The database representation of each detection (best first, at most ``top``); models without a
-    database entry are skipped."""
+    database entry are skipped. Each carries its proposals' nominal qualities (for the naive planner)."""
     out = []
     for det in _detections(detections)[:top]:
         try:
             props = proposals(det.model, det.X_WO)
+            quality = load_model_grasps(det.model).quality
         except FileNotFoundError:
             continue
+        if len(quality) != len(props):  # the database file changed between the two reads
+            props = proposals(det.model, det.X_WO)
+            quality = load_model_grasps(det.model).quality
+            if len(quality) != len(props):
+                raise RuntimeError(f"the grasp database entry of {det.model} changed while it was read")
         out.append(DetectionRepresentation(det.model, _pose(det.X_WO), float(det.probability), props,
-                                           ModelEvaluator(det.model, det.X_WO, explicit)))
+                                           ModelEvaluator(det.model, det.X_WO, explicit), quality))
     return out
 
 

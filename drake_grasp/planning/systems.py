@@ -220,7 +220,8 @@ def _detection_reason(result, object_reps) -> str:
 
 
 class NaiveGraspPlanner(_PlannerSystem):
-    """The paper's naive baseline: trust the top detection, keep its grasps above ``threshold``.
+    """The paper's naive baseline (Sec. V-A): trust the top detection and return its precomputed grasps whose
+    success probability from the quality of the grasp itself exceeds ``threshold``.
 
     .. pydrake_system::
 
@@ -231,12 +232,18 @@ class NaiveGraspPlanner(_PlannerSystem):
         - grasps
         - plan
 
-    ``representations``: the :class:`DatabaseGraspPlanner`'s output of that name.
+    ``representations``: the :class:`DatabaseGraspPlanner`'s output of that name. The probability of a
+    grasp is the Fig. 5 curve (``calibration``, default the committed
+    :func:`~drake_grasp.curves.load_grasp_calibration`, read at each plan) at its nominal quality, no
+    perturbations (:meth:`~drake_grasp.planning.database.DetectionRepresentation.naive_grasps`); it is the
+    grasp's confidence, and the grasps are ranked by it. Unlike the database planner's stored Eq. 4
+    confidences, nothing accounts for execution errors.
     """
 
-    def __init__(self, threshold: float = NAIVE_THRESHOLD):
+    def __init__(self, threshold: float = NAIVE_THRESHOLD, calibration=None):
         super().__init__()
         self._threshold = float(threshold)
+        self._calibration = calibration
         self.representations_input_port = _representations_port(self)
         self._declare_outputs("naive", [self.representations_input_port])
 
@@ -251,8 +258,9 @@ class NaiveGraspPlanner(_PlannerSystem):
                 grasps.append(GraspSet.empty())
                 reasons.append("no detection with database grasps")
                 continue
-            grasps.append(naive_select(object_reps[0].proposals, self._threshold))
-            reasons.append(f"no grasp of {object_reps[0].model} above {self._threshold}")
+            top = object_reps[0]
+            grasps.append(top.naive_grasps(self._threshold, self._calibration))
+            reasons.append(f"no grasp of {top.model} above {self._threshold} (success probability of its quality)")
         return pool_objects("naive", grasps, reasons, reps)
 
 
