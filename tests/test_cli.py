@@ -310,7 +310,7 @@ def test_bench_planners_reaches_its_runner(monkeypatch, capsys):
 @pytest.mark.slow  # one PR2 execution through the station
 def test_demo_writes_its_outputs(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--object", "can_soup", "--out", str(out)]) == 0
+    assert main(["demo", "--object", "can_soup", "--out", str(out), "--meshcat"]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["success"] and report["planner"] == "collaborative" and len(report["attempts"]) == 1
     assert (out / "segmentation.png").stat().st_size > 10000
@@ -320,3 +320,8 @@ def test_demo_writes_its_outputs(tmp_path, capsys):
         assert system in dot
     err = capsys.readouterr().err
     assert "attempt 1: can_soup" in err and "LIFTED" in err
+    # One self-contained recording of the run: the robot, and what it saw and planned at the look.
+    html = (out / "run.html").read_text()
+    assert len(html) > 100_000
+    for path in ("looks/0/clusters/0", "looks/0/grasps/000", "looks/0/chosen", "r_gripper_palm_link"):
+        assert path in html, path

@@ -26,6 +26,7 @@ from drake_grasp.execution.ik_filter import (
 from drake_grasp.scenario import Scenario
 from test_robot_helpers import (
     CAN_HEIGHT,
+    CAN_RADIUS,
     TABLE_Z,
     X_OBJ,
     Y_OBJ,
@@ -204,14 +205,34 @@ def test_grasp_arrays_accepts_a_grasp_set():
     np.testing.assert_allclose(c, [0.2, 0.8])
 
 
-def test_filter_leaf_system(can_scene):
+def test_filter_leaf_system_plans_against_the_perceived_world():
+    """The filter builds its planning scene from a world model (here a segmented synthetic can) and returns
+    the first feasible grasp of the ranked set, with the object it is for."""
+    from drake_grasp.core import GraspSet
+    from drake_grasp.execution.world_model import estimate_world
+    from drake_grasp.perception.segmentation import segment_cloud
+    from drake_grasp.perception.synthetic_clouds import ShapeSpec, tabletop_cloud
+
+    cloud = tabletop_cloud([ShapeSpec("cylinder", X_OBJ, Y_OBJ, (2 * CAN_RADIUS, 2 * CAN_RADIUS, CAN_HEIGHT))],
+                           noise=0.001, seed=0)
+    world = estimate_world(segment_cloud(cloud), trust="none")
+    assert len(world.objects) == 1
     builder = DiagramBuilder()
-    system = builder.AddSystem(IkFeasibilityFilter(can_scene, seed=0))
+    system = builder.AddSystem(IkFeasibilityFilter(Scenario().torso_height, seed=0))
     diagram = builder.Build()
     ctx = diagram.CreateDefaultContext()
     sub = system.GetMyMutableContextFromRoot(ctx)
     X = np.stack([UNREACHABLE["beyond_reach"][0], REACHABLE["side_middle"][0]])
-    system.grasps_input_port.FixValue(sub, (X, np.full(2, CAN_WIDTH)))
+    system.grasps_input_port.FixValue(sub, GraspSet(X, CAN_WIDTH, [0.9, 0.8]))
+    system.world_model_input_port.FixValue(sub, world)
     system.arm_position_input_port.FixValue(sub, robot.HOME_Q_ARM)
-    result = system.result_output_port.Eval(sub)
-    assert result.index == 1 and result.tried == 2 and result.plan.feasible
+    choice = system.choice_output_port.Eval(sub)
+    result = choice.result
+    assert result.index == 1 and result.tried == 2 and result.plan.feasible and result.target == 0
+    assert result.failures[0][1].startswith("out of reach")
+    assert choice.object_reasons() == [""]
+    # Nothing perceived: nothing to plan against, and no error.
+    from drake_grasp.execution.world_model import WorldModel
+
+    system.world_model_input_port.FixValue(sub, WorldModel(None, (), "no table"))
+    assert system.choice_output_port.Eval(sub).result.plan is None

@@ -61,6 +61,7 @@ import numpy as np
 from scipy import optimize, stats
 
 from drake_grasp import paths
+from drake_grasp.experiments.trials import SceneJob, make_jobs as make_scene_jobs
 
 #: Default number of score intervals (the paper's 25).
 N_BINS = 25
@@ -163,40 +164,17 @@ def render_cluster(name: str, x: float, y: float, yaw: float, seed: int) -> dict
 # Jobs: one rendered cloud, recognised in both conditions
 
 
-@dc.dataclass(frozen=True)
-class CloudJob:
-    """One cloud to render: a model at a pose with a noise seed; ``key`` names it in result files."""
-
-    name: str
-    index: int
-    x: float
-    y: float
-    yaw: float
-    seed: int
-
-    @property
-    def key(self) -> str:
-        return f"{self.name}/{self.index}/{self.seed}"
+#: One cloud to render: a model at a pose with a noise seed (``key`` names it in result files).
+CloudJob = SceneJob
 
 
 def make_jobs(names: Sequence[str], clouds_per_object: int, seed: int = 0) -> list[CloudJob]:
-    """Random poses (``bench_scene.random_poses``) per model, each with its own noise seed.
+    """Random poses per model, each with its own noise seed (:func:`drake_grasp.experiments.trials.make_jobs`).
 
     The same (names, clouds_per_object, seed) give the same jobs; a model's jobs do not depend on
-    the other names (each has its own generator), so a run over more models extends a smaller one.
+    the other names, so a run over more models extends a smaller one.
     """
-    from drake_grasp.experiments.scene_bench import random_poses
-
-    jobs = []
-    for name in names:
-        # A per-name generator: stable under adding or removing other models.
-        digest = int.from_bytes(hashlib.sha256(f"{name}:{seed}".encode()).digest()[:8], "little")
-        rng = np.random.default_rng([seed, digest])
-        poses = random_poses(clouds_per_object, rng)
-        noise_seeds = rng.integers(0, 2**31 - 1, clouds_per_object)
-        for i, ((x, y, yaw), s) in enumerate(zip(poses, noise_seeds)):
-            jobs.append(CloudJob(name, i, float(x), float(y), float(yaw), int(s)))
-    return jobs
+    return make_scene_jobs(names, clouds_per_object, seed, salt="")
 
 
 def _detections_summary(dets, keep: int) -> list[list]:

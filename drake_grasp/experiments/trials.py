@@ -51,11 +51,13 @@ def make_jobs(names: Sequence[str], scenes_per_object: int, seed: int = 0, salt:
     """Random poses (:func:`random_poses`) for each model, each with its own noise seed.
 
     A model's jobs depend only on (its name, ``seed``, ``scenes_per_object``, ``salt``), so adding models
-    to a run keeps the others' jobs.
+    to a run keeps the others' jobs. Each sweep has its own salt ("" for the recognition calibration's
+    clouds, the first sweep), so different sweeps see different poses.
     """
     jobs = []
     for name in names:
-        digest = int.from_bytes(hashlib.sha256(f"{salt}:{name}:{seed}".encode()).digest()[:8], "little")
+        text = f"{salt}:{name}:{seed}" if salt else f"{name}:{seed}"
+        digest = int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
         rng = np.random.default_rng([seed, digest])
         poses = random_poses(scenes_per_object, rng)
         noise = rng.integers(0, 2**31 - 1, scenes_per_object)
