@@ -7,6 +7,7 @@ from pydrake.math import RigidTransform
 from pydrake.perception import BaseField, Fields, PointCloud
 from pydrake.systems.framework import LeafSystem
 
+from drake_grasp.execution.executive import ExecutiveStatus
 from drake_grasp.perception.segmentation import SegmentationResult
 
 #: Distinct colours for clusters (tab10 without grey), RGB in [0, 1].
@@ -106,7 +107,7 @@ class LookDrawer(LeafSystem):
         super().__init__()
         self._meshcat, self._max_grasps = meshcat, int(max_grasps)
         self._drawn = [0]  # looks drawn so far (publish events cannot change state)
-        self.status_input_port = self.DeclareAbstractInputPort("status", AbstractValue.Make(object()))
+        self.status_input_port = self.DeclareAbstractInputPort("status", AbstractValue.Make(ExecutiveStatus()))
         self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
         meshcat.Delete("looks")
 

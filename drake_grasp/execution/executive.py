@@ -35,7 +35,7 @@ from pydrake.systems.framework import LeafSystem
 
 from drake_grasp.execution import robot as pr2_model
 from drake_grasp.execution.control import TrajectoryBuilder, desired_state_gain, gripper_trajectory
-from drake_grasp.execution.ik_filter import GraspChoice, GraspPlan
+from drake_grasp.execution.ik_filter import FilterResult, GraspChoice, GraspPlan
 
 PHASES = ("transit", "approach", "close", "settle", "lift", "side", "hold")
 #: Phases added when the object is carried to the drop zone (table clearing).
@@ -250,7 +250,8 @@ class GraspExecutive(LeafSystem):
         self._finger_q = pr2.joint(pr2_model.LEFT_FINGER_JOINT).position_start() - offset
         self._nq = pr2.plant.num_positions(pr2.instance)
 
-        self.choice_input_port = self.DeclareAbstractInputPort("choice", AbstractValue.Make(object()))
+        self.choice_input_port = self.DeclareAbstractInputPort(
+            "choice", AbstractValue.Make(GraspChoice(None, FilterResult(None, -1, 0, [], 0.0), None)))
         self.robot_state_input_port = self.DeclareVectorInputPort("robot_state", 2 * self._nq)
         self._status = self.DeclareAbstractState(AbstractValue.Make(ExecutiveStatus()))
         # Configuration held before the plan starts: [q_arm (7), half opening].

@@ -56,7 +56,9 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.solvers import SnoptSolver
 from pydrake.systems.framework import Context, DiagramBuilder, LeafSystem
 
+from drake_grasp.core import GraspSet
 from drake_grasp.execution import robot as pr2_model
+from drake_grasp.execution.world_model import WorldModel
 from drake_grasp.scenario import Scenario
 
 REASON_TOO_WIDE = "wider than the gripper opening"
@@ -989,8 +991,9 @@ class IkFeasibilityFilter(LeafSystem):
                  max_tries: int | None = 20):
         super().__init__()
         self._torso, self._params, self._seed, self._max_tries = float(torso_height), params, int(seed), max_tries
-        self.grasps_input_port = self.DeclareAbstractInputPort("grasps", AbstractValue.Make(object()))
-        self.world_model_input_port = self.DeclareAbstractInputPort("world_model", AbstractValue.Make(object()))
+        self.grasps_input_port = self.DeclareAbstractInputPort("grasps", AbstractValue.Make(GraspSet.empty()))
+        self.world_model_input_port = self.DeclareAbstractInputPort(
+            "world_model", AbstractValue.Make(WorldModel(None, (), "not connected")))
         self.arm_position_input_port = self.DeclareVectorInputPort("arm_position", 7)
         self.plan_input_port = self.DeclareAbstractInputPort("plan", AbstractValue.Make(object()))
         self.choice_output_port = self.DeclareAbstractOutputPort(

@@ -23,6 +23,7 @@ from pydrake.multibody.plant import ContactResults, MultibodyPlant
 from pydrake.systems.framework import LeafSystem
 
 from drake_grasp.execution import robot as pr2_model
+from drake_grasp.execution.executive import ExecutiveStatus
 
 #: Success thresholds (m).
 MIN_LIFT = 0.05
@@ -153,7 +154,7 @@ class OutcomeMonitor(LeafSystem):
         self.contact_results_input_port = self.DeclareAbstractInputPort(
             "contact_results", AbstractValue.Make(ContactResults()))
         self.robot_state_input_port = self.DeclareVectorInputPort("robot_state", 2 * nq)
-        self.status_input_port = self.DeclareAbstractInputPort("status", AbstractValue.Make(object()))
+        self.status_input_port = self.DeclareAbstractInputPort("status", AbstractValue.Make(ExecutiveStatus()))
         self._watch = self.DeclareAbstractState(AbstractValue.Make(_Watch()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
         self.outcomes_output_port = self.DeclareAbstractOutputPort(

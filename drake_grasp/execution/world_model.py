@@ -26,6 +26,7 @@ from pydrake.systems.framework import LeafSystem
 
 from drake_grasp.core import representation_weights
 from drake_grasp.perception.segmentation import SegmentationResult, TablePlane
+from drake_grasp.recognition.recognizer import SceneDetections
 
 #: Which detections each planner trusts for the planning scene: none, always the top one, or the top one
 #: when it outweighs the cluster in the combination (Eq. 5, 6).
@@ -177,7 +178,8 @@ class WorldModelEstimator(LeafSystem):
         estimate_world(SegmentationResult(None, []), trust=trust)  # check the arguments now
         self.segmentation_input_port = self.DeclareAbstractInputPort(
             "segmentation", AbstractValue.Make(SegmentationResult(None, [], "not connected")))
-        self.detections_input_port = self.DeclareAbstractInputPort("detections", AbstractValue.Make(object()))
+        self.detections_input_port = self.DeclareAbstractInputPort(
+            "detections", AbstractValue.Make(SceneDetections((), "not connected")))
         self.world_model_output_port = self.DeclareAbstractOutputPort(
             "world_model", lambda: AbstractValue.Make(WorldModel(None, (), "not evaluated")), self._calc_world,
             prerequisites_of_calc={self.all_input_ports_ticket()})
