@@ -148,6 +148,7 @@ class RunReport:
     stopped: str
     timings: dict
     seed: int = 0
+    errors: dict = dc.field(default_factory=dict)  # the trial's drawn errors (drake_grasp.errors.DrawnErrors.to_dict)
 
     def to_dict(self) -> dict:
         return dc.asdict(self)

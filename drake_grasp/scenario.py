@@ -76,6 +76,69 @@ class CameraConfig:
 
 
 @dc.dataclass
+class ErrorModel:
+    """What a real PR2 gets wrong, drawn afresh for every trial (DESIGN.md 7; issue 15).
+
+    Every error is drawn by :func:`drake_grasp.errors.draw_errors` from the trial's ``Scenario.seed`` and
+    this model's own ``seed``, so a trial is reproducible; the planners, the IK filter and the executive
+    are never told the draws (the run report records them). The defaults are all zero: the exact world,
+    the simulation as it was before the error model existed. ``drake_grasp.errors.PRESETS["pr2"]`` holds
+    realistic magnitudes (see :mod:`drake_grasp.errors` for why).
+
+    Attributes
+    ----------
+    camera_translation_sd : float
+        Head-camera-to-arm calibration error, translation: standard deviation per axis of the camera
+        frame (m). The sensor renders from the true (offset) pose; the cloud is expressed with the
+        believed one.
+    camera_rotation_sd : float
+        The same calibration error, rotation: standard deviation of each component of the rotation
+        vector, about the camera frame's axes (rad).
+    joint_offset_sd : float
+        Arm joint encoder offsets: standard deviation of each of the 7 arm joints' offset (rad). The robot
+        believes its arm is at q; it is at q + offset (so it lands where it did not plan to).
+    friction_range : list of float
+        ``[low, high]``: the effective (dynamic) Coulomb coefficient between the object and the gripper
+        pads, drawn uniformly per object; the object's own coefficient is set so that Drake's combination
+        with the pads' gives it. Empty: each model's own friction.
+    mass_scale_range : list of float
+        ``[low, high]``: factor on each object's mass and rotational inertia (same shape and centre of
+        mass), drawn uniformly per object. Empty: each model's own mass.
+    seed : int
+        Salt of the error stream, combined with ``Scenario.seed`` (non-negative).
+    """
+
+    camera_translation_sd: float = 0.0
+    camera_rotation_sd: float = 0.0
+    joint_offset_sd: float = 0.0
+    friction_range: List[float] = dc.field(default_factory=list)
+    mass_scale_range: List[float] = dc.field(default_factory=list)
+    seed: int = 0
+
+
+def validate_error_model(errors: ErrorModel) -> None:
+    """Raise ``ValueError`` with a readable message if an error model is not usable."""
+    for name in ("camera_translation_sd", "camera_rotation_sd", "joint_offset_sd"):
+        value = getattr(errors, name)
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"errors.{name} must be finite and non-negative, got {value}")
+    if errors.camera_translation_sd > 0.1 or errors.camera_rotation_sd > 0.2 or errors.joint_offset_sd > 0.2:
+        raise ValueError("errors: calibration errors above 10 cm or 0.2 rad standard deviation are not a "
+                         "miscalibrated robot but a broken one")
+    for name, upper in (("friction_range", 2.0), ("mass_scale_range", 10.0)):
+        values = list(getattr(errors, name))
+        if not values:
+            continue
+        if len(values) != 2 or not all(math.isfinite(v) for v in values):
+            raise ValueError(f"errors.{name} must be empty or [low, high], got {values}")
+        low, high = values
+        if not 0 < low <= high < upper:
+            raise ValueError(f"errors.{name} needs 0 < low <= high < {upper}, got {values}")
+    if errors.seed < 0:
+        raise ValueError(f"errors.seed must be non-negative, got {errors.seed}")
+
+
+@dc.dataclass
 class Scenario:
     """A complete tabletop scene."""
 
@@ -85,7 +148,8 @@ class Scenario:
     torso_height: float = 0.25  # PR2 torso lift, within [0, 0.33]
     time_step: float = 0.001
     settle_time: float = 0.3  # simulated before the camera looks, so objects rest on the table
-    seed: int = 0  # seeds the stereo noise; the same seed gives the same cloud
+    seed: int = 0  # seeds the stereo noise and the error draws; the same seed gives the same cloud
+    errors: ErrorModel = dc.field(default_factory=ErrorModel)  # execution and calibration errors (all zero: exact)
 
 
 def validate_scenario(scenario: Scenario) -> None:
@@ -118,6 +182,7 @@ def validate_scenario(scenario: Scenario) -> None:
         raise ValueError("camera intrinsics must be positive")
     if not 0.0 <= cam.random_dropout < 1.0:
         raise ValueError("camera.random_dropout must be in [0, 1)")
+    validate_error_model(scenario.errors)
 
 
 def load_scenario(path: str | Path | None = None, *, data: str | None = None) -> Scenario:

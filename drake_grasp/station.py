@@ -142,6 +142,7 @@ def build_station(
     cluster_calibration: ScoreCalibration | None = None,
     recognition_database=None,
     meshcat: Meshcat | None = None,
+    errors: "DrawnErrors | None" = None,  # [errors] issue 15
 ) -> Station:
     """Build the station diagram of a scenario (not yet simulated).
 
@@ -172,6 +173,10 @@ def build_station(
     segmenter_params, cluster_calibration, recognition_database : perception and planning overrides.
     meshcat : Meshcat, optional
         Visualise the station (and draw what the robot perceives and plans at each look).
+    errors : drake_grasp.errors.DrawnErrors, optional
+        The trial's errors (camera calibration, arm encoder offsets, object friction and mass), applied by
+        :mod:`drake_grasp.errors` and never told to the robot. Default: drawn from ``scenario.errors`` with
+        ``scenario.seed``; all zero (the default error model) is the exact world.
 
     Returns
     -------
@@ -194,6 +199,9 @@ def build_station(
         max_attempts = len(scenario.objects) + 2 if clear_table else 1
     if clear_table and not ik_params.drop:
         ik_params = dc.replace(ik_params, drop=True)
+    # [errors] issue 15: this trial's errors, drawn from the scenario's seed (the robot is never told).
+    from drake_grasp import errors as error_model
+    drawn = error_model.scenario_errors(scenario) if errors is None else errors
 
     builder = DiagramBuilder()
     config = MultibodyPlantConfig(time_step=scenario.time_step, contact_model="hydroelastic_with_fallback",
@@ -203,13 +211,15 @@ def build_station(
     pr2 = pr2_model.add_pr2(plant, scenario.torso_height, grip_force=grip_force)
     add_table(plant, scenario)
     add_floor(plant, scenario)
-    objects = add_objects(plant, scenario)
+    objects = error_model.add_objects(plant, scene_graph, scenario, drawn)  # [errors] friction and mass
     plant.Finalize()
     add_gravity_compensation(builder, plant, pr2)
+    applied = error_model.apply_errors(builder, plant, pr2, drawn)  # [errors] encoder offsets, camera error
 
     # Perception.
     torso = plant.GetBodyByName(pr2_model.TORSO_LINK, pr2.instance)
-    camera = add_head_camera(builder, plant, scene_graph, scenario, torso, pr2_model.torso_pose(scenario.torso_height))
+    camera = add_head_camera(builder, plant, scene_graph, scenario, torso, pr2_model.torso_pose(scenario.torso_height),
+                             X_CC_error=applied.X_CC_error)  # [errors] camera-to-arm calibration
     segmenter = builder.AddNamedSystem("segmenter", PointCloudSegmenter(segmenter_params))
     builder.Connect(camera.to_point_cloud.GetOutputPort("point_cloud"), segmenter.point_cloud_input_port)
     recognizer = None
@@ -233,14 +243,14 @@ def build_station(
     builder.Connect(chosen.GetOutputPort("plan"), ik_filter.plan_input_port)
     builder.Connect(world_model.world_model_output_port, ik_filter.world_model_input_port)
     arm_position = builder.AddNamedSystem("arm_position", MatrixGain(_arm_selector(plant, pr2)))
-    builder.Connect(plant.get_state_output_port(pr2.instance), arm_position.get_input_port())
+    builder.Connect(applied.robot_state_output, arm_position.get_input_port())  # [errors] measured state
     builder.Connect(arm_position.get_output_port(), ik_filter.arm_position_input_port)
     executive = builder.AddNamedSystem(
         "grasp_executive", GraspExecutive(pr2, start_time=scenario.settle_time, max_attempts=max_attempts,
                                           timing=timing))
     builder.Connect(ik_filter.choice_output_port, executive.choice_input_port)
-    builder.Connect(plant.get_state_output_port(pr2.instance), executive.robot_state_input_port)
-    builder.Connect(executive.desired_state_output_port, plant.get_desired_state_input_port(pr2.instance))
+    builder.Connect(applied.robot_state_output, executive.robot_state_input_port)  # [errors] measured state
+    builder.Connect(executive.desired_state_output_port, applied.desired_state_input)  # [errors] via the offsets
 
     # The judge.
     table = scenario.table
@@ -261,9 +271,11 @@ def build_station(
         builder.Connect(executive.status_output_port, drawer.status_input_port)
     diagram = builder.Build()
     diagram.set_name("drake_grasp_station")
-    return Station(scenario, planner, condition, diagram, plant, scene_graph, pr2, objects, camera, segmenter,
-                   recognizer, cluster_planner, database_planner, chosen, world_model, ik_filter, executive, monitor,
-                   meshcat, time.perf_counter() - start)
+    station = Station(scenario, planner, condition, diagram, plant, scene_graph, pr2, objects, camera, segmenter,
+                      recognizer, cluster_planner, database_planner, chosen, world_model, ik_filter, executive, monitor,
+                      meshcat, time.perf_counter() - start)
+    station.errors = drawn  # [errors] for the run report (the judge's side; no system of the robot reads it)
+    return station
 
 
 def add_planners(builder: DiagramBuilder, segmentation_port, detections_port, planner: str, *,
@@ -533,8 +545,10 @@ def run_report(run: StationRun):
 
     objects = [{"name": n, "settled_pose": pose_summary(a), "final_pose": pose_summary(b), "on_table": k in on_table}
                for k, (n, a, b) in enumerate(zip(names, run.settled_poses, run.final_poses))]
+    drawn = getattr(station, "errors", None)  # [errors] issue 15: the trial's drawn errors
     return RunReport(bool(success), reason, station.planner_name, station.condition, objects, len(lifted), len(cleared),
-                     attempts, left, plan_summary, status.reason, timings, int(station.scenario.seed))
+                     attempts, left, plan_summary, status.reason, timings, int(station.scenario.seed),
+                     errors=drawn.to_dict() if drawn is not None else {})
 
 
 def _attempt_detections(world_obj, per_object) -> list:

@@ -1,0 +1,362 @@
+"""Experiments of issue 15 under the error model: the world's difficulty, Table I with statistics, robustness.
+
+Every experiment is a list of station trials (one test or training object at a random pose, its own seed,
+so its own stereo noise and its own drawn errors, :mod:`drake_grasp.errors`) run by
+:func:`drake_grasp.jobs.run_jobs`: one JSON line per trial, resumable, on dask workers. Within a trial every
+planner sees the same scene and the same drawn errors, so the planners' outcomes are paired (McNemar).
+
+* :func:`calibrate_world` -- the naive planner in the database condition on the *training* models, with the
+  ``pr2`` preset's geometric errors scaled by each factor: pick the factor whose success rate is closest to
+  the real PR2's 84 % (21 of 25), then fix it (the collaborative planner is never run here);
+* :func:`table_one` -- Table I: planners {collaborative, naive, cluster, database} x conditions
+  {database, novel} on the 25 test objects at 4 poses each (100 trials per cell), Wilson 95 % intervals,
+  exact McNemar tests between the collaborative and the naive planner; writes Markdown, JSON and a bar plot;
+* :func:`robustness_sweep` -- success against the camera calibration error's translation scale (0, 5, 10,
+  15 mm per axis; the other errors as the model's) for the collaborative, naive and cluster planners on the
+  test objects at 2 poses each; writes JSON and a plot with intervals.
+
+Nothing here runs at import; each function is the whole (long) experiment. The statistics
+(:func:`wilson_interval`, :func:`mcnemar_exact`) and the summaries are plain functions over rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+from typing import Sequence
+
+from drake_grasp.scenario import ErrorModel
+
+#: Table I's cells.
+TABLE_PLANNERS = ("collaborative", "naive", "cluster", "database")
+TABLE_CONDITIONS = ("database", "novel")
+#: The real PR2's naive-planner success with database objects (paper, Table I: 21 of 25).
+REAL_NAIVE_DATABASE_RATE = 21 / 25
+
+
+# ---------------------------------------------------------------------------------------------------
+# Statistics
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95 % by default); (0, 1) without trials."""
+    if trials <= 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denominator = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denominator
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict:
+    """The exact (binomial) two-sided McNemar test between two planners' outcomes on the same trials.
+
+    Returns
+    -------
+    dict: ``only_a`` (a succeeded, b failed), ``only_b``, and ``p_value`` (1 without discordant pairs).
+    """
+    if len(a) != len(b):
+        raise ValueError(f"paired outcomes need equal lengths, got {len(a)} and {len(b)}")
+    only_a = sum(1 for x, y in zip(a, b) if x and not y)
+    only_b = sum(1 for x, y in zip(a, b) if y and not x)
+    n = only_a + only_b
+    if n == 0:
+        return {"only_a": 0, "only_b": 0, "p_value": 1.0}
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2 ** n
+    return {"only_a": only_a, "only_b": only_b, "p_value": min(1.0, 2 * tail)}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Trials
+
+
+@dc.dataclass(frozen=True)
+class RealityJob:
+    """One scene with an error model: a model at a pose, its seed (noise and error draws), the errors."""
+
+    name: str
+    index: int
+    x: float
+    y: float
+    yaw: float
+    seed: int
+    errors: ErrorModel
+    tag: str = ""  # names the error model in the key (e.g. "scale1.5", "t10mm")
+
+    @property
+    def key(self) -> str:
+        return f"{self.name}/{self.index}/{self.seed}/{self.tag}"
+
+    def scenario(self):
+        from drake_grasp.scenario import ObjectPlacement, load_scenario, validate_scenario
+
+        scenario = load_scenario()
+        scenario.objects = [ObjectPlacement(model=self.name, x=self.x, y=self.y, yaw=self.yaw)]
+        scenario.seed = self.seed
+        scenario.errors = dc.replace(self.errors, friction_range=list(self.errors.friction_range),
+                                     mass_scale_range=list(self.errors.mass_scale_range))
+        validate_scenario(scenario)
+        return scenario
+
+
+def make_reality_jobs(names: Sequence[str], poses_per_object: int, errors: ErrorModel, *, seed: int = 0,
+                      salt: str = "reality", tag: str = "") -> list[RealityJob]:
+    """The scenes of :func:`drake_grasp.experiments.trials.make_jobs` (same poses and seeds for the same
+    names, seed and salt) with an error model: different error models reuse the same scenes."""
+    from drake_grasp.experiments.trials import make_jobs
+
+    return [RealityJob(j.name, j.index, j.x, j.y, j.yaw, j.seed, errors, tag)
+            for j in make_jobs(names, poses_per_object, seed, salt=salt)]
+
+
+def run_reality_trial(job: RealityJob, *, cells: Sequence[tuple[str, str]]) -> dict:
+    """Every (condition, planner) cell of one scene with its drawn errors, each a full station run."""
+    from drake_grasp.station import run_scenario
+
+    results = {}
+    drawn = None
+    for condition, planner in cells:
+        t0 = time.perf_counter()
+        report = run_scenario(job.scenario(), planner=planner, condition=condition)
+        drawn = report.errors
+        attempt = report.attempts[0] if report.attempts else None
+        top = (attempt.detections[:1] if attempt else []) or [{}]
+        results[f"{condition}/{planner}"] = {
+            "success": bool(report.success), "reason": report.reason, "n_grasps": report.plan.get("n_grasps", 0),
+            "tried": attempt.tried if attempt else 0, "top_detection": top[0].get("model"),
+            "executed_confidence": attempt.grasp["confidence"] if attempt else None,
+            "wall_s": round(time.perf_counter() - t0, 2)}
+    return {"key": job.key, "object": job.name, "pose": [job.x, job.y, job.yaw], "seed": job.seed,
+            "errors": drawn, "results": results}
+
+
+def reality_key(errors: ErrorModel) -> str:
+    """Identity of a sweep's world: how grasps are executed (``execution_key``), the error model's source
+    and the error model itself, so a result file is never reused after any of them changes."""
+    from drake_grasp import errors as error_module
+    from drake_grasp.experiments.trials import execution_key
+
+    h = hashlib.sha256(execution_key().encode())
+    h.update(Path(error_module.__file__).read_bytes())
+    h.update(json.dumps(dc.asdict(errors), sort_keys=True).encode())
+    return h.hexdigest()[:12]
+
+
+def _work_dir(work_dir, name: str) -> Path:
+    from drake_grasp import paths
+
+    path = Path(work_dir) if work_dir is not None else paths.cache_dir() / name
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _run(jobs, cells, results_path, workers, scheduler, progress, desc):
+    from drake_grasp.jobs import run_jobs
+
+    return run_jobs(run_reality_trial, jobs, results_path, kwargs={"cells": list(cells)}, workers=workers,
+                    scheduler=scheduler, progress=progress, desc=desc)
+
+
+def summarize(rows: Sequence[dict], cells: Sequence[str]) -> dict:
+    """Per cell: successes, trials, rate and Wilson 95 % interval; the failures with their reasons."""
+    out = {}
+    for cell in cells:
+        outcomes = [bool(r["results"][cell]["success"]) for r in rows]
+        k, n = sum(outcomes), len(outcomes)
+        low, high = wilson_interval(k, n)
+        out[cell] = {"successes": k, "trials": n, "rate": k / n if n else 0.0, "wilson95": [low, high],
+                     "failures": [{"object": r["object"], "key": r["key"], "reason": r["results"][cell]["reason"]}
+                                  for r in rows if not r["results"][cell]["success"]]}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# The world's difficulty (calibrated on the naive baseline, training models only)
+
+
+def calibrate_world(scales: Sequence[float] = (0.5, 1.0, 1.5, 2.0, 3.0), *, base: ErrorModel | None = None,
+                    names: Sequence[str] | None = None, poses_per_object: int = 2, seed: int = 0,
+                    target: float = REAL_NAIVE_DATABASE_RATE, workers: int = 1, scheduler: str | None = None,
+                    work_dir=None, progress: bool = True) -> dict:
+    """The naive planner (database condition) on the training models with the geometric errors of ``base``
+    (default the ``pr2`` preset) scaled by each factor (:func:`drake_grasp.errors.scaled`).
+
+    Returns
+    -------
+    dict: per scale the summary (rate, Wilson interval, failures), the chosen scale (rate closest to
+    ``target``) and its error model (to fix as the default), and the rows.
+    """
+    from drake_grasp import errors as error_module
+    from drake_grasp.objects.models import train_set
+
+    base = base if base is not None else error_module.preset("pr2")
+    names = list(names) if names is not None else train_set()
+    cell = "database/naive"
+    work = _work_dir(work_dir, "reality_world")
+    per_scale, all_rows = {}, {}
+    for scale in scales:
+        model = error_module.scaled(base, float(scale))
+        tag = f"scale{scale:g}"
+        jobs = make_reality_jobs(names, poses_per_object, model, seed=seed, salt="world", tag=tag)
+        path = work / f"world-seed{seed}-{tag}-x{reality_key(model)}.jsonl"
+        rows = _run(jobs, [("database", "naive")], path, workers, scheduler, progress, f"world x{scale:g}")
+        per_scale[f"{scale:g}"] = summarize(rows, [cell])[cell] | {"errors": dc.asdict(model)}
+        all_rows[f"{scale:g}"] = rows
+    chosen = min(per_scale, key=lambda s: abs(per_scale[s]["rate"] - target))
+    return {"target": target, "cell": cell, "models": names, "poses_per_object": poses_per_object,
+            "scales": per_scale, "chosen_scale": float(chosen), "chosen_errors": per_scale[chosen]["errors"],
+            "rows": all_rows}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Table I
+
+
+def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None = None, poses_per_object: int = 4,
+              planners: Sequence[str] = TABLE_PLANNERS, conditions: Sequence[str] = TABLE_CONDITIONS, seed: int = 0,
+              workers: int = 1, scheduler: str | None = None, work_dir=None, out_dir=None,
+              progress: bool = True) -> dict:
+    """Table I through the station under an error model (default: the ``pr2`` preset).
+
+    Writes ``table_one.md``, ``table_one.json`` and ``table_one.png`` to ``out_dir`` (default the work
+    folder) and returns the JSON's content: per cell the successes, rate and Wilson interval, per condition
+    the exact McNemar test between the collaborative and the naive planner, the failures, the rows.
+    """
+    from drake_grasp import errors as error_module
+    from drake_grasp.objects.models import test_set
+
+    errors = errors if errors is not None else error_module.preset("pr2")
+    names = list(names) if names is not None else test_set()
+    cells = [(c, p) for c in conditions for p in planners]
+    work = _work_dir(work_dir, "reality_table")
+    tag = "-".join(f"{c}.{p}" for c, p in cells)
+    jobs = make_reality_jobs(names, poses_per_object, errors, seed=seed, salt="table1", tag="table1")
+    rows = _run(jobs, cells, work / f"table1-seed{seed}-{tag}-x{reality_key(errors)}.jsonl", workers, scheduler,
+                progress, "Table I")
+    cell_names = [f"{c}/{p}" for c, p in cells]
+    result = {"errors": dc.asdict(errors), "models": names, "poses_per_object": poses_per_object,
+              "cells": summarize(rows, cell_names), "mcnemar": {}, "rows": rows}
+    if "collaborative" in planners and "naive" in planners:
+        for c in conditions:
+            a = [bool(r["results"][f"{c}/collaborative"]["success"]) for r in rows]
+            b = [bool(r["results"][f"{c}/naive"]["success"]) for r in rows]
+            result["mcnemar"][c] = mcnemar_exact(a, b)
+    out = Path(out_dir) if out_dir is not None else work
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table_one.json").write_text(json.dumps(result, indent=1))
+    (out / "table_one.md").write_text(table_markdown(result, planners, conditions))
+    _bar_plot(result, planners, conditions, out / "table_one.png")
+    return result
+
+
+def table_markdown(result: dict, planners: Sequence[str], conditions: Sequence[str]) -> str:
+    """Table I as Markdown: one row per planner, one column per condition (successes/trials, rate, interval),
+    then the McNemar tests."""
+    lines = ["| planner | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
+    for p in planners:
+        cells = []
+        for c in conditions:
+            s = result["cells"][f"{c}/{p}"]
+            low, high = s["wilson95"]
+            cells.append(f"{s['successes']}/{s['trials']} ({100 * s['rate']:.0f} %, {100 * low:.0f}-{100 * high:.0f})")
+        lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    for c, test in result.get("mcnemar", {}).items():
+        lines.append("")
+        lines.append(f"{c}: exact McNemar, collaborative vs naive: {test['only_a']} trials only collaborative, "
+                     f"{test['only_b']} only naive, p = {test['p_value']:.3g}")
+    return "\n".join(lines) + "\n"
+
+
+def _bar_plot(result: dict, planners, conditions, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    width = 0.8 / len(planners)
+    for i, p in enumerate(planners):
+        rates = [result["cells"][f"{c}/{p}"]["rate"] for c in conditions]
+        low = [r - result["cells"][f"{c}/{p}"]["wilson95"][0] for r, c in zip(rates, conditions)]
+        high = [result["cells"][f"{c}/{p}"]["wilson95"][1] - r for r, c in zip(rates, conditions)]
+        x = np.arange(len(conditions)) + (i - (len(planners) - 1) / 2) * width
+        ax.bar(x, rates, width, yerr=[low, high], capsize=3, label=p)
+    ax.set_xticks(np.arange(len(conditions)), conditions)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("grasped (Wilson 95 % interval)")
+    ax.set_title("Table I through the station, with execution errors")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Robustness sweep
+
+
+def robustness_sweep(translations_mm: Sequence[float] = (0.0, 5.0, 10.0, 15.0), *, base: ErrorModel | None = None,
+                     names: Sequence[str] | None = None, poses_per_object: int = 2,
+                     planners: Sequence[str] = ("collaborative", "naive", "cluster"), condition: str = "database",
+                     seed: int = 0, workers: int = 1, scheduler: str | None = None, work_dir=None, out_dir=None,
+                     progress: bool = True) -> dict:
+    """Success against the camera calibration error's translation (per-axis standard deviation), the other
+    errors those of ``base`` (default the ``pr2`` preset). Every level uses the same scenes and seeds, so the
+    levels differ by the error's size only (the draws are scaled, :func:`drake_grasp.errors.draw_errors`).
+
+    Writes ``robustness.json`` and ``robustness.png``.
+    """
+    from drake_grasp import errors as error_module
+    from drake_grasp.objects.models import test_set
+
+    base = base if base is not None else error_module.preset("pr2")
+    names = list(names) if names is not None else test_set()
+    cells = [(condition, p) for p in planners]
+    work = _work_dir(work_dir, "reality_robustness")
+    levels = {}
+    for t in translations_mm:
+        model = dc.replace(base, camera_translation_sd=t / 1000.0, friction_range=list(base.friction_range),
+                           mass_scale_range=list(base.mass_scale_range))
+        tag = f"t{t:g}mm"
+        jobs = make_reality_jobs(names, poses_per_object, model, seed=seed, salt="robustness", tag=tag)
+        rows = _run(jobs, cells, work / f"robustness-seed{seed}-{tag}-x{reality_key(model)}.jsonl", workers,
+                    scheduler, progress, f"robustness {t:g} mm")
+        levels[f"{t:g}"] = summarize(rows, [f"{condition}/{p}" for p in planners])
+    result = {"base_errors": dc.asdict(base), "condition": condition, "models": names,
+              "poses_per_object": poses_per_object, "translations_mm": list(translations_mm), "levels": levels}
+    out = Path(out_dir) if out_dir is not None else work
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "robustness.json").write_text(json.dumps(result, indent=1))
+    _sweep_plot(result, planners, out / "robustness.png")
+    return result
+
+
+def _sweep_plot(result: dict, planners, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    t = result["translations_mm"]
+    for p in planners:
+        cell = f"{result['condition']}/{p}"
+        stats = [result["levels"][f"{x:g}"][cell] for x in t]
+        rates = [s["rate"] for s in stats]
+        ax.errorbar(t, rates, yerr=[[r - s["wilson95"][0] for r, s in zip(rates, stats)],
+                                    [s["wilson95"][1] - r for r, s in zip(rates, stats)]],
+                    marker="o", capsize=3, label=p)
+    ax.set_xlabel("camera calibration error, translation (mm, standard deviation per axis)")
+    ax.set_ylabel("grasped (Wilson 95 % interval)")
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
