@@ -69,7 +69,6 @@ import dataclasses as dc
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
@@ -346,9 +345,6 @@ def add_objects(plant, scene_graph, scenario: Scenario, drawn: DrawnErrors):
     -------
     list of :class:`~drake_grasp.world.PlacedObject`
     """
-    from pydrake.math import RigidTransform, RollPitchYaw
-    from pydrake.multibody.parsing import Parser
-
     from drake_grasp import world
 
     if not drawn.has_object_variation:
@@ -359,23 +355,12 @@ def add_objects(plant, scene_graph, scenario: Scenario, drawn: DrawnErrors):
         if values and len(values) != n:
             raise ValueError(f"drawn {name} has {len(values)} values for {n} objects")
     pad = _pad_friction(plant, scene_graph) if drawn.friction else 1.0
-    parser = Parser(plant)
-    parser.SetAutoRenaming(True)
-    placed = []
-    for k, placement in enumerate(scenario.objects):
-        model = world.resolve_object(placement)
-        text = varied_sdf(model.sdf_path, friction=drawn.friction[k] if drawn.friction else None, pad_friction=pad,
+
+    def model_text(k: int, model) -> str:
+        return varied_sdf(model.sdf_path, friction=drawn.friction[k] if drawn.friction else None, pad_friction=pad,
                           mass_scale=drawn.mass_scale[k] if drawn.mass_scale else None)
-        (instance,) = parser.AddModelsFromString(text, "sdf")
-        bodies = plant.GetBodyIndices(instance)
-        if len(bodies) != 1:
-            raise ValueError(f"object model {model.name} must have exactly one link, has {len(bodies)}")
-        body = plant.get_body(bodies[0])
-        X_WO = RigidTransform(RollPitchYaw(0.0, 0.0, placement.yaw),
-                              [placement.x, placement.y, scenario.table.height + world.DROP_CLEARANCE])
-        plant.SetDefaultFloatingBaseBodyPose(body, X_WO)
-        placed.append(world.PlacedObject(model, instance, body.name(), X_WO))
-    return placed
+
+    return world.add_objects(plant, scenario, model_text=model_text)
 
 
 class ArmEncoderOffsets(LeafSystem):

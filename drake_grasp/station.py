@@ -36,6 +36,7 @@ from pydrake.systems.primitives import MatrixGain
 
 from drake_grasp.core import GraspSet
 from drake_grasp.curves import ScoreCalibration
+from drake_grasp.errors import DrawnErrors
 from drake_grasp.execution import robot as pr2_model
 from drake_grasp.execution.control import add_gravity_compensation
 from drake_grasp.execution.executive import ExecutionTiming, ExecutiveStatus, GraspExecutive
@@ -48,7 +49,7 @@ from drake_grasp.perception.segmentation import PointCloudSegmenter, Segmentatio
 from drake_grasp.planning.systems import (PLANNERS, ClusterGraspPlanner, CollaborativeGraspPlanner,
                                           DatabaseGraspPlanner, GivenGrasps, NaiveGraspPlanner)
 from drake_grasp.scenario import Scenario, validate_scenario
-from drake_grasp.world import PlacedObject, add_floor, add_objects, add_table
+from drake_grasp.world import PlacedObject, add_floor, add_table
 
 #: Detection conditions: the recognizer with the whole database, without the scenario's own models (the
 #: paper's novel-object condition), or the true model at its true pose.
@@ -79,6 +80,8 @@ class Station:
     monitor: OutcomeMonitor
     meshcat: Meshcat | None = None
     build_s: float = 0.0
+    #: The trial's drawn errors (the judge's side: no system of the robot reads them).
+    errors: "DrawnErrors | None" = None
 
     # -- evaluating parts of the pipeline in a root context (without running the executive) --
 

@@ -88,14 +88,23 @@ def resolve_object(placement: ObjectPlacement) -> ObjectModel:
     return prepare_user_mesh(placement.mesh)
 
 
-def add_objects(plant: MultibodyPlant, scenario: Scenario) -> list[PlacedObject]:
-    """Add every object of the scenario as a free body released just above the table."""
+def add_objects(plant: MultibodyPlant, scenario: Scenario, model_text=None) -> list[PlacedObject]:
+    """Add every object of the scenario as a free body released just above the table.
+
+    Parameters
+    ----------
+    model_text : optional callable ``(index, ObjectModel) -> str``: the SDFormat text to parse for object
+        ``index`` instead of its file (e.g. with a trial's friction and mass, :mod:`drake_grasp.errors`).
+    """
     parser = Parser(plant)
     parser.SetAutoRenaming(True)  # the same model may appear several times
     placed = []
-    for placement in scenario.objects:
+    for k, placement in enumerate(scenario.objects):
         model = resolve_object(placement)
-        (instance,) = parser.AddModels(str(model.sdf_path))
+        if model_text is None:
+            (instance,) = parser.AddModels(str(model.sdf_path))
+        else:
+            (instance,) = parser.AddModelsFromString(model_text(k, model), "sdf")
         bodies = plant.GetBodyIndices(instance)
         if len(bodies) != 1:
             raise ValueError(f"object model {model.name} must have exactly one link, has {len(bodies)}")

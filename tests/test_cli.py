@@ -289,22 +289,23 @@ def test_collaborative_conditions_exclude_each_other(capsys):
 def test_bench_planners_reaches_its_runner(monkeypatch, capsys):
     import inspect
 
-    from drake_grasp.experiments import planners
+    from drake_grasp.errors import preset
+    from drake_grasp.experiments import reality
 
-    real, seen = planners.compare_planners, {}
+    real, seen = reality.table_one, {}
+    cell = {"successes": 0, "trials": 1, "rate": 0.0, "wilson95": [0.0, 0.79], "failures": []}
 
     def stand_in(*args, **kw):
         inspect.signature(real).bind(*args, **kw)
         seen["call"] = (args, kw)
-        return {"summary": {"trials": 1, "novel/naive": 0}, "rows": []}
+        return {"errors": {}, "cells": {"novel/naive": cell, "novel/cluster": cell}, "mcnemar": {}, "rows": []}
 
-    monkeypatch.setattr(planners, "compare_planners", stand_in)
-    assert main(["bench", "planners", "--objects", "can_soup", "--workers", "2", "--planners", "cluster",
-                 "collaborative"]) == 0
-    assert seen["call"] == ((["can_soup"],), {"seed": 0, "planners": ("cluster", "collaborative"),
-                                              "conditions": ("database", "novel"), "poses_per_object": 1,
-                                              "workers": 2, "scheduler": None})
-    assert json.loads(capsys.readouterr().out)["novel/naive"] == 0
+    monkeypatch.setattr(reality, "table_one", stand_in)
+    assert main(["bench", "planners", "--objects", "can_soup", "--workers", "2", "--planners", "cluster", "naive",
+                 "--conditions", "novel", "--errors", "pr2"]) == 0
+    assert seen["call"] == ((preset("pr2"),), {"names": ["can_soup"], "poses_per_object": 4, "planners": ("cluster", "naive"),
+                                                "conditions": ("novel",), "seed": 0, "workers": 2, "scheduler": None})
+    assert json.loads(capsys.readouterr().out)["cells"]["novel/naive"]["trials"] == 1
 
 
 @pytest.mark.slow  # one PR2 execution through the station

@@ -95,6 +95,10 @@ def _scenario_from_args(args):
         raise CliError("give --object NAME, --object-mesh PATH or a --scenario file with objects")
     if getattr(args, "seed", None) is not None:
         scenario.seed = args.seed  # otherwise a scenario file keeps its own seed
+    if getattr(args, "errors", None):
+        from drake_grasp.errors import preset
+
+        scenario.errors = preset(args.errors)  # otherwise a scenario file keeps its own error model
     validate_scenario(scenario)
     return scenario
 
@@ -147,6 +151,14 @@ def _add_object_options(p, required: bool = False) -> None:
 def _add_meshcat(p, what: str) -> None:
     p.add_argument("--meshcat", action="store_true", help=what)
     p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
+
+
+def _add_errors(p) -> None:
+    from drake_grasp.errors import PRESETS
+
+    p.add_argument("--errors", choices=sorted(PRESETS),
+                   help="the world's error model: exact (none) or pr2 (camera calibration, encoder offsets, object "
+                        "friction and mass; see drake_grasp.errors); default: the scenario's, else exact")
 
 
 def _add_planner(p) -> None:
@@ -278,8 +290,8 @@ def cmd_plan(args) -> int:
 
         if args.oracle:
             raise CliError("--oracle needs the true objects: plan a scenario, not a cloud")
-        if args.object or args.object_mesh or args.scenario:
-            raise CliError("--cloud is the input: --object, --object-mesh and --scenario do not apply")
+        if args.object or args.object_mesh or args.scenario or args.errors:
+            raise CliError("--cloud is the input: --object, --object-mesh, --scenario and --errors do not apply")
         if args.exclude and args.planner not in DETECTION_PLANNERS:
             raise CliError(f"--exclude removes models from recognition, which the {args.planner} planner does not use")
         if args.novel:
@@ -482,19 +494,55 @@ def bench_cluster(args) -> int:
     return _bench_done(benchmark_planner(args.objects, seed=args.seed), args)
 
 
-def bench_cluster_pipeline(args) -> int:
-    from drake_grasp.experiments.planners import compare_planners
+def _error_model(args):
+    from drake_grasp.errors import preset
 
-    return _bench_done(compare_planners(args.objects, seed=args.seed, planners=("cluster",), conditions=("database",),
-                                        workers=args.workers, scheduler=args.scheduler), args)
+    return preset(args.errors or "exact")
+
+
+def _table_summary(result: dict) -> dict:
+    return {"errors": result["errors"], "cells": {k: {kk: v[kk] for kk in ("successes", "trials", "rate", "wilson95")}
+                                                   for k, v in result["cells"].items()},
+            "mcnemar": result["mcnemar"],
+            "failures": [{"cell": k, **f} for k, v in result["cells"].items() for f in v["failures"]]}
+
+
+def bench_cluster_pipeline(args) -> int:
+    from drake_grasp.experiments import reality
+
+    result = reality.table_one(_error_model(args), names=args.objects, poses_per_object=1, planners=("cluster",),
+                               conditions=("database",), seed=args.seed, workers=args.workers,
+                               scheduler=args.scheduler)
+    result["summary"] = _table_summary(result)
+    return _bench_done(result, args)
 
 
 def bench_planners(args) -> int:
-    from drake_grasp.experiments.planners import compare_planners
+    from drake_grasp.experiments import reality
 
-    return _bench_done(compare_planners(args.objects, seed=args.seed, planners=tuple(args.planners),
-                                        conditions=tuple(args.conditions), poses_per_object=args.poses,
-                                        workers=args.workers, scheduler=args.scheduler), args)
+    result = reality.table_one(_error_model(args), names=args.objects, poses_per_object=args.poses,
+                               planners=tuple(args.planners), conditions=tuple(args.conditions), seed=args.seed,
+                               workers=args.workers, scheduler=args.scheduler)
+    result["summary"] = _table_summary(result)
+    print(reality.table_markdown(result, args.planners, args.conditions), file=sys.stderr)
+    return _bench_done(result, args)
+
+
+def bench_world(args) -> int:
+    from drake_grasp.experiments import reality
+
+    result = reality.calibrate_world(base=_error_model(args) if args.errors else None, poses_per_object=args.poses,
+                                     seed=args.seed, workers=args.workers, scheduler=args.scheduler)
+    return _bench_done(result, args)
+
+
+def bench_robustness(args) -> int:
+    from drake_grasp.experiments import reality
+
+    result = reality.robustness_sweep(base=_error_model(args) if args.errors else None, names=args.objects,
+                                      poses_per_object=args.poses, seed=args.seed, workers=args.workers,
+                                      scheduler=args.scheduler)
+    return _bench_done(result, args)
 
 
 def bench_database(args) -> int:
@@ -541,6 +589,10 @@ def cmd_demo(args) -> int:
         scenario = load_scenario(_resolve_scenario_file(args.scenario or DEMO_SCENARIO))
     if args.seed is not None:
         scenario.seed = args.seed
+    if args.errors:
+        from drake_grasp.errors import preset
+
+        scenario.errors = preset(args.errors)
     meshcat = _start_meshcat(args)
     names = ", ".join(o.model or Path(o.mesh).name for o in scenario.objects)
     _log(f"the PR2 looks at the table ({names}) with its head stereo camera; the {args.planner} planner plans, "
@@ -614,6 +666,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("plan", help="perceive and plan grasps for every object, without executing")
     _add_planner(p)
     _add_object_options(p)
+    _add_errors(p)
     p.add_argument("--cloud", metavar="FILE.ply", help="your own tabletop cloud (PLY or PCD, world frame, z up)")
     p.add_argument("--exclude", nargs="+", metavar="NAME", help="with --cloud: models left out of recognition")
     p.add_argument("--seed", type=int, help="stereo-noise seed (default: the scenario's, else 0)")
@@ -626,6 +679,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="the station: perceive, plan, grasp with the PR2; clear a table of several objects")
     _add_planner(p)
     _add_object_options(p)
+    _add_errors(p)
     p.add_argument("--seed", type=int, help="stereo noise and IK seed (default: the scenario's, else 0)")
     p.add_argument("--clear", action=argparse.BooleanOptionalAction, default=None,
                    help="carry each object to the drop zone and look again (default: with several objects)")
@@ -636,6 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("execute", help="try your own world-frame grasps with the PR2 through the station")
     _add_object_options(p)
+    _add_errors(p)
     grasps = p.add_mutually_exclusive_group(required=True)
     grasps.add_argument("--grasps", metavar="FILE.npz", help="a saved GraspSet (or an npz with X, width)")
     grasps.add_argument("--grasp", metavar='"x y z qw qx qy qz width"', help="one grasp frame X_WG")
@@ -682,26 +737,34 @@ def build_parser() -> argparse.ArgumentParser:
                         ("poses", "objects", "workers")),
         "cluster": (bench_cluster, "cluster planner: planning and explicit evaluation times", ("objects",)),
         "cluster-pipeline": (bench_cluster_pipeline, "each test object perceived, planned by the cluster planner "
-                             "and grasped through the station", ("objects", "workers")),
+                             "and grasped through the station", ("objects", "workers", "errors")),
         "database": (bench_database, "database planner: regression versus explicit evaluation", ("objects",)),
         "database-physics": (bench_database_physics, "the true model's database grasps, executed by the PR2",
                              ("objects",)),
         "planners": (bench_planners, "planners compared through the station, database and novel conditions "
-                     "(Table I)", ("poses", "objects", "workers", "planners")),
+                     "(Table I, Wilson intervals, exact McNemar tests)", ("poses", "objects", "workers", "planners",
+                                                                          "errors")),
+        "world": (bench_world, "the error model's scale at which the naive planner succeeds as on the real PR2 "
+                  "(training models)", ("poses", "workers", "errors")),
+        "robustness": (bench_robustness, "success against the camera calibration error's scale",
+                       ("poses", "objects", "workers", "errors")),
         "latency": (bench_latency, "per-stage planning latency, cloud to ranked grasps", ("objects",)),
     }
     for name, (func, help_text, options) in targets.items():
         p = bench.add_parser(name, help=help_text)
         p.add_argument("--seed", type=int, default=0)
         if "poses" in options:
-            p.add_argument("--poses", type=int, default={"scene": 3, "recognition": 4}.get(name, 1),
+            p.add_argument("--poses", type=int, default={"scene": 3, "recognition": 4, "planners": 4,
+                                                         "world": 2, "robustness": 2}.get(name, 1),
                            help="random poses per object")
         if "objects" in options:
             p.add_argument("--objects", nargs="+", metavar="NAME", help="models (default: the test set)")
         if "workers" in options:
             _add_workers(p)
+        if "errors" in options:
+            _add_errors(p)
         if "planners" in options:
-            p.add_argument("--planners", nargs="+", choices=PLANNERS, default=["collaborative", "naive"])
+            p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PLANNERS))
             p.add_argument("--conditions", nargs="+", choices=("database", "novel", "oracle"),
                            default=["database", "novel"])
         _add_json(p)
@@ -712,6 +775,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--object", metavar="NAME", help="a single database object instead")
     p.add_argument("--planner", choices=PLANNERS, default="collaborative")
     p.add_argument("--seed", type=int, help="stereo noise and IK seed (default: the scenario's)")
+    _add_errors(p)
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     _add_meshcat(p, "show the run and save its recording (out/demo/run.html unless --html)")
     p.set_defaults(func=cmd_demo)

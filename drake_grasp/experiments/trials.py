@@ -67,7 +67,7 @@ def make_jobs(names: Sequence[str], scenes_per_object: int, seed: int = 0, salt:
 
 
 #: Modules whose source decides how a trial is perceived, planned and executed.
-_STATION_MODULES = ("station", "world", "scenario", "perception.camera", "perception.segmentation",
+_STATION_MODULES = ("station", "world", "scenario", "errors", "perception.camera", "perception.segmentation",
                     "perception.stereo_noise", "execution.executive", "execution.ik_filter", "execution.outcome",
                     "execution.world_model", "execution.control", "planning.systems")
 

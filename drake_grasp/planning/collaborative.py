@@ -29,7 +29,7 @@ import numpy as np
 from drake_grasp.planning import database as database_planner
 from drake_grasp.planning.cluster import ClusterPlan, ClusterPlannerParams, cluster_evaluator, plan_cluster_grasps
 from drake_grasp.curves import ScoreCalibration, load_cluster_calibration as load_calibration
-from drake_grasp.core import GraspSet, combine, naive_select, representation_weights
+from drake_grasp.core import GraspSet, combine, representation_weights
 from drake_grasp.perception.segmentation import Cluster, TablePlane
 
 #: The paper's naive planner keeps the top model's grasps above this success probability.
@@ -132,10 +132,10 @@ def combine_plans(cluster: Cluster, table: TablePlane, cluster_plan: ClusterPlan
 
 
 def plan_naive(detections, threshold: float = NAIVE_THRESHOLD) -> GraspSet:
-    """The naive planner: the top detection's precomputed grasps (world frame) with success probability
-    above ``threshold``, sorted, each with that probability as its confidence. Empty without a detection
-    (or when its model has no database entry)."""
+    """The naive planner: the top detection's precomputed grasps (world frame) whose success probability
+    from their own nominal quality (the Fig. 5 curve, no perturbations) exceeds ``threshold``, with that
+    probability as the confidence. Empty without a detection (or when its model has no database entry)."""
     reps = database_planner.representations(detections, top=1)
     if not reps:
         return GraspSet.empty()
-    return naive_select(reps[0].proposals, threshold)
+    return reps[0].naive_grasps(threshold)

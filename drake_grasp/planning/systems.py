@@ -22,7 +22,7 @@ from typing import Sequence
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem, ValueProducer
 
-from drake_grasp.core import GraspSet, merge_near_duplicates, naive_select
+from drake_grasp.core import GraspSet, merge_near_duplicates
 from drake_grasp.curves import ScoreCalibration, load_cluster_calibration
 from drake_grasp.perception.segmentation import SegmentationResult
 from drake_grasp.planning import database as database_planner
