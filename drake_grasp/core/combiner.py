@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ._validation import as_poses, as_vector, positive_scalar
 from .grasp_set import GraspSet
@@ -93,9 +94,9 @@ def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
     Notes
     -----
     The grasps are examined in that order, a chunk at a time: each chunk is tested against the
-    grasps kept so far and against itself (dense distance and orientation tests), and the walk
-    stops as soon as ``max_grasps`` are kept, so the cost grows with the grasps examined, not with
-    every close pair of the whole set.
+    grasps kept so far (dense tests) and its own close pairs come from a k-d tree over its
+    positions; the walk stops as soon as ``max_grasps`` are kept, so the cost grows with the
+    grasps examined, not with every close pair of the whole set.
     """
     n = len(grasps)
     order = np.argsort(-grasps.confidence, kind="stable")
@@ -115,17 +116,33 @@ def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
         YZc = np.concatenate([Rc[:, :, 1], Rc[:, :, 2]], axis=1)
         blocked = (_close(Pc, Xc, YZc, KP, KX, KYZ, r2, s_min).any(axis=1) if kept
                    else np.zeros(len(idx), bool))
-        inner = None
+        free = np.flatnonzero(~blocked)
+        if not len(free):
+            continue
+        # Close pairs among the chunk's unblocked grasps: positions by k-d tree (the same <= radius
+        # test as the dense one), then the orientation test on those pairs.
+        pairs = cKDTree(Pc[free]).query_pairs(float(merge_distance), output_type="ndarray")
+        nbr = [[] for _ in range(len(free))]
+        if len(pairs):
+            a, b = free[pairs[:, 0]], free[pairs[:, 1]]
+            d = Pc[a] - Pc[b]
+            ok = np.einsum("ij,ij->i", d, d) <= r2
+            xx = np.einsum("ij,ij->i", Xc[a], Xc[b])
+            ww = np.einsum("ij,ij->i", YZc[a], YZc[b])
+            ok &= np.clip((1.0 + xx + np.abs(ww)) * 0.25, 0.0, 1.0) >= s_min - 1e-12
+            for i, j in pairs[ok].tolist():
+                nbr[i].append(j)
+                nbr[j].append(i)
+        out = np.zeros(len(free), bool)
         new = []
-        for a in np.flatnonzero(~blocked):
-            if blocked[a]:
+        for i in range(len(free)):
+            if out[i]:
                 continue
-            new.append(a)
+            new.append(free[i])
             if len(kept) + len(new) == limit:
                 break
-            if inner is None:
-                inner = _close(Pc, Xc, YZc, Pc, Xc, YZc, r2, s_min)
-            blocked |= inner[a]
+            if nbr[i]:
+                out[nbr[i]] = True
         if new:
             kept.extend(idx[new].tolist())
             if len(kept) >= limit:
@@ -299,11 +316,14 @@ def _skipped(evaluators, w, pooled, budget: float) -> np.ndarray:
     return out
 
 
-def _bounds(evaluator, X: np.ndarray):
-    """Per-grasp upper bounds of ``evaluator`` on X (``upper_bound`` or ``max_confidence``), or None."""
+def _bounds(evaluator, X: np.ndarray, tight: bool = False):
+    """Per-grasp upper bounds of ``evaluator`` on X, or None if it offers none.
+
+    ``tight=False``: the cheap bound, ``upper_bound(X)`` or else ``max_confidence``; ``tight=True``:
+    ``upper_bound(X, tight=True)`` of an evaluator with ``tight_bound = True`` (a costlier one)."""
     f = getattr(evaluator, "upper_bound", None)
     if callable(f):
-        b = np.asarray(f(X), dtype=np.float64)
+        b = np.asarray(f(X, tight=True) if tight else f(X), dtype=np.float64)
         if b.shape != (len(X),) or np.any(np.isnan(b)):
             raise ValueError(f"upper_bound returned shape {b.shape} or NaN, expected ({len(X)},) values")
         return b
@@ -326,27 +346,24 @@ class _BoundViolated(Exception):
 
 def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge_distance, merge_angle,
                     max_grasps):
-    """(components (P, R), chosen) by exact pruning, or None; see below.
+    """(components (P, R), chosen pool indices, their consensus) by exact pruning, or None.
 
     Each active representation r bounds its confidence on every pooled grasp, 0 <= C_r(g) <=
-    B_r(g) (``max_confidence``, refined by ``upper_bound``), so each grasp's consensus is at most
-    up(g): the known terms w_r C_r plus w_r B_r for the others. Given a guess T, every
-    representation is evaluated, one at a time, on the grasps whose up(g) is still >= T (its
-    ``upper_bound`` first, then the evaluator); then every grasp with up(g) >= T is fully
-    evaluated (E) and every other one has consensus < T. The greedy merge over E (in pool order)
-    is certified to be the eager one's if it keeps ``max_grasps`` grasps and the last one has
-    consensus c >= T, or if T is the threshold itself: the eager merge processes grasps by
-    decreasing consensus, and every grasp it processes before stopping (consensus >= c >= T) is in
-    E, in the same order. Otherwise T is lowered and the newly live grasps are evaluated, until
-    certified (at the threshold at the latest). The first guess comes from the most promising
-    grasps (by up), evaluated in full first.
+    B_r(g) (its ``upper_bound`` or ``max_confidence``, refined where it can still matter by
+    ``upper_bound(X, tight=True)`` if it sets ``tight_bound``), so each grasp's consensus is at
+    most up(g): the known terms w_r C_r plus w_r B_r for the others. Given a guess T, the tight
+    bounds and then every representation are computed, one representation at a time, on the grasps
+    whose up(g) is still >= T; then every grasp with up(g) >= T is fully evaluated (E) and every
+    other one has consensus < T. The greedy merge over E (in pool order) is certified to be the
+    eager one's if it keeps ``max_grasps`` grasps and the last one has consensus c >= T, or if T is
+    the threshold itself: the eager merge processes grasps by decreasing consensus, and every grasp
+    it processes before stopping (consensus >= c >= T) is in E, in the same order. Otherwise T is
+    lowered and the newly live grasps are evaluated, until certified (at the threshold at the
+    latest). Guesses come from the most promising grasps (by up), evaluated in full, and from the
+    greedy merge by the lower bounds (the known terms); a guess is only ever a guess, the check
+    is what makes the result exact.
 
-    ``upper_bound`` is called on every pooled grasp at the start, except for evaluators that set
-    ``lazy_bound = True`` (a bound worth computing only where it can still matter): theirs is
-    called on the grasps live at their turn.
-
-    Returns (components with NaN where not needed, pool indices of the grasps the greedy merge
-    keeps), or None (the caller evaluates eagerly) when an evaluator exceeds its bound or returns a
+    Returns None (the caller evaluates eagerly) when an evaluator exceeds its bound or returns a
     negative value, which the argument excludes.
     """
     X = pool.X
@@ -356,19 +373,16 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
     if not len(reps):
         return comps, np.zeros(0, dtype=np.intp), np.zeros(0)
     bound = np.zeros((P, R))
-    refined = np.ones((P, R), bool)  # upper_bound applied (or none to apply)
+    tightened = np.ones((P, R), bool)  # tight bound applied, or none to apply
     unbounded = []
     for r in reps:
         ev = evaluators[r]
-        m = _max_confidence(ev)
-        lazy_bound = bool(getattr(ev, "lazy_bound", False)) and m is not None
-        b = None if lazy_bound else _bounds(ev, X)
-        if b is None and m is not None:
-            b = np.full(P, m)
-            refined[:, r] = not callable(getattr(ev, "upper_bound", None))
+        b = _bounds(ev, X)
         if b is None:
             unbounded.append(r)
             b = np.full(P, np.inf)
+        elif getattr(ev, "tight_bound", False):
+            tightened[:, r] = False
         bound[:, r] = b
     known = np.zeros((P, R), bool)
     known[:, ~active] = True
@@ -387,12 +401,11 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
         comps[idx, r] = c
         known[idx, r] = True
 
-    def refine(r, idx):
-        idx = idx[~refined[idx, r]]
+    def tighten(r, idx):
+        idx = idx[~tightened[idx, r] & ~known[idx, r]]
         if len(idx):
-            b = _bounds(evaluators[r], X[idx])
-            bound[idx, r] = np.minimum(bound[idx, r], b)
-            refined[idx, r] = True
+            bound[idx, r] = np.minimum(bound[idx, r], _bounds(evaluators[r], X[idx], tight=True))
+            tightened[idx, r] = True
 
     def greedy(cands):
         """Pool indices the greedy merge keeps among the fully known ``cands`` (pool order)."""
@@ -401,45 +414,59 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
         kept = merge_near_duplicates(pool[cands].with_confidence(total), merge_distance, merge_angle, max_grasps)
         return cands[kept], total[kept]
 
-    def guess():
+    def guess(T):
         """Evaluate the most promising spread-out grasps (by the bounds) in full; the last of the
-        ``max_grasps`` the greedy merge keeps among them, less a margin, or None."""
+        ``max_grasps`` the greedy merge keeps among the fully known grasps, less a margin, if above T."""
         u = up()
-        cand = np.flatnonzero(u >= floor)
+        cand = np.flatnonzero(u >= T)
         if len(cand) <= max_grasps or max_grasps <= 0:
-            return None
+            return T
         # Spread out: the greedy merge by the bounds (near-duplicates of better ones would be
         # suppressed anyway).
         seeds = cand[merge_near_duplicates(pool[cand].with_confidence(u[cand]), merge_distance, merge_angle,
                                            _SEEDS * max_grasps)]
         for r in order:
+            tighten(r, seeds)
             run(r, seeds[~known[seeds, r]])
         kept, total = greedy(np.flatnonzero(known.all(axis=1)))
-        return max(floor, float(total[-1]) - _GUESS_MARGIN) if len(kept) >= max_grasps else None
+        return max(T, float(total[-1]) - _GUESS_MARGIN) if len(kept) >= max_grasps else T
+
+    def lower_guess(T):
+        """The last of the ``max_grasps`` the greedy merge keeps by the lower bounds (the known terms)
+        among the live grasps, if above T."""
+        live = np.flatnonzero(up() >= T)
+        lo = np.nan_to_num(comps[live]) @ wa
+        live, lo = live[lo >= T], lo[lo >= T]
+        if len(live) < max_grasps or max_grasps <= 0:
+            return T
+        kept = merge_near_duplicates(pool[live].with_confidence(lo), merge_distance, merge_angle, max_grasps)
+        return max(T, float(lo[kept[-1]]) - 1e-9) if len(kept) >= max_grasps else T
 
     order = sorted((r for r in reps if r not in unbounded), key=lambda r: -w[r] * float(np.max(bound[:, r])))
     try:
         for r in unbounded:  # no bound: evaluated everywhere, first
             run(r, np.arange(P))
-        T = guess()
-        if T is None and order:
-            # Uninformative bounds: the representation that can lower them most (the largest
-            # weight times bound), on every grasp that can reach the threshold, then guess again.
-            live = np.flatnonzero(up() >= floor)
-            refine(order[0], live)
-            run(order[0], live[(up()[live] >= floor) & ~known[live, order[0]]])
-            T = guess()
-        T = floor if T is None else T
+        T = floor
+        guessing = True  # after a failed check, T only goes down
         while True:
+            for i, r in enumerate(order):  # tight bounds where they can still matter
+                tighten(r, np.flatnonzero(up() >= T))
+                if guessing and i == 0:
+                    T = guess(T)
+            if guessing:
+                T = guess(T)
             for r in order:
                 live = np.flatnonzero((up() >= T) & ~known[:, r])
-                refine(r, live)
+                tighten(r, live)
                 run(r, live[up()[live] >= T])
+                if guessing:
+                    T = lower_guess(T)
             live = np.flatnonzero(up() >= T)  # all fully known now
             chosen, total = greedy(live)
             if T <= floor or (len(chosen) >= max_grasps and total[-1] >= T):
                 break
             T = max(floor, min(T, float(total[-1]) if len(chosen) >= max_grasps else T) - _GUESS_STEP)
+            guessing = False
     except _BoundViolated:
         return None
     comps[up() < T] = np.nan  # cannot be returned; some of their columns are unknown anyway

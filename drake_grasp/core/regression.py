@@ -274,16 +274,76 @@ class GraspRegressor:
             out[todo[same]] = j[same]
         return out
 
-    def upper_bound(self, X_query) -> np.ndarray:
-        """(N,) upper bounds of the regression at the queries, cheap: the cached value where a query
-        is a known grasp (:meth:`known_values`), :attr:`max_confidence` elsewhere."""
+    def upper_bound(self, X_query, tight: bool = False) -> np.ndarray:
+        """(N,) upper bounds of the regression at the queries: the cached value where a query is a
+        known grasp (:meth:`known_values`); elsewhere, for a symmetric model with ``tight``, the
+        second term of Eq. 3 over every known grasp, max_h c_h sup_delta N(g, R(delta) h) (closed
+        form, no integral: :meth:`_sup_bound`), else :attr:`max_confidence`."""
         Xq = as_poses(X_query, "X_query")
-        out = np.full(len(Xq), self.max_confidence)
-        if self.reuse_known and self.max_neighbors is None and len(Xq) and len(self):
+        n = len(Xq)
+        out = np.full(n, self.max_confidence)
+        if n == 0 or len(self) == 0:
+            return out
+        rest = np.arange(n)
+        if self.reuse_known and self.max_neighbors is None:
             j = self.match_known(Xq)
             hit = j >= 0
             if hit.any():
                 out[hit] = self.known_values()[j[hit]]
+                rest = np.flatnonzero(~hit)
+        if tight and self.symmetric and len(rest):
+            out[rest] = np.minimum(out[rest], self._sup_bound(Xq[rest]))
+        return out
+
+    def _sup_bound(self, Xq) -> np.ndarray:
+        """An upper bound of Eq. 3 from its second term alone: c_h* sup_delta N(g, R(delta) h*).
+
+        C = min(L, c_h* N(g, h*)) <= c_h* N(g, h*), with h* the most similar known grasp (the
+        truncated path keeps every pair whose supremum reaches exp(-cutoff^2 / 2), so when the best
+        supremum over *all* known grasps does, it is h*'s). The supremum over rotations is closed
+        form (module :mod:`.symmetry`): log sup N = max over s = +-1 of (k0 + s g A2) +
+        |(a + s g B2, b + s g C2)|, each coefficient bilinear in per-grasp features, so a block of
+        queries against the whole known set is six matrix products and a few passes, with no
+        quadrature. Rounding is covered by margins: the confidence taken is the largest among the
+        known grasps within 1e-9 (in log N) of the best, the supremum is raised by 1e-9 in log,
+        and below the cutoff the largest confidence of all is used.
+        """
+        self.build_index()
+        if not hasattr(self, "_sup_factors"):
+            g = 0.25 * self.kappa
+            Kk0, Ka, Kb, KA2, KB2, KC2 = self._sym_bilinear
+            self._sup_factors = (g, np.ascontiguousarray(np.hstack([Kk0, KA2]).T),
+                                 np.ascontiguousarray(np.hstack([Ka, KB2]).T),
+                                 np.ascontiguousarray(np.hstack([Kb, KC2]).T))
+        g, KK, KP, KQ = self._sup_factors
+        c = self._sym_c_s
+        c_all = float(max(0.0, c.max()))
+        rho_q, z_q, Rc_q = _sym.reduce_poses(Xq, self._R_MA)
+        Fq = _sym.features(rho_q, z_q, Rc_q, self.sigma_p)
+        Fq[1] -= self._sym_z0
+        Qk0, Qa, Qb, QA2, QB2, QC2 = _sym.bilinear_features(Fq, self.kappa, "query")
+        n, M = len(Xq), len(self)
+        out = np.empty(n)
+        rows = max(1, _SYM_MATMUL_PAIRS // (2 * M))
+        margin = 1e-9
+        for s in range(0, n, rows):
+            sl = slice(s, s + rows)
+            lsup = None
+            for sign in (1.0, -1.0):
+                K = np.hstack([Qk0[sl], sign * g * QA2[sl]]) @ KK
+                P = np.hstack([Qa[sl], sign * g * QB2[sl]]) @ KP
+                Q = np.hstack([Qb[sl], sign * g * QC2[sl]]) @ KQ
+                P *= P
+                Q *= Q
+                P += Q
+                np.sqrt(P, out=P)
+                K += P
+                lsup = K if lsup is None else np.maximum(lsup, K, out=lsup)
+            top = lsup.max(axis=1)
+            near = lsup >= (top - margin)[:, None]
+            c_star = np.max(np.where(near, c, 0.0), axis=1)
+            c_star = np.where(top >= -0.5 * self.cutoff_sigmas ** 2 + margin, c_star, c_all)
+            out[sl] = c_star * np.exp(top + margin)
         return out
 
     # -- index -------------------------------------------------------------------------------

@@ -1221,8 +1221,9 @@ class _ClusterEvaluator:
     verdict on the grasps :meth:`upper_bound` has seen (any verdict of the conservative prefilter is
     safe to reuse: a grasp it rejects, the exact score rejects too)."""
 
-    #: The combiner computes this bound only on the grasps that can still matter at its turn.
-    lazy_bound = True
+    #: ``upper_bound(X, tight=True)`` runs the prefilter: the combiner calls it only on the grasps that
+    #: can still matter (drake_grasp.core.combine).
+    tight_bound = True
 
     def __init__(self, cluster, table, advance, params, calibration):
         self.cluster, self.table, self.advance = cluster, table, bool(advance)
@@ -1258,13 +1259,15 @@ class _ClusterEvaluator:
                 self._rejected[keys[i]] = bool(v)
         return rejected
 
-    def upper_bound(self, X_WG: np.ndarray) -> np.ndarray:
-        """(N,) bounds: 0 where the prefilter rejects (or every grasp is rejected), else max_confidence."""
+    def upper_bound(self, X_WG: np.ndarray, tight: bool = False) -> np.ndarray:
+        """(N,) bounds: 0 where every grasp is rejected (no usable cluster), else ``max_confidence``;
+        with ``tight`` also 0 where the prefilter rejects."""
         X = _grasp_poses(X_WG)
         if self._trivial(X):
             return np.zeros(len(X))  # score_on_cluster rejects every grasp (or there is none)
         out = np.full(len(X), self.max_confidence)
-        out[self._prefilter(X)] = 0.0
+        if tight:
+            out[self._prefilter(X)] = 0.0
         return out
 
 

@@ -164,14 +164,21 @@ class ModelEvaluator:
             return float(max(load_grasp_calibration().a, 0.0))
         return model_regressor(self.model).max_confidence
 
-    def upper_bound(self, X_WG) -> np.ndarray:
-        """(N,) cheap upper bounds of this evaluator at world-frame grasps: with regression the
-        regressor's :meth:`~drake_grasp.core.GraspRegressor.upper_bound` (exact at the model's own
-        grasps, cached), with the explicit metric its ceiling."""
+    @property
+    def tight_bound(self) -> bool:
+        """Whether ``upper_bound(X, tight=True)`` is tighter (and costlier): regression on a rotationally
+        symmetric model (the second term of Eq. 3 in closed form)."""
+        return not self.explicit and model_regressor(self.model).symmetric
+
+    def upper_bound(self, X_WG, tight: bool = False) -> np.ndarray:
+        """(N,) upper bounds of this evaluator at world-frame grasps, for the combiner: with regression
+        the regressor's :meth:`~drake_grasp.core.GraspRegressor.upper_bound` (exact at the model's own
+        grasps, cached; with ``tight`` on a symmetric model also the closed-form second term of Eq. 3),
+        with the explicit metric its ceiling."""
         X = _poses(X_WG)
         if self.explicit or len(X) == 0:
             return np.full(len(X), self.max_confidence)
-        return model_regressor(self.model).upper_bound(_inverse(self.X_WO) @ X)
+        return model_regressor(self.model).upper_bound(_inverse(self.X_WO) @ X, tight=tight)
 
     def __repr__(self) -> str:
         return f"ModelEvaluator({self.model!r}, {'explicit' if self.explicit else 'regression'})"
