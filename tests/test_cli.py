@@ -326,3 +326,11 @@ def test_demo_writes_its_outputs(tmp_path, capsys):
     assert len(html) > 100_000
     for path in ("looks/0/clusters/0", "looks/0/grasps/000", "looks/0/chosen", "r_gripper_palm_link"):
         assert path in html, path
+
+
+@pytest.mark.slow  # one station run
+def test_bench_database_physics_runs_through_the_station(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("DRAKE_GRASP_CACHE", str(tmp_path / "cache"))
+    assert main(["bench", "database-physics", "--objects", "can_soup"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary == {"objects": 1, "lifted": 1, "failures": []}

@@ -462,7 +462,8 @@ def bench_core(args) -> int:
 def bench_scene(args) -> int:
     from drake_grasp.experiments.scene_bench import print_summary, run_scene_benchmark
 
-    result = run_scene_benchmark(_test_set(args), poses_per_object=args.poses, seed=args.seed)
+    result = run_scene_benchmark(_test_set(args), poses_per_object=args.poses, seed=args.seed, workers=args.workers,
+                                 scheduler=args.scheduler)
     print_summary(result["summary"])
     if args.json:
         _emit(result, args.json)
@@ -472,7 +473,7 @@ def bench_scene(args) -> int:
 def bench_execute(args) -> int:
     from drake_grasp.experiments.execution_bench import print_summary, run_execution_benchmark
 
-    result = run_execution_benchmark(_test_set(args), seed=args.seed)
+    result = run_execution_benchmark(_test_set(args), seed=args.seed, workers=args.workers, scheduler=args.scheduler)
     print_summary(result["summary"])
     if args.json:
         _emit(result, args.json)
@@ -556,7 +557,8 @@ def bench_database(args) -> int:
 def bench_database_physics(args) -> int:
     from drake_grasp.experiments.database_bench import physics_check
 
-    return _bench_done(physics_check(args.objects, seed=args.seed), args)
+    return _bench_done(physics_check(args.objects, seed=args.seed, workers=args.workers, scheduler=args.scheduler),
+                       args)
 
 
 def bench_latency(args) -> int:
@@ -731,8 +733,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="target", required=True, metavar="TARGET")
     targets = {
         "core": (bench_core, "regression speed (1,000 queries vs 1k/10k/100k grasps)", ()),
-        "scene": (bench_scene, "render and segment every test object at random poses", ("poses", "objects")),
-        "execute": (bench_execute, "a simple grasp of every test object, executed by the PR2", ("objects",)),
+        "scene": (bench_scene, "render and segment every test object at random poses", ("poses", "objects", "workers")),
+        "execute": (bench_execute, "a simple grasp of every test object, executed by the PR2",
+                    ("objects", "workers")),
         "recognition": (bench_recognition, "top-1/top-5 accuracy, novel-condition siblings, speed",
                         ("poses", "objects", "workers")),
         "cluster": (bench_cluster, "cluster planner: planning and explicit evaluation times", ("objects",)),
@@ -740,7 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "and grasped through the station", ("objects", "workers", "errors")),
         "database": (bench_database, "database planner: regression versus explicit evaluation", ("objects",)),
         "database-physics": (bench_database_physics, "the true model's database grasps, executed by the PR2",
-                             ("objects",)),
+                             ("objects", "workers")),
         "planners": (bench_planners, "planners compared through the station, database and novel conditions "
                      "(Table I, Wilson intervals, exact McNemar tests)", ("poses", "objects", "workers", "planners",
                                                                           "errors")),

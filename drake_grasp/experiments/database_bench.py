@@ -17,10 +17,6 @@ from drake_grasp.core import GraspRegressor
 from drake_grasp.planning.database import _model, evaluate_explicit, model_regressor
 from drake_grasp.planning.grasp_database import load_model_grasps
 
-#: One fixed pose per object for the physics check (as ``drake-grasp bench execute``).
-CHECK_POSE = (0.64, -0.05, 0.4)
-
-
 def compare_regression_explicit(names: Sequence[str], *, holdout: float = 0.2, jitter: int = 100,
                                 seed: int = 0) -> dict:
     """Regression versus explicit evaluation on each model's stored grasps.
@@ -92,40 +88,23 @@ def compare_regression_explicit(names: Sequence[str], *, holdout: float = 0.2, j
             "explicit_ms_per_grasp": round(1e3 * t_exp / max(n_exp, 1), 4)}
 
 
-def physics_check(names: Sequence[str] | None = None, pose=CHECK_POSE, seed: int = 0, progress: bool = True) -> dict:
+def physics_check(names: Sequence[str] | None = None, seed: int = 0, *, poses_per_object: int = 1, workers: int = 1,
+                  scheduler: str | None = None, progress: bool = True) -> dict:
     """For each test object, the database planner on the true model at its true pose (the oracle condition),
-    executed by the PR2 through the station.
+    executed by the PR2 through the station: :func:`drake_grasp.experiments.reality.table_one` with that one
+    cell, in the exact world.
 
     Returns
     -------
     dict
-        ``summary`` {objects, lifted, failures [{object, reason}]} and ``rows`` (one per object: success,
-        reason, the executed grasp's rank and confidence, IK failures, wall time).
+        ``summary`` {objects, lifted, failures [{object, reason}]} and the table's ``rows``.
     """
-    from tqdm import tqdm
+    from drake_grasp.errors import preset
+    from drake_grasp.experiments.reality import table_one
 
-    from drake_grasp.objects.models import test_set
-    from drake_grasp.scenario import ObjectPlacement, load_scenario
-    from drake_grasp.station import run_scenario
-
-    names = list(names) if names is not None else test_set()
-    rows = []
-    for name in tqdm(names, desc="database physics check", disable=not progress):
-        scenario = load_scenario()
-        x, y, yaw = pose
-        scenario.objects = [ObjectPlacement(model=name, x=x, y=y, yaw=yaw)]
-        scenario.seed = seed
-        t = time.perf_counter()
-        report = run_scenario(scenario, planner="database", condition="oracle")
-        attempt = report.attempts[0] if report.attempts else None
-        rows.append({
-            "object": name, "success": report.success, "reason": report.reason,
-            "executed_rank": attempt.grasp["rank"] if attempt else -1,
-            "executed_confidence": attempt.grasp["confidence"] if attempt else None,
-            "ik_failures": len(attempt.ik_failures) if attempt else None,
-            "lift_height": attempt.lift_height if attempt else None,
-            "wall_s": round(time.perf_counter() - t, 2),
-        })
-    summary = {"objects": len(rows), "lifted": sum(r["success"] for r in rows),
-               "failures": [{k: r[k] for k in ("object", "reason")} for r in rows if not r["success"]]}
-    return {"summary": summary, "rows": rows}
+    result = table_one(preset("exact"), names=names, poses_per_object=poses_per_object, planners=("database",),
+                       conditions=("oracle",), seed=seed, workers=workers, scheduler=scheduler, progress=progress)
+    cell = result["cells"]["oracle/database"]
+    summary = {"objects": cell["trials"], "lifted": cell["successes"],
+               "failures": [{"object": f["object"], "reason": f["reason"]} for f in cell["failures"]]}
+    return {"summary": summary, "rows": result["rows"]}

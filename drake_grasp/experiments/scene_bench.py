@@ -6,42 +6,46 @@ Run with ``drake-grasp bench scene [--poses 3] [--seed 0] [--json FILE]``.
 """
 
 import numpy as np
-from tqdm import tqdm
 
 from drake_grasp.experiments.trials import random_poses
 from drake_grasp.scenario import ObjectPlacement, load_scenario
 
 
-def run_scene_benchmark(names: list[str], poses_per_object: int = 3, seed: int = 0,
-                        progress: bool = True) -> dict:
+def scene_trial(job, *, seed: int = 0) -> dict:
+    """Settle, render and segment one (name, x, y, yaw) scene through the station; a JSON row."""
+    from drake_grasp.station import look
+
+    name, x, y, yaw = job
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model=name, x=float(x), y=float(y), yaw=float(yaw))]
+    scenario.seed = seed
+    obs, _, _ = look(scenario)
+    seg = obs.segmentation
+    p_WO = obs.true_poses[0].translation()
+    offsets = [float(np.hypot(*(c.centroid[:2] - p_WO[:2]))) for c in seg.clusters]
+    return {
+        "key": f"{name}/{x:.6f}/{y:.6f}/{yaw:.6f}", "object": name, "x": float(x), "y": float(y), "yaw": float(yaw),
+        "n_cloud_points": int(len(obs.points)), "n_clusters": len(seg.clusters),
+        "cluster_sizes": [c.n_points for c in seg.clusters], "centroid_offsets": [round(o, 4) for o in offsets],
+        "reason": seg.reason, "render_s": obs.render_s, "segment_s": obs.segment_s,
+    }
+
+
+def run_scene_benchmark(names: list[str], poses_per_object: int = 3, seed: int = 0, *, workers: int = 1,
+                        scheduler: str | None = None, progress: bool = True) -> dict:
     """Render and segment each named model at ``poses_per_object`` random poses.
 
     Returns
     -------
     dict with per-scene ``rows`` and a ``summary`` (medians, counts).
     """
-    from drake_grasp.station import look
+    from drake_grasp.jobs import run_jobs
 
     rng = np.random.default_rng(seed)
-    rows = []
-    jobs = [(name, pose) for name in names for pose in random_poses(poses_per_object, rng)]
-    for name, (x, y, yaw) in tqdm(jobs, desc="scenes", disable=not progress):
-        scenario = load_scenario()
-        scenario.objects = [ObjectPlacement(model=name, x=float(x), y=float(y), yaw=float(yaw))]
-        scenario.seed = seed
-        obs, _, _ = look(scenario)
-        seg = obs.segmentation
-        p_WO = obs.true_poses[0].translation()
-        offsets = [float(np.hypot(*(c.centroid[:2] - p_WO[:2]))) for c in seg.clusters]
-        rows.append({
-            "object": name, "x": float(x), "y": float(y), "yaw": float(yaw),
-            "n_cloud_points": int(len(obs.points)),
-            "n_clusters": len(seg.clusters),
-            "cluster_sizes": [c.n_points for c in seg.clusters],
-            "centroid_offsets": [round(o, 4) for o in offsets],
-            "reason": seg.reason,
-            "render_s": obs.render_s, "segment_s": obs.segment_s,
-        })
+    jobs = [(name, *map(float, pose)) for name in names for pose in random_poses(poses_per_object, rng)]
+    # Timings are measured per run, so this sweep keeps no results file: every run renders afresh.
+    rows = run_jobs(scene_trial, jobs, None, key=lambda j: f"{j[0]}/{j[1]:.6f}/{j[2]:.6f}/{j[3]:.6f}",
+                    kwargs={"seed": seed}, workers=workers, scheduler=scheduler, progress=progress, desc="scenes")
     one = [r for r in rows if r["n_clusters"] == 1 and r["cluster_sizes"][0] >= 300]
     near = [r for r in one if r["centroid_offsets"][0] < 0.03]
     sizes = [s for r in rows for s in r["cluster_sizes"]]
