@@ -66,9 +66,15 @@ ensure_venv() {
     rm -rf "$VENV"
     "$py" -m venv "$VENV"
   fi
-  log "installing drake_grasp and its dependencies into $VENV (first time: about a minute)"
-  "$VENV/bin/python" -m pip install -q --upgrade pip
-  "$VENV/bin/python" -m pip install -q -e ".[test]"
+  log "installing drake_grasp and its dependencies into $VENV (first time: about a minute; log: $VENV/install.log)"
+  # setuptools warns about every model folder it sees as a namespace package; keep that in the log and show
+  # the log only if the installation fails.
+  if ! { "$VENV/bin/python" -m pip install -q --upgrade pip && "$VENV/bin/python" -m pip install -q -e ".[test]"; } \
+      > "$VENV/install.log" 2>&1; then
+    cat "$VENV/install.log" >&2
+    log "installation failed (the log above is in $VENV/install.log)"
+    exit 1
+  fi
   echo "$want" > "$stamp"
 }
 
