@@ -8,7 +8,7 @@ import pytest
 from drake_grasp.planning import database as database_planner
 from drake_grasp.planning.cluster import cluster_evaluator
 from drake_grasp.curves import CLUSTER_FALLBACK as FALLBACK_CALIBRATION
-from drake_grasp.planning.collaborative import plan_collaborative, plan_naive
+from drake_grasp.planning.collaborative import plan_collaborative
 from drake_grasp.core import GraspSet
 from drake_grasp.recognition.oracle import oracle_detection
 from drake_grasp.scenario import ObjectPlacement, load_scenario
@@ -111,7 +111,7 @@ def test_planner_systems_read_each_others_ports(mug):
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import ConstantValueSource
 
-    from drake_grasp.perception.segmentation import PointCloudSegmenter, SegmentationResult
+    from drake_grasp.perception.segmentation import PointCloudSegmenter
     from drake_grasp.planning.systems import ClusterGraspPlanner, CollaborativeGraspPlanner, DatabaseGraspPlanner
     from drake_grasp.recognition.recognizer import RecognitionResult, SceneDetections
 

@@ -104,6 +104,7 @@ def process_scene(job: SceneJob, *, executions_per_scene: int = 3, max_tries_per
     ``ik_infeasible`` (``rank``, ``raw_score``, ``kind``, ``reason``).
     """
     from drake_grasp.core import GraspSet
+    from drake_grasp.perception.segmentation import nearest_cluster
     from drake_grasp.reports import pose_summary
     from drake_grasp.station import build_station, execute_grasps, observe
 
@@ -112,7 +113,7 @@ def process_scene(job: SceneJob, *, executions_per_scene: int = 3, max_tries_per
     station = build_station(scenario, planner="cluster")
     _, context = observe(station)
     scene_plan = station.plan(context)
-    target = _nearest_object(station.segmentation(context), (job.x, job.y))
+    target = nearest_cluster(station.segmentation(context), (job.x, job.y))
     plan = scene_plan.per_object[target] if target is not None else None
     grasps = plan.grasps if plan is not None else GraspSet.empty()
     row = {
@@ -145,14 +146,6 @@ def process_scene(job: SceneJob, *, executions_per_scene: int = 3, max_tries_per
         })
     row["wall_s"] = round(time.perf_counter() - start, 2)
     return row
-
-
-def _nearest_object(segmentation, xy) -> int | None:
-    """Index of the cluster whose box centre is nearest ``xy`` in the table plane, or None."""
-    if not segmentation.clusters:
-        return None
-    d = [float(np.hypot(*(np.asarray(c.X_WB)[:2, 3] - np.asarray(xy, float)))) for c in segmentation.clusters]
-    return int(np.argmin(d))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -528,7 +521,7 @@ def render_clusters(names: Sequence[str], seed: int = 0, work_dir: Path | None =
     -------
     dict name -> (Cluster, TablePlane), for the models that gave a cluster.
     """
-    from drake_grasp.perception.segmentation import Cluster, TablePlane
+    from drake_grasp.perception.segmentation import Cluster, TablePlane, nearest_cluster
     from drake_grasp.station import look
 
     work = Path(work_dir) if work_dir is not None else paths.cache_dir() / "cluster_evaluation" / "clusters"
@@ -541,7 +534,7 @@ def render_clusters(names: Sequence[str], seed: int = 0, work_dir: Path | None =
             seg = obs.segmentation
             if not seg.clusters:
                 continue
-            c = seg.clusters[_nearest_object(seg, (job.x, job.y))]
+            c = seg.clusters[nearest_cluster(seg, (job.x, job.y))]
             np.savez(path, points=c.points, centroid=c.centroid, X_WB=c.X_WB, extents=c.extents,
                      normal=seg.table.normal, offset=seg.table.offset)
         with np.load(path) as d:

@@ -12,17 +12,10 @@ import numpy as np
 
 from drake_grasp.curves import load_recognition_calibration
 from drake_grasp.perception.clouds import read_cloud
-from drake_grasp.perception.segmentation import SegmentationResult
+from drake_grasp.perception.segmentation import nearest_cluster
 from drake_grasp.recognition.recognizer import (InvalidPointsError, NoClusterError, RecognitionDatabase,
                                                 RecognitionError, RecognizerParams, default_database,
                                                 draw_detections, recognize_cluster)
-
-
-def _nearest_cluster(segmentation: SegmentationResult, p_WO: np.ndarray | None) -> int:
-    if p_WO is None or len(segmentation.clusters) == 1:
-        return 0
-    offsets = [np.hypot(*(c.X_WB[:2, 3] - p_WO[:2])) for c in segmentation.clusters]
-    return int(np.argmin(offsets))
 
 
 def recognize_report(
@@ -118,7 +111,7 @@ def recognize_report(
         elif true_model not in excluded:
             excluded.append(true_model)
     p_WO = None if true_pose is None else np.array([true_pose["x"], true_pose["y"]])
-    index = _nearest_cluster(segmentation, p_WO)
+    index = 0 if p_WO is None else nearest_cluster(segmentation, p_WO)
     cluster = segmentation.clusters[index]
     calibration = load_recognition_calibration()
     start = time.perf_counter()

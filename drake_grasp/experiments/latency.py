@@ -144,25 +144,18 @@ class _Timed:
         return timed
 
 
-def nearest_cluster(segmentation, xy) -> int | None:
-    """Index of the cluster whose box centre is nearest to ``xy`` in the table plane, or None."""
-    if not segmentation.clusters:
-        return None
-    d = [float(np.hypot(*(np.asarray(c.X_WB)[:2, 3] - np.asarray(xy, float)[:2]))) for c in segmentation.clusters]
-    return int(np.argmin(d))
-
-
 def perceive(name: str, pose=DEFAULT_POSE, seed: int = 0):
     """Render and segment one test object's scene. Returns (points, cluster, table, render_s, segment_s)
     with the object's cluster (the one nearest its placement), or a cluster of None."""
-    from drake_grasp.perception.scene import build_scene, observe
+    from drake_grasp.perception.segmentation import nearest_cluster
     from drake_grasp.scenario import ObjectPlacement, load_scenario
+    from drake_grasp.station import look
 
     scenario = load_scenario()
     x, y, yaw = pose
     scenario.objects = [ObjectPlacement(model=name, x=float(x), y=float(y), yaw=float(yaw))]
     scenario.seed = int(seed)
-    obs, _ = observe(build_scene(scenario))
+    obs, _, _ = look(scenario)
     seg = obs.segmentation
     target = nearest_cluster(seg, (x, y))
     cluster = seg.clusters[target] if target is not None else None
@@ -300,7 +293,7 @@ def run_latency_benchmark(names=None, *, conditions=CONDITIONS, pose=DEFAULT_POS
 
     from drake_grasp.curves import load_cluster_calibration
     from drake_grasp.objects.models import test_set
-    from drake_grasp.perception.segmentation import segment_cloud
+    from drake_grasp.perception.segmentation import nearest_cluster, segment_cloud
     from drake_grasp.planning.collaborative import plan_collaborative
     from drake_grasp.recognition.recognizer import recognize_cluster
 

@@ -99,6 +99,14 @@ class SegmentationResult:
         return len(self.clusters) > 0
 
 
+def nearest_cluster(segmentation: SegmentationResult, xy) -> int | None:
+    """Index of the cluster whose box centre is nearest ``xy`` (2,) in the table plane, or None without clusters."""
+    if not segmentation.clusters:
+        return None
+    d = [float(np.hypot(*(np.asarray(c.X_WB)[:2, 3] - np.asarray(xy, float)[:2]))) for c in segmentation.clusters]
+    return int(np.argmin(d))
+
+
 def principal_box(points: np.ndarray, normal: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray]:
     """Principal bounding box of points standing on a plane.
 

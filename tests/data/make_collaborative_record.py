@@ -32,15 +32,15 @@ OUT = Path(__file__).with_name("collaborative_record.npz")
 
 def perceive(name: str):
     """(cluster, table, render_s, segment_s) of the test object ``name`` at the default pose."""
-    from drake_grasp.experiments.latency import nearest_cluster
-    from drake_grasp.perception.scene import build_scene, observe
+    from drake_grasp.perception.segmentation import nearest_cluster
     from drake_grasp.scenario import ObjectPlacement, load_scenario
+    from drake_grasp.station import look
 
     scenario = load_scenario()
     x, y, yaw = POSE
     scenario.objects = [ObjectPlacement(model=name, x=x, y=y, yaw=yaw)]
     scenario.seed = SEED
-    obs, _ = observe(build_scene(scenario))
+    obs, _, _ = look(scenario)
     seg = obs.segmentation
     target = nearest_cluster(seg, (x, y))
     if target is None:
