@@ -336,8 +336,11 @@ def _bounds(evaluator, X: np.ndarray, tight: bool = False):
 _GUESS_MARGIN = 0.02
 #: Each failed check lowers the guess by at least this much.
 _GUESS_STEP = 0.05
-#: Grasps evaluated in full for the first guess, per returned grasp.
+#: Grasps evaluated in full for a guess, per returned grasp.
 _SEEDS = 2
+#: No guess while at most this many grasps per returned grasp can still matter (evaluating them
+#: costs less than guessing).
+_GUESS_MIN_LIVE = 4
 
 
 class _BoundViolated(Exception):
@@ -419,8 +422,8 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
         ``max_grasps`` the greedy merge keeps among the fully known grasps, less a margin, if above T."""
         u = up()
         cand = np.flatnonzero(u >= T)
-        if len(cand) <= max_grasps or max_grasps <= 0:
-            return T
+        if len(cand) <= _GUESS_MIN_LIVE * max_grasps or max_grasps <= 0:
+            return T  # few enough to evaluate as they are
         # Spread out: the greedy merge by the bounds (near-duplicates of better ones would be
         # suppressed anyway).
         seeds = cand[merge_near_duplicates(pool[cand].with_confidence(u[cand]), merge_distance, merge_angle,
@@ -435,9 +438,11 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
         """The last of the ``max_grasps`` the greedy merge keeps by the lower bounds (the known terms)
         among the live grasps, if above T."""
         live = np.flatnonzero(up() >= T)
+        if len(live) <= _GUESS_MIN_LIVE * max_grasps or max_grasps <= 0:
+            return T  # few enough to evaluate as they are
         lo = np.nan_to_num(comps[live]) @ wa
         live, lo = live[lo >= T], lo[lo >= T]
-        if len(live) < max_grasps or max_grasps <= 0:
+        if len(live) < max_grasps:
             return T
         kept = merge_near_duplicates(pool[live].with_confidence(lo), merge_distance, merge_angle, max_grasps)
         return max(T, float(lo[kept[-1]]) - 1e-9) if len(kept) >= max_grasps else T

@@ -910,6 +910,8 @@ def _fixed_thresholds(step: float) -> tuple[float, float, float, float]:
 
 #: Grasp-point elements per block of the fixed-pose score (small enough to stay in cache).
 _FIXED_BLOCK = 1 << 16
+#: The fixed-pose score looks for collisions on every this-many-th point first.
+_COLLISION_STRIDE = 16
 
 
 def _row_counts(mask: np.ndarray) -> np.ndarray:
@@ -975,9 +977,42 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     assert (PALM_HALF_Z <= z_reach and pr2.FINGER_HALF_Z <= z_reach and lo < palm_above and finger_below < hi.min(initial=inf)
             and lo < fx0 and fx1 < hi.min(initial=inf)) or K == 0
     slab_is_region = edge_window >= z_reach
+
+    def collisions(ids, PT_):
+        """(palm count, finger count) of the grasps ``ids`` against the points PT_ (3, n)."""
+        Z = axes[2][ids] @ PT_
+        Z -= offsets[ids, 2][:, None]
+        Y = axes[1][ids] @ PT_
+        Y -= offsets[ids, 1][:, None]
+        X = axes[0][ids] @ PT_
+        X -= offsets[ids, 0][:, None]
+        az, ay = np.abs(Z), np.abs(Y)
+        h = half_open[ids, None]
+        m = az < PALM_HALF_Z
+        m &= ay < _PALM_HALF_Y
+        m &= X >= palm_above
+        m &= X < palm_below
+        f = az < pr2.FINGER_HALF_Z
+        f &= ay > h
+        f &= ay < h + pr2.FINGER_THICKNESS
+        f &= X >= finger_above
+        f &= X < finger_below
+        return m.any(axis=1) | f.any(axis=1)
+
+    # A first pass over every _COLLISION_STRIDE-th point finds most colliding grasps (any point in the
+    # palm or a finger at the start pose: rejected, whatever else); only the others get the full pass.
+    collided = np.zeros(K, bool)
+    if N > _COLLISION_STRIDE and params.max_colliding_points == 0 and K:
+        PT_sub = np.ascontiguousarray(PT[:, ::_COLLISION_STRIDE])
+        step_sub = int(max(1, _FIXED_BLOCK // PT_sub.shape[1]))
+        for start in range(0, K, step_sub):
+            ids = np.arange(start, min(K, start + step_sub))
+            collided[ids] = collisions(ids, PT_sub)
+    n_col[collided] = 1
+    todo = np.flatnonzero(~collided)
     chunk = int(max(1, _FIXED_BLOCK // max(N, 1)))
-    for start in range(0, K, chunk):
-        sl = slice(start, start + chunk)
+    for start in range(0, len(todo), chunk):
+        sl = todo[start:start + chunk]
         Z = axes[2][sl] @ PT
         Z -= offsets[sl, 2][:, None]
         Y = axes[1][sl] @ PT
@@ -1018,7 +1053,7 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
             rows = idx // N
             n_between[sl] = np.bincount(rows, minlength=len(Z))
             first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-            g = start + rows[first]
+            g = sl[rows[first]]
             yb = Y.ravel()[idx]
             y_min[g] = np.minimum.reduceat(yb, first)
             y_max[g] = np.maximum.reduceat(yb, first)
@@ -1027,7 +1062,7 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
         if len(idx):
             rows = idx // N
             first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-            g = start + rows[first]
+            g = sl[rows[first]]
             zs = Z.ravel()[idx]
             z_lo[g] = np.minimum(np.minimum.reduceat(zs, first), 0.0)
             z_hi[g] = np.maximum(np.maximum.reduceat(zs, first), 0.0)
@@ -1180,9 +1215,10 @@ def evaluate_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=Non
     """C(s | g, r_c): the calibrated confidence of each grasp on the cluster (0 where rejected).
 
     Parameters and checks as :func:`score_on_cluster`; returns an (N,) array, equal to its
-    ``confidence``. Grasps a cheaper conservative test finds certainly rejected (:func:`_surely_rejected`:
-    points in the gripper at the start pose, or too few between the fingers) are set to 0 first; only
-    the rest are scored (without ``advance`` by :func:`_fixed_scores`, the same score on dense blocks).
+    ``confidence``. Without ``advance`` the grasps are scored by :func:`_fixed_scores` (the same score on
+    dense blocks, colliding grasps found first on a subset of the points); with ``advance``, grasps a
+    cheaper conservative test finds certainly rejected (:func:`_surely_rejected`: points in the gripper at
+    the start pose, or too few between the fingers) are set to 0 first and only the rest are scored.
     """
     X = _grasp_poses(X_WG)
     N = len(X)
@@ -1190,15 +1226,14 @@ def evaluate_on_cluster(X_WG, cluster: Cluster, table: TablePlane, *, widths=Non
         return score_on_cluster(X, cluster, table, widths=widths, advance=advance, params=params,
                                 calibration=calibration).confidence
     calibration = calibration if calibration is not None else load_cluster_calibration()
+    if not advance:  # judged where they are: the dense fixed-pose score (same values)
+        return _fixed_confidence(X, cluster, table, widths, params, calibration)
     todo = np.flatnonzero(~_prefilter(X, cluster, widths, advance, params))
     confidence = np.zeros(N)
     if len(todo):
         wid = None if widths is None else np.broadcast_to(np.asarray(widths, float), (N,))[todo]
-        if advance:
-            confidence[todo] = score_on_cluster(X[todo], cluster, table, widths=wid, advance=True, params=params,
-                                                calibration=calibration).confidence
-        else:  # judged where they are: the dense fixed-pose score (same values)
-            confidence[todo] = _fixed_confidence(X[todo], cluster, table, wid, params, calibration)
+        confidence[todo] = score_on_cluster(X[todo], cluster, table, widths=wid, advance=True, params=params,
+                                            calibration=calibration).confidence
     return confidence
 
 
@@ -1217,58 +1252,47 @@ def cluster_evaluator(cluster: Cluster, table: TablePlane, *, advance: bool = Fa
 
 
 class _ClusterEvaluator:
-    """The callable of :func:`cluster_evaluator`: :func:`evaluate_on_cluster`, remembering the prefilter's
-    verdict on the grasps :meth:`upper_bound` has seen (any verdict of the conservative prefilter is
-    safe to reuse: a grasp it rejects, the exact score rejects too)."""
+    """The callable of :func:`cluster_evaluator`: :func:`evaluate_on_cluster`, remembering its values
+    (the combiner asks for a grasp's tight bound, which is its value here, and later for the value)."""
 
-    #: ``upper_bound(X, tight=True)`` runs the prefilter: the combiner calls it only on the grasps that
-    #: can still matter (drake_grasp.core.combine).
+    #: ``upper_bound(X, tight=True)`` is the value itself (drake_grasp.core.combine computes it only
+    #: on the grasps that can still matter, first of all the representations).
     tight_bound = True
 
     def __init__(self, cluster, table, advance, params, calibration):
         self.cluster, self.table, self.advance = cluster, table, bool(advance)
         self.params, self.calibration = params, calibration
         self.max_confidence = _max_confidence(params, calibration)
-        self._rejected: dict[bytes, bool] = {}
+        self._values: dict[bytes, float] = {}
 
     def _trivial(self, X) -> bool:
         return self.cluster is None or not len(X) or bool(_check_cluster(self.cluster, self.table, self.params))
 
     def __call__(self, X_WG: np.ndarray) -> np.ndarray:
         X = _grasp_poses(X_WG)
-        if self.advance or self._trivial(X):
+        if self._trivial(X):
             return evaluate_on_cluster(X, self.cluster, self.table, advance=self.advance, params=self.params,
                                        calibration=self.calibration)
-        rejected = self._prefilter(X)
-        out = np.zeros(len(X))
-        todo = np.flatnonzero(~rejected)
-        if len(todo):
-            out[todo] = _fixed_confidence(X[todo], self.cluster, self.table, None, self.params, self.calibration)
-        return out
-
-    def _prefilter(self, X) -> np.ndarray:
         keys = [row.tobytes() for row in np.ascontiguousarray(X).reshape(len(X), 16)]
-        seen = [self._rejected.get(k) for k in keys]
-        new = np.array([v is None for v in seen], bool)
-        rejected = np.array([bool(v) for v in seen], bool)
-        if new.any():
-            idx = np.flatnonzero(new)
-            verdict = _prefilter(X[idx], self.cluster, None, self.advance, self.params)
-            rejected[idx] = verdict
-            for i, v in zip(idx, verdict):
-                self._rejected[keys[i]] = bool(v)
-        return rejected
+        seen = [self._values.get(k) for k in keys]
+        new = np.flatnonzero([v is None for v in seen])
+        out = np.array([0.0 if v is None else v for v in seen])
+        if len(new):
+            out[new] = evaluate_on_cluster(X[new], self.cluster, self.table, advance=self.advance,
+                                           params=self.params, calibration=self.calibration)
+            for i in new:
+                self._values[keys[i]] = float(out[i])
+        return out
 
     def upper_bound(self, X_WG: np.ndarray, tight: bool = False) -> np.ndarray:
         """(N,) bounds: 0 where every grasp is rejected (no usable cluster), else ``max_confidence``;
-        with ``tight`` also 0 where the prefilter rejects."""
+        with ``tight`` the value itself."""
         X = _grasp_poses(X_WG)
         if self._trivial(X):
             return np.zeros(len(X))  # score_on_cluster rejects every grasp (or there is none)
-        out = np.full(len(X), self.max_confidence)
         if tight:
-            out[self._prefilter(X)] = 0.0
-        return out
+            return self(X)
+        return np.full(len(X), self.max_confidence)
 
 
 def _prefilter(X: np.ndarray, cluster: Cluster, widths, advance: bool, params: ClusterPlannerParams) -> np.ndarray:
