@@ -228,7 +228,13 @@ def test_calibrate_cluster_and_grasps_reach_their_runners(monkeypatch, capsys):
     assert seen["cluster"] == {"scenes_per_object": 1, "seed": 5, "workers": 2, "scheduler": None,
                                "executions_per_scene": 2, "analyse_only": True}
     assert main(["calibrate", "grasps", "--grasps", "400", "--scheduler", "tcp://h:1"]) == 0
-    assert seen["grasps"] == {"n_grasps": 400, "workers": 1, "scheduler": "tcp://h:1", "seed": 0}
+    assert seen["grasps"] == {"n_grasps": 400, "workers": 1, "scheduler": "tcp://h:1", "seed": 0,
+                              "executor": "floating", "errors": None}
+    assert main(["calibrate", "grasps", "--executor", "station", "--errors", "pr2"]) == 0
+    from drake_grasp.errors import preset
+
+    assert seen["grasps"]["executor"] == "station" and seen["grasps"]["errors"] == preset("pr2")
+    assert main(["calibrate", "grasps", "--errors", "pr2"]) == 2  # the floating gripper has no error model
 
 
 def test_calibrate_grasps_refuses_too_few(capsys):

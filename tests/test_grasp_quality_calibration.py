@@ -101,3 +101,16 @@ def test_floating_gripper_lifts_a_bowl_by_its_rim():
     assert wall < 0.02
     out = gc.simulate_grasp("bowl_small", X, wall, params=gc.CALIBRATION_GRIPPER)
     assert out["success"] and out["held"], out
+
+
+@pytest.mark.slow  # two PR2 executions through the station
+def test_station_executor_runs_grasps_with_the_arm(tmp_path):
+    """calibrate grasps --executor station: each sampled grasp is executed by the PR2 arm through the station;
+    the curve is fitted on the executed ones."""
+    items = gc.calibration_grasps(["can_soda"], n_grasps=2, n_bins=1, zero_fraction=0.0, seed=0)
+    rows = [gc._execute_in_station(item) for item in items]
+    assert [r["id"] for r in rows] == [i["id"] for i in items]
+    for r in rows:
+        assert set(r) >= {"feasible", "success", "reason", "lift_height", "quality"}
+        assert r["errors"]["camera_offset_mm"] == 0.0 and not r["errors"]["friction"]  # the exact world
+    assert any(r["feasible"] for r in rows)

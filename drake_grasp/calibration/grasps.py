@@ -388,6 +388,42 @@ def _execute(item: dict, params: FloatingGripperParams) -> dict:
             "robust_quality": item["robust_quality"], **result}
 
 
+#: Where the station places a calibration object (in front of the right arm, as the floating gripper does).
+STATION_POSE = (0.65, -0.05)
+
+
+def _execute_in_station(item: dict, errors: dict | None = None) -> dict:
+    """Run one calibration grasp with the PR2 arm through the station: the model at :data:`STATION_POSE` with
+    a yaw drawn from the grasp's id, the grasp given in the world, under the error model ``errors`` (a
+    :class:`~drake_grasp.scenario.ErrorModel` as a dict; exact when None). A grasp the arm cannot reach is
+    recorded as ``feasible: False`` and left out of the fit."""
+    import zlib
+
+    from drake_grasp.core import GraspSet
+    from drake_grasp.scenario import ErrorModel, ObjectPlacement, load_scenario
+    from drake_grasp.station import execute_grasps
+
+    seed = zlib.crc32(item["id"].encode())
+    yaw = float(np.random.default_rng(seed).uniform(-np.pi, np.pi))
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model=item["model"], x=STATION_POSE[0], y=STATION_POSE[1], yaw=yaw)]
+    scenario.seed = int(seed % (2**31 - 1))
+    if errors:
+        scenario.errors = ErrorModel(**errors)
+    c, s = np.cos(yaw), np.sin(yaw)
+    X_WO = np.eye(4)
+    X_WO[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    X_WO[:3, 3] = [STATION_POSE[0], STATION_POSE[1], scenario.table.height]
+    X_WG = X_WO @ np.asarray(item["X_OG"], float).reshape(4, 4)
+    report = execute_grasps(scenario, GraspSet(X_WG, item["width"], 1.0, item["model"]))
+    attempt = report.attempts[0] if report.attempts else None
+    return {"id": item["id"], "model": item["model"], "index": item["index"], "quality": item["quality"],
+            "robust_quality": item["robust_quality"], "feasible": attempt is not None,
+            "success": bool(report.success), "reason": report.reason,
+            "lift_height": attempt.lift_height if attempt else 0.0, "held": attempt.held if attempt else False,
+            "wall_s": report.timings["wall_s"], "errors": report.errors}
+
+
 def default_work_file(tag: str) -> Path:
     path = paths.cache_dir() / "grasp_calibration"
     path.mkdir(parents=True, exist_ok=True)
@@ -484,7 +520,8 @@ def plot_calibration(result: dict, path: Path) -> None:
 def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, *, workers: int = 1,
                           scheduler: str | None = None, progress: bool = True, seed: int = 0,
                           params: FloatingGripperParams = CALIBRATION_GRIPPER, n_bins: int = 10,
-                          work_file: Path | None = None, out_dir: Path | None = None, write: bool = True) -> dict:
+                          work_file: Path | None = None, out_dir: Path | None = None, write: bool = True,
+                          executor: str = "floating", errors=None) -> dict:
     """Execute database grasps of the training models in physics and fit quality -> success (Fig. 5).
 
     Parameters
@@ -496,6 +533,10 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
         cache directory, named after the grasp sample and the gripper parameters.
     out_dir : where ``grasps.json`` and ``grasps.png`` go (default ``models/calibration``).
     write : write the JSON and the plot.
+    executor : ``"floating"`` (the free-floating gripper, exact) or ``"station"`` (the PR2 arm through the
+        station, as the paper executed on the real robot; grasps the arm cannot reach are recorded apart and
+        left out of the fit).
+    errors : with the station, the world's :class:`~drake_grasp.scenario.ErrorModel` (default exact).
 
     Returns
     -------
@@ -505,14 +546,27 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
     from drake_grasp.jobs import run_jobs
     from drake_grasp.planning.grasp_quality import QualityParams
 
+    if executor not in ("floating", "station"):
+        raise ValueError(f"executor must be 'floating' or 'station', got {executor!r}")
     items = calibration_grasps(models, n_grasps, n_bins, seed=seed)
     # Keyed by the grasps themselves (not only their ids: a rebuilt database reuses "model:index"), the
     # gripper parameters and the PR2 model files, so a resumed run never mixes in stale executions.
-    tag = hashlib.sha256(json.dumps({"grasps": items, "params": dc.asdict(params), "robot": pr2_model.model_digest(),
-                                     "version": CALIBRATION_VERSION}, sort_keys=True).encode()).hexdigest()[:12]
-    work = Path(work_file) if work_file is not None else default_work_file(tag)
-    raw = run_jobs(_execute, items, work, key=lambda item: item["id"], key_field="id", kwargs={"params": params},
-                   workers=workers, scheduler=scheduler, progress=progress, desc="grasp calibration")
+    identity = {"grasps": items, "params": dc.asdict(params), "robot": pr2_model.model_digest(),
+                "version": CALIBRATION_VERSION}
+    if executor == "station":
+        from drake_grasp.experiments.trials import execution_key
+
+        errors = dc.asdict(errors) if errors is not None else None
+        identity = {"grasps": items, "station": execution_key(), "errors": errors, "version": CALIBRATION_VERSION}
+    tag = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
+    work = Path(work_file) if work_file is not None else default_work_file(f"{executor}-{tag}")
+    function, kwargs = (_execute, {"params": params}) if executor == "floating" else \
+        (_execute_in_station, {"errors": errors})
+    executed = run_jobs(function, items, work, key=lambda item: item["id"], key_field="id", kwargs=kwargs,
+                        workers=workers, scheduler=scheduler, progress=progress, desc="grasp calibration")
+    raw = [r for r in executed if r.get("feasible", True)]
+    if not raw:
+        raise ValueError("none of the calibration grasps could be executed")
     q = np.array([r["quality"] for r in raw])
     y = np.array([bool(r["success"]) for r in raw])
     cal = fit_curve(q, y)
@@ -521,6 +575,7 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
         "version": CALIBRATION_VERSION,
         "parameters": {"a": cal.a, "m": cal.m, "s": cal.s},
         "n_grasps": len(raw),
+        "n_infeasible": len(executed) - len(raw),
         "success_rate": float(y.mean()),
         "success_rate_q0": float(y[q <= 0].mean()) if (q <= 0).any() else None,
         "models": sorted({r["model"] for r in raw}),
@@ -528,10 +583,15 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
         "method": {
             "grasps": "offline database grasps of the training models, stratified over the nominal quality "
                       f"({n_bins} quantile bins of q > 0, plus grasps with q = 0), seed {seed}",
-            "execution": "free-floating PR2 gripper (palm, fingers, pads and finger motor from "
-                         "models/pr2/pr2_right_arm.sdf) on six PD joints; pregrasp 10 cm back, approach, close "
-                         "with the grip-force limit, lift 12 cm, move 25 cm to the side, hold; exact "
-                         "execution (perturbations are Eq. 4's part); timing and step in gripper_params",
+            "execution": ("free-floating PR2 gripper (palm, fingers, pads and finger motor from "
+                          "models/pr2/pr2_right_arm.sdf) on six PD joints; pregrasp 10 cm back, approach, close "
+                          "with the grip-force limit, lift 12 cm, move 25 cm to the side, hold; exact "
+                          "execution (perturbations are Eq. 4's part); timing and step in gripper_params")
+                         if executor == "floating" else
+                         ("the PR2 arm through the station (drake_grasp.station.execute_grasps): the model at "
+                          f"{STATION_POSE} with a yaw drawn from the grasp id, the grasp given in the world, IK "
+                          f"filter against the perceived world, PR2 executive; errors: {errors or 'exact'}; grasps "
+                          "the arm cannot reach recorded apart (n_infeasible) and not fitted"),
             "success": "object's lowest point >= 5 cm above the table and both fingers on it at the end",
             "fit": "maximum likelihood over the grasps with q > 0 (L-BFGS-B, bounded, several starts)",
             "bootstrap": "2000 resamples per bin, 2.5/97.5 percentiles",

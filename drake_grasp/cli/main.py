@@ -422,7 +422,11 @@ def cmd_calibrate_grasps(args) -> int:
 
     if args.grasps < 20:
         raise CliError("--grasps must be at least 20 (ten quality bins need a few grasps each)")
-    out = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler, seed=args.seed)
+    if args.executor == "floating" and args.errors:
+        raise CliError("--errors applies to the station's executions: give --executor station")
+    errors = _error_model(args) if args.errors else None
+    out = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler, seed=args.seed,
+                                executor=args.executor, errors=errors)
     _emit({k: out[k] for k in ("parameters", "n_grasps", "success_rate", "success_rate_q0")}, args.json or "-")
     return 0
 
@@ -724,6 +728,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_calibrate_cluster)
     p = cal.add_parser("grasps", help="database grasp quality -> P(success) (Fig. 5), floating-gripper executions")
     p.add_argument("--grasps", type=int, default=440, help="executions (default 440; the paper: 490)")
+    p.add_argument("--executor", choices=("floating", "station"), default="floating",
+                   help="floating (default): a free-floating PR2 gripper, exact; station: the PR2 arm through the "
+                        "station, as on the real robot (unreachable grasps recorded apart)")
+    _add_errors(p)
     p.set_defaults(func=cmd_calibrate_grasps)
     for p in cal.choices.values():
         p.add_argument("--seed", type=int, default=0)
