@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from drake_grasp.cli import main
@@ -340,3 +341,44 @@ def test_bench_database_physics_runs_through_the_station(tmp_path, capsys, monke
     assert main(["bench", "database-physics", "--objects", "can_soup"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary == {"objects": 1, "lifted": 1, "failures": []}
+
+
+def test_plan_from_a_depth_image_of_your_own(tmp_path, capsys):
+    """The station's head camera as a user's sensor: its depth image (.npy, metres), intrinsics and pose go
+    through `plan --depth`, and the object is found where it stands."""
+    from drake_grasp.perception.camera import head_camera_info
+    from drake_grasp.scenario import ObjectPlacement, load_scenario
+    from drake_grasp.station import build_station, observe
+
+    scenario = load_scenario()
+    scenario.objects = [ObjectPlacement(model="can_soup", x=0.66, y=-0.03)]
+    station = build_station(scenario, planner="cluster")
+    _, context = observe(station)
+    noise = station.camera.noise
+    depth = noise.noisy_depth_image_output_port.Eval(noise.GetMyContextFromRoot(context))
+    np.save(tmp_path / "depth.npy", np.asarray(depth.data, float)[:, :, 0])
+    info = head_camera_info(scenario)
+    (tmp_path / "k.json").write_text(json.dumps({"fx": info.focal_x(), "fy": info.focal_y(), "cx": info.center_x(),
+                                                 "cy": info.center_y(), "width": info.width(), "height": info.height()}))
+    pose = station.camera.pose
+    X_WC = pose.X_WC_output_port.Eval(pose.GetMyContextFromRoot(context)).GetAsMatrix4()
+    np.save(tmp_path / "X_WC.npy", X_WC)
+    argv = ["plan", "--planner", "cluster", "--depth", str(tmp_path / "depth.npy"), "--intrinsics",
+            str(tmp_path / "k.json"), "--camera-pose", str(tmp_path / "X_WC.npy"), "--json",
+            "--save-grasps", str(tmp_path / "g.npz")]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    (obj,) = report["objects"]
+    assert np.hypot(obj["box_center"][0] - 0.66, obj["box_center"][1] + 0.03) < 0.02 and report["n_grasps"] > 0
+    from drake_grasp.core import GraspSet
+
+    assert len(GraspSet.load(tmp_path / "g.npz")) == report["n_grasps"]
+    # Missing pieces are clear errors.
+    assert main(argv[:5]) == 2
+    assert "--depth needs --intrinsics FILE.json and --camera-pose" in capsys.readouterr().err
+    assert main(["plan", "--object", "can_soup", "--camera-pose", "0 0 1 1 0 0 0"]) == 2
+    assert "places a --cloud or a --depth" in capsys.readouterr().err
+    np.save(tmp_path / "bad.npy", np.zeros((480, 640)))
+    assert main(["plan", "--depth", str(tmp_path / "bad.npy"), "--intrinsics", str(tmp_path / "k.json"),
+                 "--camera-pose", str(tmp_path / "X_WC.npy")]) == 2
+    assert "no valid depth" in capsys.readouterr().err

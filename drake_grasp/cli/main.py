@@ -282,21 +282,39 @@ def _log_plan(report) -> None:
              + (f" ({o['reason']})" if o["reason"] else ""))
 
 
+def _user_points(args):
+    """The world-frame cloud of ``--cloud`` (with ``--camera-pose`` if it is in the camera frame) or of
+    ``--depth`` with ``--intrinsics`` and ``--camera-pose``."""
+    from drake_grasp.perception.sensor_input import read_user_cloud, read_user_depth
+
+    if args.cloud and args.depth:
+        raise CliError("--cloud and --depth exclude each other")
+    if args.intrinsics and not args.depth:
+        raise CliError("--intrinsics describes a --depth image")
+    if args.cloud:
+        return read_user_cloud(args.cloud, camera_pose=args.camera_pose)
+    if not (args.intrinsics and args.camera_pose):
+        raise CliError("--depth needs --intrinsics FILE.json and --camera-pose")
+    return read_user_depth(args.depth, args.intrinsics, args.camera_pose)
+
+
 def cmd_plan(args) -> int:
     meshcat = _start_meshcat(args)
-    if args.cloud:
-        from drake_grasp.perception.clouds import read_cloud
+    if args.camera_pose and not (args.cloud or args.depth):
+        raise CliError("--camera-pose places a --cloud or a --depth image")
+    if args.cloud or args.depth:
         from drake_grasp.station import plan_cloud
 
         if args.oracle:
             raise CliError("--oracle needs the true objects: plan a scenario, not a cloud")
         if args.object or args.object_mesh or args.scenario or args.errors:
-            raise CliError("--cloud is the input: --object, --object-mesh, --scenario and --errors do not apply")
+            raise CliError("--cloud/--depth is the input: --object, --object-mesh, --scenario and --errors do not "
+                           "apply")
         if args.exclude and args.planner not in DETECTION_PLANNERS:
             raise CliError(f"--exclude removes models from recognition, which the {args.planner} planner does not use")
         if args.novel:
-            raise CliError("for a cloud, name the models to leave out with --exclude NAME ...")
-        points = read_cloud(args.cloud)
+            raise CliError("for your own data, name the models to leave out with --exclude NAME ...")
+        points = _user_points(args)
         report, plan = plan_cloud(points, planner=args.planner, exclude=args.exclude or (), max_grasps=args.show)
         if meshcat is not None:
             from drake_grasp.grasp_drawing import draw_grasps
@@ -309,7 +327,7 @@ def cmd_plan(args) -> int:
         from drake_grasp.station import plan_scenario
 
         if args.exclude:
-            raise CliError("--exclude is for --cloud; a scenario's novel condition is --novel")
+            raise CliError("--exclude is for --cloud/--depth; a scenario's novel condition is --novel")
         condition = _condition(args)
         report, plan = plan_scenario(_scenario_from_args(args), planner=args.planner, condition=condition,
                                      max_grasps=args.show, meshcat=meshcat)
@@ -673,8 +691,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_planner(p)
     _add_object_options(p)
     _add_errors(p)
-    p.add_argument("--cloud", metavar="FILE.ply", help="your own tabletop cloud (PLY or PCD, world frame, z up)")
-    p.add_argument("--exclude", nargs="+", metavar="NAME", help="with --cloud: models left out of recognition")
+    p.add_argument("--cloud", metavar="FILE.ply",
+                   help="your own tabletop cloud (PLY or PCD; world frame, z up, unless --camera-pose)")
+    p.add_argument("--depth", metavar="FILE.png|.npy",
+                   help="your own depth image: 16-bit PNG in millimetres or .npy in metres (with --intrinsics and "
+                        "--camera-pose)")
+    p.add_argument("--intrinsics", metavar="FILE.json", help="with --depth: fx, fy, cx, cy, width, height")
+    p.add_argument("--camera-pose", metavar='"x y z qw qx qy qz"|FILE',
+                   help="X_WC of your camera (+z optical axis, +x right, +y down): 7 numbers, or a file with a 4x4 "
+                        "matrix (.txt, .json, .npy)")
+    p.add_argument("--exclude", nargs="+", metavar="NAME",
+                   help="with --cloud/--depth: models left out of recognition")
     p.add_argument("--seed", type=int, help="stereo-noise seed (default: the scenario's, else 0)")
     p.add_argument("--show", type=int, default=20, help="grasps listed in the report (default 20)")
     p.add_argument("--save-grasps", metavar="FILE.npz", help="save the ranked GraspSet (world frame)")
