@@ -164,24 +164,28 @@ class CombinedGrasps:
         representation that proposed each grasp.
     components : ndarray (N, R)
         C(s|g, r) of each returned grasp under each representation, NaN for representations
-        that were skipped (weight <= min_weight).
+        that were not evaluated (weight <= min_weight, or left out under ``skip_bound``).
     weights : ndarray (R,)
         The representation weights C(r|o) used.
     evaluated : ndarray (R,) of bool
         Which representations were pooled and evaluated.
+    pooled : ndarray (R,) of bool
+        Which representations' proposals were pooled (weight > min_weight; this includes those
+        left unevaluated under ``skip_bound``).
     """
 
     grasps: GraspSet
     components: np.ndarray
     weights: np.ndarray
     evaluated: np.ndarray
+    pooled: np.ndarray | None = None
 
 
 def combine(proposals: Sequence[GraspSet], evaluators: Sequence[Evaluator], weights,
             min_weight: float = 0.001, min_confidence: float = 0.3,
             merge_distance: float = 0.01, merge_angle: float = np.deg2rad(15),
             max_grasps: int = 100, return_components: bool = False, lazy: bool = True,
-            skip_bound: float = 0.0):
+            skip_bound: float = 0.005):
     """Collaborative grasp ranking over several object representations (Eq. 1).
 
     Parameters
@@ -215,12 +219,14 @@ def combine(proposals: Sequence[GraspSet], evaluators: Sequence[Evaluator], weig
         the last returned grasp's. The returned grasps, their order and their components are
         those of the eager evaluation (``lazy=False``), up to the evaluators' own rounding when
         called on a subset of the pool.
-    skip_bound : float, default 0.0
-        Approximation, off by default: representations whose largest possible term
+    skip_bound : float, default 0.005
+        The one approximation: representations whose largest possible term
         ``weight * max_confidence`` is smallest are not evaluated as long as those terms sum
         to at most ``skip_bound`` (their proposals are still pooled and evaluated by the
-        others). Every consensus is then low by at most ``skip_bound`` and never high; the
-        skipped representations' components are NaN and ``evaluated`` is False for them.
+        others; representations without ``max_confidence`` are never skipped). Every consensus
+        is then low by at most ``skip_bound`` and never high; the skipped representations'
+        components are NaN and ``evaluated`` is False for them (``pooled`` True). Pass 0 for
+        the exact Eq. 1.
 
     Returns
     -------
@@ -273,7 +279,7 @@ def combine(proposals: Sequence[GraspSet], evaluators: Sequence[Evaluator], weig
         return result
     comps_out = comps[chosen]
     comps_out.flags.writeable = False
-    return CombinedGrasps(result, comps_out, w.copy(), active.copy())
+    return CombinedGrasps(result, comps_out, w.copy(), active.copy(), pooled.copy())
 
 
 def _evaluate(evaluators, r: int, X: np.ndarray) -> np.ndarray:

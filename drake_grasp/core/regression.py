@@ -95,9 +95,18 @@ def _combine_terms(i, j, w_sum, w_max, c, n_query, tie_order=None):
     -------
     ndarray (n_query,)
     """
-    M = len(c)
     S = np.bincount(i, weights=w_sum, minlength=n_query)
     A = np.bincount(i, weights=w_sum * c[j], minlength=n_query)
+    second = _second_term(i, j, w_max, c, n_query, tie_order)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        L = np.where(S > 0, A / np.where(S > 0, S, 1.0), 0.0)
+    return np.minimum(L, second)
+
+
+def _second_term(i, j, w_max, c, n_query, tie_order=None):
+    """c_h* N(g, h*) of Eq. 3 per query (0 without pairs), h* the pair of largest ``w_max`` (ties:
+    the lowest ``tie_order``, as numpy's argmax on the dense path)."""
+    M = len(c)
     n_max = np.zeros(n_query)
     starts = None
     if len(i) and np.all(i[1:] >= i[:-1]):  # pairs grouped by query: segment reductions
@@ -118,9 +127,7 @@ def _combine_terms(i, j, w_sum, w_max, c, n_query, tie_order=None):
     c_star = np.zeros(n_query)
     sel = rank == best[ih]
     c_star[ih[sel]] = c[jh[sel]]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        L = np.where(S > 0, A / np.where(S > 0, S, 1.0), 0.0)
-    return np.minimum(L, c_star * n_max)
+    return c_star * n_max
 
 
 class GraspRegressor:
@@ -591,6 +598,7 @@ class GraspRegressor:
         self._sym_emb_s = np.ascontiguousarray(self._sym_emb[o])
         self._sym_emb_sq = (self._sym_emb_s ** 2).sum(axis=1)
         self._sym_c_s = self.c_known[o]
+        self._sym_c_nonneg = bool(np.all(self._sym_c_s >= 0))
         self._sym_bilinear = _sym.bilinear_features(self._sym_feat_s, self.kappa, "known")
 
     def _sym_candidates(self, eq):
@@ -653,12 +661,47 @@ class GraspRegressor:
         return out
 
     def _sym_solve(self, terms, i, k, n):
-        """Eq. 2-3 for n queries from pair coefficients (i local query, k known index)."""
+        """Eq. 2-3 for n queries from pair coefficients (i local query, k known index, grouped by
+        query).
+
+        Shortcut, exact: C = min(L, c_h* N(g, h*)) is the second term whenever L reaches it. Each pair
+        integral lies in closed-form brackets, max(F_a, F_b) <= I <= F_a + F_b
+        (:func:`.symmetry.branch_brackets`), so with non-negative confidences L >= sum_h c_h
+        lower_h / sum_h upper_h; a query whose bound exceeds its second term (by a relative 1e-7,
+        above the quadrature's 1e-8) gets the second term, computed from the same suprema as the
+        full path. Only the other queries' pairs are integrated.
+        """
+        self.last_pairs += len(i)
+        c = self._sym_c_s
+        if len(i) == 0:
+            return np.zeros(n)
+        if self._sym_c_nonneg:
+            lsup, lower, upper = _sym.branch_brackets(*terms, self.kappa)
+            second = _second_term(i, k, np.exp(lsup), c, n, tie_order=self._sym_order)
+            A_lo = np.bincount(i, weights=lower * c[k], minlength=n)
+            S_hi = np.bincount(i, weights=upper, minlength=n)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                L_lo = np.where(S_hi > 0, A_lo / np.where(S_hi > 0, S_hi, 1.0), 0.0)
+            done = (L_lo >= second * (1.0 + 1e-7)) & (S_hi > 0)
+            if done.all():
+                return second
+            out = second
+            if done.any():
+                keep = ~done[i]
+                queries = np.flatnonzero(~done)
+                local = np.full(n, -1, dtype=np.intp)
+                local[queries] = np.arange(len(queries))
+                out[queries] = self._sym_integrate([t[keep] for t in terms], local[i[keep]], k[keep],
+                                                   len(queries))
+                return out
+        return self._sym_integrate(terms, i, k, n)
+
+    def _sym_integrate(self, terms, i, k, n):
+        """Eq. 2-3 with every pair integral (quadrature of the short-arc corrections)."""
         acc = _sym.PairIntegrals(self.kappa)
         for b in range(0, len(i), _SYM_BLOCK_PAIRS):
             acc.add(*(t[b:b + _SYM_BLOCK_PAIRS] for t in terms))
         integral, log_sup = acc.solve()
-        self.last_pairs += len(integral)
         return _combine_terms(i, k, integral, np.exp(log_sup), self._sym_c_s, n,
                               tie_order=self._sym_order)
 

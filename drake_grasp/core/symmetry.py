@@ -325,6 +325,52 @@ def pair_integrals(k0, a, b, A2, B2, C2, kappa: float, nodes: int | None = None)
     return acc.solve(nodes)
 
 
+def _branch_tops(k0, a, b, A2, B2, C2, g):
+    """The two branches of each pair: (sgn, sB, sC, ab_, bb_, aa_, ba_, Ra, Rb, top_a, top_b, lsup).
+
+    Branch b (constant Kb = k0 - g|A2|, the larger one on S) has cosine and sine coefficients
+    (a, b) + s (B2, C2) with s = +g for A2 < 0 (S is where w > 0), else -g; branch a
+    (Ka = k0 + g|A2|) has (a, b) - s (B2, C2). top_a, top_b are their maxima (log), lsup the
+    larger one."""
+    sgn = np.where(A2 < 0, g, -g)
+    sB = sgn * B2
+    sC = sgn * C2
+    ab_, bb_ = a + sB, b + sC
+    aa_ = a - sB
+    ba_ = b - sC
+    Ra = _norm2(aa_, ba_)
+    Rb = _norm2(ab_, bb_)
+    gA = np.abs(A2)
+    gA *= g
+    top_a = k0 + gA
+    top_a += Ra  # max of branch a
+    top_b = k0 - gA
+    top_b += Rb  # max of branch b
+    lsup = np.maximum(top_a, top_b)
+    return sgn, sB, sC, ab_, bb_, aa_, ba_, Ra, Rb, top_a, top_b, lsup
+
+
+def _full_branch(top, R):
+    """Integral of one branch over the whole circle, 2 pi e^(top - R) I0(R) = 2 pi e^top i0e(R)."""
+    out = np.exp(top)
+    out *= fast_i0e(R)
+    out *= 2.0 * np.pi
+    return out
+
+
+def branch_brackets(k0, a, b, A2, B2, C2, kappa: float):
+    """(log_sup, lower, upper) per pair, with lower <= integral <= upper in closed form.
+
+    N = max(N_a, N_b) over the circle, so its integral is at least either branch's full-circle
+    integral and at most their sum: lower = max(F_a, F_b), upper = F_a + F_b with
+    F = 2 pi e^K I0(R) (the same arithmetic as :class:`PairIntegrals` for F_a and log_sup)."""
+    g = 0.25 * float(kappa)
+    *_, Ra, Rb, top_a, top_b, lsup = _branch_tops(k0, a, b, A2, B2, C2, g)
+    Fa = _full_branch(top_a, Ra)
+    Fb = _full_branch(top_b, Rb)
+    return lsup, np.maximum(Fa, Fb), Fa + Fb
+
+
 class PairIntegrals:
     """Accumulates pairs block by block (:meth:`add`), then integrates every short-arc
     correction at once, grouped by node count (:meth:`solve`)."""
@@ -337,31 +383,12 @@ class PairIntegrals:
     def add(self, k0, a, b, A2, B2, C2):
         """Add pairs (arrays of :func:`pair_terms`)."""
         g = 0.25 * self.kappa
-        # Branch b (constant Kb = k0 - g|A2|, the larger one on S) has cosine and sine
-        # coefficients (a, b) + s (B2, C2) with s = +g for A2 < 0 (S is where w > 0), else -g;
-        # branch a (Ka = k0 + g|A2|) has (a, b) - s (B2, C2).
-        sgn = np.where(A2 < 0, g, -g)
-        sB = sgn * B2
-        sC = sgn * C2
-        ab_, bb_ = a + sB, b + sC
-        aa_ = a - sB
-        ba_ = b - sC
-        Ra = _norm2(aa_, ba_)
-        Rb = _norm2(ab_, bb_)
-        gA = np.abs(A2)
-        gA *= g
-        top_a = k0 + gA
-        top_a += Ra  # max of branch a
-        top_b = k0 - gA
-        top_b += Rb  # max of branch b
-        lsup = np.maximum(top_a, top_b)
+        sgn, sB, sC, ab_, bb_, aa_, ba_, Ra, Rb, top_a, top_b, lsup = _branch_tops(k0, a, b, A2, B2, C2, g)
         if len(lsup) == 0:
             return
         offset = self.n
         self.n += len(lsup)
-        base = np.exp(top_a)
-        base *= fast_i0e(Ra)
-        base *= 2.0 * np.pi
+        base = _full_branch(top_a, Ra)
         self.base.append(base)
         self.lsup.append(lsup)
         absA = np.abs(A2)
