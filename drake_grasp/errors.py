@@ -73,21 +73,11 @@ from pathlib import Path
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from drake_grasp.execution.robot import ARM_JOINTS  # the order of DrawnErrors.joint_offsets
 from drake_grasp.scenario import ErrorModel, Scenario, validate_error_model
 
 #: Fixed salt of the error streams (keeps them independent of every other use of the trial's seed).
 SALT = 20110515
-#: The arm joints an encoder offset applies to (the order of :attr:`DrawnErrors.joint_offsets`); the same
-#: names as :data:`drake_grasp.execution.robot.ARM_JOINTS`, repeated here so the draws need no Drake.
-ARM_JOINTS = (
-    "r_shoulder_pan_joint",
-    "r_shoulder_lift_joint",
-    "r_upper_arm_roll_joint",
-    "r_elbow_flex_joint",
-    "r_forearm_roll_joint",
-    "r_wrist_flex_joint",
-    "r_wrist_roll_joint",
-)
 
 #: Named error models. ``exact``: no error (the default). ``pr2``: realistic magnitudes (module notes).
 PRESETS = {
@@ -410,10 +400,6 @@ class ArmEncoderOffsets(LeafSystem):
 def encoder_offset_vectors(plant, pr2, joint_offsets) -> tuple[np.ndarray, np.ndarray]:
     """The offsets of :class:`ArmEncoderOffsets`: on the PR2 instance's state [q; v] and on its desired
     state [qd; vd] (actuator order)."""
-    from drake_grasp.execution.robot import ARM_JOINTS as ROBOT_ARM_JOINTS
-
-    if tuple(ROBOT_ARM_JOINTS) != ARM_JOINTS:
-        raise ValueError("drake_grasp.errors.ARM_JOINTS must match drake_grasp.execution.robot.ARM_JOINTS")
     offsets = np.asarray(joint_offsets, float).reshape(7)
     nq = plant.num_positions(pr2.instance)
     first = plant.GetJointByName(ARM_JOINTS[0], pr2.instance).position_start()

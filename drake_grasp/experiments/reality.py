@@ -75,46 +75,16 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict:
 # Trials
 
 
-@dc.dataclass(frozen=True)
-class RealityJob:
-    """One scene with an error model: a model at a pose, its seed (noise and error draws), the errors."""
-
-    name: str
-    index: int
-    x: float
-    y: float
-    yaw: float
-    seed: int
-    errors: ErrorModel
-    tag: str = ""  # names the error model in the key (e.g. "scale1.5", "t10mm")
-
-    @property
-    def key(self) -> str:
-        return f"{self.name}/{self.index}/{self.seed}/{self.tag}"
-
-    def scenario(self):
-        from drake_grasp.scenario import ObjectPlacement, load_scenario, validate_scenario
-
-        scenario = load_scenario()
-        scenario.objects = [ObjectPlacement(model=self.name, x=self.x, y=self.y, yaw=self.yaw)]
-        scenario.seed = self.seed
-        scenario.errors = dc.replace(self.errors, friction_range=list(self.errors.friction_range),
-                                     mass_scale_range=list(self.errors.mass_scale_range))
-        validate_scenario(scenario)
-        return scenario
-
-
 def make_reality_jobs(names: Sequence[str], poses_per_object: int, errors: ErrorModel, *, seed: int = 0,
-                      salt: str = "reality", tag: str = "") -> list[RealityJob]:
+                      salt: str = "reality", tag: str = "") -> list:
     """The scenes of :func:`drake_grasp.experiments.trials.make_jobs` (same poses and seeds for the same
     names, seed and salt) with an error model: different error models reuse the same scenes."""
     from drake_grasp.experiments.trials import make_jobs
 
-    return [RealityJob(j.name, j.index, j.x, j.y, j.yaw, j.seed, errors, tag)
-            for j in make_jobs(names, poses_per_object, seed, salt=salt)]
+    return [dc.replace(j, errors=errors, tag=tag) for j in make_jobs(names, poses_per_object, seed, salt=salt)]
 
 
-def run_reality_trial(job: RealityJob, *, cells: Sequence[tuple[str, str]]) -> dict:
+def run_reality_trial(job, *, cells: Sequence[tuple[str, str]]) -> dict:
     """Every (condition, planner) cell of one scene with its drawn errors, each a full station run."""
     from drake_grasp.station import run_scenario
 

@@ -25,7 +25,8 @@ def random_poses(n: int, rng: np.random.Generator) -> np.ndarray:
 
 @dc.dataclass(frozen=True)
 class SceneJob:
-    """One scene: a model at a pose with a stereo-noise seed; ``key`` names it in result files."""
+    """One scene: a model at a pose with a seed (stereo noise, IK, the error draws) and, optionally, the
+    world's error model; ``key`` names it in result files (``tag`` names the error model there)."""
 
     name: str
     index: int
@@ -33,17 +34,23 @@ class SceneJob:
     y: float
     yaw: float
     seed: int
+    errors: object = None  # an ErrorModel, or None: the default scenario's (exact)
+    tag: str = ""
 
     @property
     def key(self) -> str:
-        return f"{self.name}/{self.index}/{self.seed}"
+        return f"{self.name}/{self.index}/{self.seed}" + (f"/{self.tag}" if self.tag else "")
 
     def scenario(self):
-        from drake_grasp.scenario import ObjectPlacement, load_scenario
+        from drake_grasp.scenario import ObjectPlacement, load_scenario, validate_scenario
 
         scenario = load_scenario()
         scenario.objects = [ObjectPlacement(model=self.name, x=self.x, y=self.y, yaw=self.yaw)]
         scenario.seed = self.seed
+        if self.errors is not None:
+            scenario.errors = dc.replace(self.errors, friction_range=list(self.errors.friction_range),
+                                         mass_scale_range=list(self.errors.mass_scale_range))
+            validate_scenario(scenario)
         return scenario
 
 
