@@ -293,6 +293,13 @@ def _evaluate(evaluators, r: int, X: np.ndarray) -> np.ndarray:
     return c
 
 
+def _cost(evaluator) -> float:
+    """The evaluator's declared relative cost per grasp (``cost``), 1 by default."""
+    c = getattr(evaluator, "cost", 1.0)
+    c = float(c() if callable(c) else c)
+    return c if np.isfinite(c) and c > 0 else 1.0
+
+
 def _max_confidence(evaluator) -> float | None:
     """The evaluator's declared largest possible value (``max_confidence``), or None."""
     m = getattr(evaluator, "max_confidence", None)
@@ -466,8 +473,17 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
                     T = guess(T)
             if guessing:
                 T = guess(T)
-            for r in order:
-                live = np.flatnonzero((up() >= T) & ~known[:, r])
+            pending = list(order)
+            while pending:
+                # Next, the representation whose evaluation should lower the bounds of the live
+                # grasps most per unit of cost (``cost``: the evaluator's relative cost per grasp).
+                live_all = up() >= T
+                gain = []
+                for r in pending:
+                    b = bound[live_all & ~known[:, r], r]
+                    gain.append(w[r] * (float(b.mean()) if len(b) else 0.0) / _cost(evaluators[r]))
+                r = pending.pop(int(np.argmax(gain)))
+                live = np.flatnonzero(live_all & ~known[:, r])
                 tighten(r, live)
                 run(r, live[up()[live] >= T])
                 if guessing:

@@ -1258,6 +1258,8 @@ class _ClusterEvaluator:
     #: ``upper_bound(X, tight=True)`` is the value itself (drake_grasp.core.combine computes it only
     #: on the grasps that can still matter, first of all the representations).
     tight_bound = True
+    #: Relative cost per grasp, for the combiner's order (regression on a non-symmetric model is 1).
+    cost = 4.0
 
     def __init__(self, cluster, table, advance, params, calibration):
         self.cluster, self.table, self.advance = cluster, table, bool(advance)

@@ -165,6 +165,14 @@ class ModelEvaluator:
         return model_regressor(self.model).max_confidence
 
     @property
+    def cost(self) -> float:
+        """Relative cost per grasp, for the combiner's order: the explicit metric ~100 (ms per grasp
+        and more), regression on a symmetric model ~8 (its pair integrals), otherwise 1."""
+        if self.explicit:
+            return 100.0
+        return 8.0 if model_regressor(self.model).symmetric else 1.0
+
+    @property
     def tight_bound(self) -> bool:
         """Whether ``upper_bound(X, tight=True)`` is tighter (and costlier): regression on a rotationally
         symmetric model (the second term of Eq. 3 in closed form)."""
