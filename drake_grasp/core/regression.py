@@ -49,6 +49,10 @@ from ._validation import as_poses, as_vector, positive_scalar
 from .neighbors import CellGrid
 from .similarity import log_similarity_dense, quaternion_pair_features, unit_quaternions
 
+#: Version of the regression's numbers: part of :meth:`GraspRegressor.fingerprint`, so caches of
+#: :meth:`GraspRegressor.known_values` are recomputed when the computation changes.
+KNOWN_VALUES_VERSION = 1
+
 _METHODS = ("truncated", "dense")
 _INDEXES = ("auto", "grid", "kdtree")
 #: ``index="auto"`` uses the cell grid for large known sets (at least _GRID_MIN_KNOWN grasps)
@@ -254,6 +258,26 @@ class GraspRegressor:
             values.flags.writeable = False
             self._known_values = values
         return self._known_values
+
+    def fingerprint(self) -> str:
+        """Hash of everything :meth:`known_values` depends on (known set, bandwidths, cutoff, axis,
+        index mode and the version of this code), to key caches of its values across processes."""
+        import hashlib
+
+        h = hashlib.sha256()
+        h.update(f"known-values v{KNOWN_VALUES_VERSION} {self.sigma_p!r} {self.kappa!r} {self.cutoff_sigmas!r} "
+                 f"{self.index} {self.max_neighbors} {self.symmetric}".encode())
+        for a in (self.X_known, self.c_known, self.symmetry_axis):
+            if a is not None:
+                h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        return h.hexdigest()[:24]
+
+    def set_known_values(self, values) -> None:
+        """Install values of :meth:`known_values` computed before (e.g. cached on disk under
+        :meth:`fingerprint`); shape (M,), finite."""
+        v = np.array(as_vector(values, len(self), "values"), dtype=np.float64)
+        v.flags.writeable = False
+        self._known_values = v
 
     def match_known(self, X_query) -> np.ndarray:
         """(N,) index of the known grasp each query equals (every pose entry within

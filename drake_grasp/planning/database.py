@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses as dc
 import functools
+import os
 
 import numpy as np
 
@@ -64,14 +65,50 @@ _REGRESSORS: dict[tuple, GraspRegressor] = {}
 
 
 def model_regressor(name: str) -> GraspRegressor:
-    """The regressor over a model's stored grasps (cached while the database file is unchanged)."""
+    """The regressor over a model's stored grasps (cached while the database file is unchanged).
+
+    Its values at the model's own grasps (:meth:`~drake_grasp.core.GraspRegressor.known_values`, what a
+    detection's own proposals get) are computed once per machine and kept under the cache directory,
+    keyed by the regressor's fingerprint (:func:`_known_values_cached`)."""
     grasps = load_model_grasps(name)  # itself cached by file and modification time
     key = (name, id(grasps))
     if key not in _REGRESSORS:
         model = _model(name)
         axis = model.symmetry_axis if model.symmetric else None
-        _REGRESSORS[key] = GraspRegressor(grasps.X_OG, grasps.confidence, symmetry_axis=axis).build_index()
+        reg = GraspRegressor(grasps.X_OG, grasps.confidence, symmetry_axis=axis).build_index()
+        _known_values_cached(name, reg)
+        _REGRESSORS[key] = reg
     return _REGRESSORS[key]
+
+
+def _known_values_cached(name: str, reg: GraspRegressor) -> None:
+    """Load the regressor's known values from ``<cache>/regression/<name>-<fingerprint>.npy``, or compute
+    and store them (a cache that cannot be read or written is ignored)."""
+    from drake_grasp import paths
+
+    if not len(reg):
+        return
+    try:
+        path = paths.cache_dir() / "regression" / f"{name}-{reg.fingerprint()}.npy"
+    except OSError:
+        path = None
+    if path is not None and path.is_file():
+        try:
+            reg.set_known_values(np.load(path, allow_pickle=False))
+            return
+        except (OSError, ValueError):
+            pass
+    values = reg.known_values()
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.save(f, np.asarray(values))
+        os.replace(tmp, path)
+    except OSError:
+        pass
 
 
 @functools.lru_cache(maxsize=32)
