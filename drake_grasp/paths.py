@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -43,3 +44,25 @@ def cache_dir() -> Path:
     path = Path(os.environ.get("DRAKE_GRASP_CACHE", Path.home() / ".cache" / "drake_grasp"))
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def user_models_dir() -> Path:
+    """Root of the user's own object models (issue 16): ``$DRAKE_GRASP_USER_MODELS``, by default a per-user
+    data folder (``platformdirs.user_data_dir("drake_grasp")/models``, e.g. ``~/.local/share/drake_grasp/models``).
+
+    It mirrors :func:`models_dir`: ``objects/<name>/`` (mesh, SDF, meta.json) and ``database/`` (offline
+    grasps); see :mod:`drake_grasp.objects.user_models`. Not created here.
+    """
+    if os.environ.get("DRAKE_GRASP_USER_MODELS"):
+        return Path(os.environ["DRAKE_GRASP_USER_MODELS"]).expanduser()
+    return _user_data_dir(os.environ.get("HOME"), os.environ.get("XDG_DATA_HOME")) / "models"
+
+
+@functools.lru_cache(maxsize=4)
+def _user_data_dir(home: str | None, xdg_data_home: str | None) -> Path:
+    """The per-user data folder of drake_grasp (cached: it is looked up on every model lookup)."""
+    try:
+        import platformdirs
+    except ImportError:  # not a dependency: the XDG default it would give on Linux
+        return Path(xdg_data_home or Path.home() / ".local" / "share") / "drake_grasp"
+    return Path(platformdirs.user_data_dir("drake_grasp", appauthor=False))

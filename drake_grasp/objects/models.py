@@ -853,17 +853,27 @@ def _load_database_cached(root: str, stamp: int) -> dict[str, ObjectModel]:
     return models
 
 
-def load_database(root: Path | None = None) -> dict[str, ObjectModel]:
+def load_database(root: Path | None = None, *, include_user: bool | None = None) -> dict[str, ObjectModel]:
     """All models of the database, by name (cached; reloaded if the manifest changes).
 
     ``root`` is the folder holding ``manifest.json``; it defaults to :func:`paths.objects_dir`.
+    ``include_user`` (default: when ``root`` is None) adds the user's own models
+    (:mod:`drake_grasp.objects.user_models`) after the built-in ones; a user model never replaces a
+    built-in model of the same name.
     """
     root_path = _root(root).resolve()
     try:
         stamp = (root_path / MANIFEST_NAME).stat().st_mtime_ns
     except FileNotFoundError:
         stamp = -1
-    return dict(_load_database_cached(str(root_path), stamp))
+    models = dict(_load_database_cached(str(root_path), stamp))
+    # Issue 16: the user database joins the built-in one (built-in first, never shadowed).
+    if include_user if include_user is not None else root is None:
+        from drake_grasp.objects.user_models import load_user_database
+
+        for name, model in load_user_database().items():
+            models.setdefault(name, model)
+    return models
 
 
 load_database.cache_clear = _load_database_cached.cache_clear  # type: ignore[attr-defined]
@@ -888,8 +898,8 @@ def test_set(root: Path | None = None) -> list[str]:
 
 
 def train_set(root: Path | None = None) -> list[str]:
-    """Names of every model not in the test set."""
-    return sorted(n for n, m in load_database(root).items() if not m.test_set)
+    """Names of every built-in model not in the test set (user models never enter the calibrations)."""
+    return sorted(n for n, m in load_database(root, include_user=False).items() if not m.test_set)
 
 
 def siblings(name: str, root: Path | None = None) -> list[str]:

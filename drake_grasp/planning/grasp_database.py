@@ -79,6 +79,14 @@ def database_dir() -> Path:
     return root / "database"
 
 
+def model_database_dir(name: str) -> Path:
+    """The folder holding ``name``'s grasps: the user database's ``database/`` for a user's own model
+    (issue 16, :mod:`drake_grasp.objects.user_models`), else :func:`database_dir`."""
+    from drake_grasp.objects import user_models
+
+    return user_models.user_database_dir() if user_models.is_user_model(name) else database_dir()
+
+
 def config_hash(mesh_sha256: str, params: PlannerParams = PlannerParams()) -> str:
     """Configuration hash of one model's grasp set: planner parameters and version, file version, mesh."""
     text = json.dumps({"planner": params.digest(), "planner_version": PLANNER_VERSION,
@@ -226,7 +234,13 @@ def database_status(models: Iterable[str] | None = None, *, out_dir: Path | None
     out = Path(out_dir or database_dir())
     calibration = calibration or load_grasp_calibration()
     database = load_database()
-    names = sorted(database) if models is None else sorted(models)
+    if models is None:  # issue 16: by default the models whose grasps live in ``out`` (user or built-in)
+        from drake_grasp.objects import user_models
+
+        in_user = out.resolve() == user_models.user_database_dir().resolve()
+        names = sorted(n for n in database if user_models.is_user_model(n) == in_user)
+    else:
+        names = sorted(models)
     entries = read_manifest(out).get("models", {})
     rows = []
     for name in names:
@@ -296,6 +310,12 @@ def build_database(models: Sequence[str] | None = None, workers: int | None = 1,
     """
     from drake_grasp.jobs import run_jobs
 
+    if out_dir is None and models is not None:  # issue 16: user models' grasps go to the user database
+        folders = {model_database_dir(n) for n in models}
+        if len(folders) > 1:
+            raise ValueError("these models mix built-in and user models, whose grasps live in different folders "
+                             f"({', '.join(sorted(map(str, folders)))}); build them in two runs")
+        out_dir = folders.pop() if folders else None
     out = Path(out_dir or database_dir())
     out.mkdir(parents=True, exist_ok=True)
     calibration = calibration or load_grasp_calibration()
@@ -377,7 +397,7 @@ def load_model_grasps(name: str, out_dir: Path | None = None) -> ModelGrasps:
     FileNotFoundError
         If the model has not been built (``drake-grasp db build --models NAME``).
     """
-    path = Path(out_dir or database_dir()) / f"{name}.npz"
+    path = Path(out_dir or model_database_dir(name)) / f"{name}.npz"  # issue 16: a user model's own folder
     try:
         stamp = path.stat().st_mtime_ns
     except FileNotFoundError:

@@ -295,20 +295,24 @@ def _wall_thickness(model) -> float:
 
 
 @functools.lru_cache(maxsize=4)
-def _default_database(root: str, stamp: int, params: DistanceFieldParams) -> RecognitionDatabase:
+def _default_database(root: str, stamp: int, params: DistanceFieldParams, user: tuple = ()) -> RecognitionDatabase:
     from drake_grasp.objects.models import load_database
 
-    return load_recognition_database(load_database(Path(root)), params, progress=True)
+    # Issue 16: the built-in models and the user's own (whose fields are built on demand like the others).
+    return load_recognition_database(load_database(Path(root), include_user=True), params, progress=True)
 
 
 def default_database(params: DistanceFieldParams = DistanceFieldParams()) -> RecognitionDatabase:
-    """The whole model database's fields, loaded once per process (reloaded if the manifest changes)."""
+    """The fields of the whole model database and of the user's models, loaded once per process
+    (reloaded if the manifest or the user models change)."""
+    from drake_grasp.objects.user_models import user_database_stamp
+
     root = paths.objects_dir().resolve()
     try:
         stamp = (root / "manifest.json").stat().st_mtime_ns
     except FileNotFoundError:
         stamp = -1
-    return _default_database(str(root), stamp, params)
+    return _default_database(str(root), stamp, params, user_database_stamp())
 
 
 # ---------------------------------------------------------------------------------------------------
