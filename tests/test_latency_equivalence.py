@@ -227,4 +227,4 @@ def test_benchmark_stages_reproduce_the_plan_and_summaries(mug):
     summary = latency.summarize(rows)
     assert summary["database"]["plan"]["max"] == pytest.approx(0.10)
     assert summary["all"]["explicit_ratio"]["n"] == 6
-    assert set(summary["targets"]) >= {"database: plan median <= 50 ms", "novel: plan max <= 150 ms"}
+    assert set(summary["targets"]) >= {"database: plan median <= 50 ms (wall)", "novel: plan max <= 150 ms (wall)"}

@@ -18,7 +18,8 @@ made. Per stage the benchmark reports the median, the 90th percentile and the ma
                   pooling, bounds, threshold, merge);
 ``plan``          :func:`~drake_grasp.planning.collaborative.plan_collaborative` itself, end to end
                   (cluster + detections in, ranked grasps out): the figure the targets refer to;
-``total``         segment + recognize + plan: from the cloud to the ranked grasps.
+``total``         segment + recognize + plan: from the cloud to the ranked grasps;
+``plan_cpu``, ``total_cpu``  the same as process CPU time (less disturbed by other processes).
 
 Every timed stage is repeated (``repeats``, default 3, after one untimed warm-up plan whose time is
 kept as ``first_plan_s``: the per-model caches are built there) and its median taken per run. The
@@ -79,6 +80,8 @@ TARGETS = {"plan_median_s": 0.050, "plan_max_s": 0.150, "total_median_s": 0.150,
 STAGES = ("render", "segment", "recognize", "cluster_plan", "proposals", "eval/cluster",
           *(f"eval/d{i}" for i in range(1, MAX_DETECTIONS + 1)), "eval/detections", "eval/total", "combine",
           "plan", "total")
+#: The same two figures as process CPU time (less disturbed by other processes on a shared machine).
+CPU_STAGES = ("plan_cpu", "total_cpu")
 
 
 def _load1() -> float:
@@ -163,13 +166,14 @@ def perceive(name: str, pose=DEFAULT_POSE, seed: int = 0):
 
 
 def _median_time(fn, repeats: int):
-    """(median seconds over ``repeats`` calls, last result)."""
-    times, out = [], None
+    """(median wall seconds, median process-CPU seconds, last result) over ``repeats`` calls."""
+    times, cpu, out = [], [], None
     for _ in range(max(1, repeats)):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
+        cpu.append(time.process_time() - c)
         times.append(time.perf_counter() - t)
-    return float(np.median(times)), out
+    return float(np.median(times)), float(np.median(cpu)), out
 
 
 def plan_stages(cluster, table, detections, calibration=None) -> dict:
@@ -306,7 +310,7 @@ def run_latency_benchmark(names=None, *, conditions=CONDITIONS, pose=DEFAULT_POS
     with _pinned(cpu):
         for name in tqdm(names, desc="latency", disable=not progress):
             points, cluster0, table0, render_s, _ = perceive(name, pose, seed)
-            seg_s, seg = _median_time(lambda: segment_cloud(points), repeats)
+            seg_s, seg_cpu, seg = _median_time(lambda: segment_cloud(points), repeats)
             target = nearest_cluster(seg, pose[:2])
             cluster = seg.clusters[target] if target is not None else None
             table = seg.table
@@ -319,18 +323,22 @@ def run_latency_benchmark(names=None, *, conditions=CONDITIONS, pose=DEFAULT_POS
                     continue
                 exclude = (name,) if condition == "novel" else ()
                 try:
-                    rec_s, dets = _median_time(lambda: recognize_cluster(cluster, table, exclude=exclude), repeats)
+                    rec_s, rec_cpu, dets = _median_time(lambda: recognize_cluster(cluster, table, exclude=exclude),
+                                                        repeats)
                 except ValueError as exc:
-                    rec_s, dets = 0.0, []
+                    rec_s, rec_cpu, dets = 0.0, 0.0, []
                     row["recognition_reason"] = str(exc)
                 row["recognize"] = rec_s
                 t = time.perf_counter()
                 plan = plan_collaborative(cluster, table, dets, cluster_calibration=cal)
                 row["first_plan_s"] = time.perf_counter() - t
-                plan_s, plan = _median_time(lambda: plan_collaborative(cluster, table, dets, cluster_calibration=cal),
+                plan_s, plan_cpu, plan = _median_time(lambda: plan_collaborative(cluster, table, dets,
+                                                                                 cluster_calibration=cal),
                                             repeats)
                 row["plan"] = plan_s
                 row["total"] = seg_s + rec_s + plan_s
+                row["plan_cpu"] = plan_cpu
+                row["total_cpu"] = seg_cpu + rec_cpu + plan_cpu
                 staged = [plan_stages(cluster, table, dets, cal) for _ in range(max(1, repeats))]
                 for key in STAGES:
                     if key in staged[0]:
@@ -386,7 +394,7 @@ def summarize(rows) -> dict:
     groups = {c: [r for r in rows if r["condition"] == c] for c in dict.fromkeys(r["condition"] for r in rows)}
     groups["all"] = list(rows)
     for label, group in groups.items():
-        stats = {k: s for k in (*STAGES, "first_plan_s") if (s := _stats(group, k)) is not None}
+        stats = {k: s for k in (*STAGES, *CPU_STAGES, "first_plan_s") if (s := _stats(group, k)) is not None}
         # The explicit metric only enters plans with a trusted detection (weight > 0.001); with the
         # cluster alone both paths are the same computation, so those runs are left out of the ratio.
         runs = [r for r in group if "explicit_ratio" in r and np.isfinite(r["explicit_ratio"])
@@ -406,11 +414,14 @@ def summarize(rows) -> dict:
         if c == "all":
             continue
         s = out[c]
-        if "plan" in s:
-            met[f"{c}: plan median <= 50 ms"] = s["plan"]["median"] <= TARGETS["plan_median_s"]
-            met[f"{c}: plan max <= 150 ms"] = s["plan"]["max"] <= TARGETS["plan_max_s"]
-    if "total" in out["all"]:
-        met["segment + recognize + plan median <= 150 ms"] = out["all"]["total"]["median"] <= TARGETS["total_median_s"]
+        for key, label in (("plan", "wall"), ("plan_cpu", "CPU")):
+            if key in s:
+                met[f"{c}: plan median <= 50 ms ({label})"] = s[key]["median"] <= TARGETS["plan_median_s"]
+                met[f"{c}: plan max <= 150 ms ({label})"] = s[key]["max"] <= TARGETS["plan_max_s"]
+    for key, label in (("total", "wall"), ("total_cpu", "CPU")):
+        if key in out["all"]:
+            met[f"segment + recognize + plan median <= 150 ms ({label})"] = (out["all"][key]["median"]
+                                                                            <= TARGETS["total_median_s"])
     if "explicit_ratio" in out["all"]:
         met["explicit / regression >= 500 (median over runs with a trusted detection)"] = (
             out["all"]["explicit_ratio"]["median"] >= TARGETS["explicit_ratio_min"])
@@ -431,7 +442,7 @@ def print_summary(result: dict, file=None) -> None:
         print(f"\n{label} (load average {load.get('min', float('nan')):.2f}-{load.get('max', float('nan')):.2f}, "
               f"stage breakdown reproduces plan_collaborative: {s['same_grasps']})", file=f)
         print(f"{'stage':16s} {'median':>9s} {'p90':>9s} {'max':>9s}  worst", file=f)
-        for key in (*STAGES, "first_plan_s"):
+        for key in (*STAGES, *CPU_STAGES, "first_plan_s"):
             st = s.get(key)
             if st is None or (key.startswith("eval/d") and st["max"] == 0.0):
                 continue
