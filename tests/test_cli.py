@@ -382,3 +382,35 @@ def test_plan_from_a_depth_image_of_your_own(tmp_path, capsys):
     assert main(["plan", "--depth", str(tmp_path / "bad.npy"), "--intrinsics", str(tmp_path / "k.json"),
                  "--camera-pose", str(tmp_path / "X_WC.npy")]) == 2
     assert "no valid depth" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # plans the new model's offline grasps (~30 s)
+def test_models_add_list_and_remove_your_own_object(tmp_path, capsys, monkeypatch):
+    import trimesh
+
+    monkeypatch.setenv("DRAKE_GRASP_USER_MODELS", str(tmp_path / "user"))
+    mesh = trimesh.creation.box(extents=(60.0, 100.0, 45.0))  # millimetres, y up
+    mesh.apply_translation([0.0, 50.0, 0.0])
+    path = tmp_path / "block.stl"
+    mesh.export(path)
+    assert main(["models", "add", str(path), "--name", "my_block", "--class", "box", "--scale", "0.001",
+                 "--up-axis", "y", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["name"] == "my_block" and row["grasps"] > 0
+    assert sorted(round(d, 3) for d in row["dimensions"]) == [0.045, 0.06, 0.1]
+    assert main(["models", "list", "--user", "--json"]) == 0
+    assert [r["name"] for r in json.loads(capsys.readouterr().out)["models"]] == ["my_block"]
+    assert main(["models", "--json"]) == 0
+    assert "my_block" in [r["name"] for r in json.loads(capsys.readouterr().out)["models"]]
+    assert main(["models", "add", str(path), "--name", "can_soup", "--class", "box"]) == 2
+    assert "built-in" in capsys.readouterr().err
+    assert main(["models", "remove", "my_block"]) == 0
+    assert main(["models", "list", "--user", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["models"] == []
+
+
+def test_models_options_belong_to_their_action(capsys):
+    assert main(["models", "list", "--name", "x"]) == 2
+    assert "for `models add`" in capsys.readouterr().err
+    assert main(["models", "add", "--name", "x", "--class", "box"]) == 2
+    assert "needs the mesh file" in capsys.readouterr().err

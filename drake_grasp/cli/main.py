@@ -174,9 +174,54 @@ def _add_planner(p) -> None:
 # --- models, scene, recognize ------------------------------------------------------------------
 
 
+def _models_add(args) -> int:
+    from drake_grasp.objects.user_models import add_user_model, describe_user_models
+
+    if not args.target:
+        raise CliError("models add needs the mesh file: drake-grasp models add MESH --name NAME --class CLASS")
+    if not args.name or not args.object_class:
+        raise CliError("models add needs --name NAME and --class CLASS")
+    start = time.perf_counter()
+    model = add_user_model(args.target, args.name, args.object_class, symmetric=args.symmetric, scale=args.scale,
+                           up_axis=args.up_axis, workers=args.workers, scheduler=args.scheduler, progress=True)
+    row = next(r for r in describe_user_models() if r["name"] == model.name)
+    _emit(row, args.json)
+    _log(f"added {model.name} ({row['object_class']}, {row['grasps']} grasps, {row['positive']} of positive quality) "
+         f"in {time.perf_counter() - start:.1f} s to {row['directory']}")
+    return 0
+
+
 def cmd_models(args) -> int:
     from drake_grasp.objects import models as object_models
 
+    add_options = (args.name, args.object_class, args.symmetric, args.scale != 1.0, args.up_axis != "z",
+                   args.workers != 1, args.scheduler)
+    if args.action != "add" and any(add_options):
+        raise CliError("--name, --class, --symmetric, --scale, --up-axis, --workers and --scheduler are for "
+                       "`models add`")
+    if args.action == "add":
+        return _models_add(args)
+    if args.action == "remove":
+        from drake_grasp.objects.user_models import remove_user_model
+
+        if not args.target:
+            raise CliError("models remove needs the model's name")
+        removed = remove_user_model(args.target)
+        _log(f"removed {args.target} ({len(removed)} paths)")
+        return 0
+    if args.target:
+        raise CliError(f"models list takes no argument (got {args.target!r})")
+    if args.user:
+        from drake_grasp.objects.user_models import describe_user_models, user_models_dir
+
+        rows = describe_user_models()
+        if args.json is not None:
+            _emit({"models": rows}, args.json)
+            return 0
+        for r in rows:
+            print(f"{r['name']:<22} {r['object_class']:<11} {r['grasps']:>4} grasps  {r['directory']}")
+        print(f"{len(rows)} user models in {user_models_dir()}")
+        return 0
     if args.out and not args.regenerate:
         raise CliError("--out is where --regenerate writes")
     if args.regenerate:
@@ -662,10 +707,21 @@ def build_parser() -> argparse.ArgumentParser:
         prog="drake-grasp", description="Collaborative grasp planning with multiple object representations, in Drake.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("models", help="list the object model database")
+    p = sub.add_parser("models", help="the object model database: list it, or add and remove your own models")
+    p.add_argument("action", nargs="?", choices=["list", "add", "remove"], default="list",
+                   help="list (default), add MESH, remove NAME")
+    p.add_argument("target", nargs="?", metavar="MESH|NAME", help="add: your mesh file; remove: a user model's name")
     _add_json(p)
-    p.add_argument("--regenerate", action="store_true", help="regenerate the database deterministically")
+    p.add_argument("--regenerate", action="store_true", help="regenerate the built-in database deterministically")
     p.add_argument("--out", metavar="DIR", help="with --regenerate: write here instead of models/objects")
+    p.add_argument("--user", action="store_true", help="list: only your own models (DRAKE_GRASP_USER_MODELS)")
+    p.add_argument("--name", help="add: the new model's name")
+    p.add_argument("--class", dest="object_class", help="add: its class (mug, bottle, ..., or other)")
+    p.add_argument("--symmetric", action="store_true", default=None,
+                   help="add: rotationally symmetric about z (default: detected from the mesh)")
+    p.add_argument("--scale", type=float, default=1.0, help="add: scale to metres (0.001 for millimetres)")
+    p.add_argument("--up-axis", choices=("x", "y", "z"), default="z", help="add: the mesh's up axis (default z)")
+    _add_workers(p)
     p.set_defaults(func=cmd_models)
 
     p = sub.add_parser("scene", help="settle a tabletop scene, render the head camera's cloud, segment it")
