@@ -338,3 +338,25 @@ def test_any_convex_blob_ends_in_the_object_frame(tmp_path, points, offset):
     mesh = _check_model_files(model)
     assert mesh.volume == pytest.approx(hull.volume, rel=1e-4)
     os.remove(path)
+
+
+def test_a_large_hole_in_a_non_convex_scan_is_filled_not_hulled():
+    """trimesh fills holes of three or four edges only; a scan's larger hole is closed with Open3D, so a
+    non-convex shape (an L-shaped block) keeps its shape instead of becoming its convex hull."""
+    import trimesh
+
+    from drake_grasp.objects.user_mesh import repair
+
+    a = trimesh.creation.box(extents=(0.10, 0.04, 0.05))
+    b = trimesh.creation.box(extents=(0.04, 0.10, 0.05))
+    b.apply_translation([-0.03, 0.03, 0.0])
+    block = trimesh.boolean.union([a, b], engine="manifold")
+    solid_volume = block.volume
+    block = block.subdivide().subdivide()
+    top = np.flatnonzero((block.face_normals[:, 2] > 0.99) & (block.triangles_center[:, 0] > 0.0))
+    holed = trimesh.Trimesh(block.vertices, np.delete(block.faces, top[:12], axis=0), process=False)
+    assert not holed.is_watertight
+    fixed, actions = repair(holed)
+    assert fixed.is_watertight and not any("convex hull" in a for a in actions), actions
+    assert fixed.volume == pytest.approx(solid_volume, rel=0.02)
+    assert fixed.convex_hull.volume > 1.2 * fixed.volume  # still L-shaped

@@ -145,10 +145,12 @@ def _fix_winding(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def _fill_holes(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Fill boundary holes (trimesh.repair; open3d's hole filling if trimesh lacks networkx)."""
+    """Fill boundary holes: trimesh.repair first (it closes holes of three or four edges), then Open3D's
+    hole filling for what is still open (a scan's larger holes), or when trimesh lacks networkx."""
     try:
         trimesh.repair.fill_holes(mesh)
-        return mesh
+        if mesh.is_watertight:
+            return mesh
     except ImportError:
         pass
     import open3d as o3d
