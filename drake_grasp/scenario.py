@@ -44,9 +44,14 @@ class TableConfig:
     depth: float = 0.6  # extent along x
     width: float = 1.2  # extent along y
     thickness: float = 0.04
-    hydroelastic_modulus: float = 1.0e7  # Pa; compliant so rigid objects get hydroelastic contact
-    hunt_crossley_dissipation: float = 5.0
     friction: float = 0.6
+    #: Contact of the table (and the floor) with what stands on it. False (the default): point contact
+    #: with the objects' convex hulls, which holds a resting object as well and costs a sixth of the
+    #: simulation time per object; True: compliant hydroelastic with the modulus and dissipation below
+    #: (the gripper's pads are compliant hydroelastic either way).
+    hydroelastic: bool = False
+    hydroelastic_modulus: float = 1.0e7  # Pa
+    hunt_crossley_dissipation: float = 5.0
 
 
 @dc.dataclass

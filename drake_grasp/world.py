@@ -40,11 +40,15 @@ class PlacedObject:
         return self.model.name
 
 
-def _compliant(modulus: float, dissipation: float, friction: float, resolution: float) -> ProximityProperties:
+def _support(table, dissipation: float, resolution: float) -> ProximityProperties:
+    """Contact properties of a support surface (the table, the floor): point contact with friction, or
+    compliant hydroelastic with ``table.hydroelastic``."""
     props = ProximityProperties()
-    AddCompliantHydroelasticProperties(resolution_hint=resolution, hydroelastic_modulus=modulus, properties=props)
-    props.AddProperty("material", "hunt_crossley_dissipation", dissipation)
-    props.AddProperty("material", "coulomb_friction", CoulombFriction(friction, friction))
+    if table.hydroelastic:
+        AddCompliantHydroelasticProperties(resolution_hint=resolution, hydroelastic_modulus=table.hydroelastic_modulus,
+                                           properties=props)
+        props.AddProperty("material", "hunt_crossley_dissipation", dissipation)
+    props.AddProperty("material", "coulomb_friction", CoulombFriction(table.friction, table.friction))
     return props
 
 
@@ -55,11 +59,11 @@ def table_pose(scenario: Scenario) -> RigidTransform:
 
 
 def add_table(plant: MultibodyPlant, scenario: Scenario) -> str:
-    """Weld a compliant-hydroelastic table top to the world; returns the geometry name."""
+    """Weld the table top to the world (contact: :attr:`~drake_grasp.scenario.TableConfig.hydroelastic`);
+    returns the geometry name."""
     table = scenario.table
     shape = Box(table.depth, table.width, table.thickness)
-    props = _compliant(table.hydroelastic_modulus, table.hunt_crossley_dissipation, table.friction,
-                       max(table.depth, table.width))
+    props = _support(table, table.hunt_crossley_dissipation, max(table.depth, table.width))
     X_WT = table_pose(scenario)
     world = plant.world_body()
     plant.RegisterCollisionGeometry(world, X_WT, shape, "table_collision", props)
@@ -68,10 +72,10 @@ def add_table(plant: MultibodyPlant, scenario: Scenario) -> str:
 
 
 def add_floor(plant: MultibodyPlant, scenario: Scenario, size: float = 4.0) -> str:
-    """Weld a compliant floor (top at z = 0) under everything, where the drop zone's objects land."""
+    """Weld a floor (top at z = 0) under everything, where the drop zone's objects land (contact as the table's)."""
     table = scenario.table
     shape = Box(size, size, 0.05)
-    props = _compliant(table.hydroelastic_modulus, 50.0, table.friction, 0.5)
+    props = _support(table, 50.0, 0.5)
     X_WF = RigidTransform([0.0, 0.0, -0.025])
     world = plant.world_body()
     plant.RegisterCollisionGeometry(world, X_WF, shape, "floor_collision", props)
