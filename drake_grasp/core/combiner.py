@@ -4,10 +4,13 @@
     C(r_d^i | o) = P_i / sum_j P_j * max_k P_k            (detection i, Eq. 6)
     C(s | g, o)  = sum_r C(r | o) C(s | g, r)             (consensus, Eq. 1)
 
-:func:`combine` pools the proposals of the trusted representations, scores every pooled grasp
+:func:`combine` pools the proposals of the trusted representations, scores the pooled grasps
 with every trusted representation's evaluator, and post-processes like the original
 implementation: drop grasps below 0.3, merge near-duplicates greedily (1 cm, 15 degrees, half
-turn about the approach axis included), keep the best 100, sorted.
+turn about the approach axis included), keep the best 100, sorted. By default it evaluates only
+what can change that answer (:func:`_lazy_consensus`: per-grasp bounds from the evaluators, a
+certified greedy merge), exactly; ``skip_bound`` (0.005) leaves out the representations whose
+largest possible terms are negligible (every consensus low by at most that).
 """
 
 from __future__ import annotations
@@ -76,6 +79,37 @@ def _close(P, X, YZ, Pb, Xb, YZb, r2: float, s_min: float) -> np.ndarray:
     return (d2 <= r2) & (overlap >= s_min - 1e-12)
 
 
+def _greedy_independent(n: int, pairs: np.ndarray) -> np.ndarray:
+    """Nodes 0..n-1 kept by the greedy walk in index order (a node is kept unless a kept node before
+    it is its neighbour), in increasing order; ``pairs`` (P, 2) are the edges.
+
+    Vectorised in rounds: a node none of whose earlier neighbours is still undecided is decided
+    (kept, unless an earlier neighbour was kept: then it is already suppressed), and the neighbours
+    of the nodes kept in a round are suppressed; the walk's verdicts, in as many rounds as the
+    longest chain of undecided earlier neighbours."""
+    if n == 0:
+        return np.zeros(0, dtype=np.intp)
+    if not len(pairs):
+        return np.arange(n, dtype=np.intp)
+    lo = np.minimum(pairs[:, 0], pairs[:, 1]).astype(np.intp)
+    hi = np.maximum(pairs[:, 0], pairs[:, 1]).astype(np.intp)
+    state = np.zeros(n, np.int8)  # 0 undecided, 1 kept, 2 suppressed
+    while True:
+        undecided = state == 0
+        if not undecided.any():
+            break
+        # An undecided node waits while an earlier neighbour is undecided.
+        live = undecided[lo] & undecided[hi]
+        waiting = np.zeros(n, bool)
+        waiting[hi[live]] = True
+        now = undecided & ~waiting
+        state[now] = 1
+        # Their later neighbours are suppressed (earlier ones are decided already).
+        hit = now[lo] & (state[hi] == 0)
+        state[hi[hit]] = 2
+    return np.flatnonzero(state == 1)
+
+
 def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
                           merge_angle: float = np.deg2rad(15), max_grasps: int | None = None
                           ) -> np.ndarray:
@@ -122,7 +156,6 @@ def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
         # Close pairs among the chunk's unblocked grasps: positions by k-d tree (the same <= radius
         # test as the dense one), then the orientation test on those pairs.
         pairs = cKDTree(Pc[free]).query_pairs(float(merge_distance), output_type="ndarray")
-        nbr = [[] for _ in range(len(free))]
         if len(pairs):
             a, b = free[pairs[:, 0]], free[pairs[:, 1]]
             d = Pc[a] - Pc[b]
@@ -130,20 +163,11 @@ def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
             xx = np.einsum("ij,ij->i", Xc[a], Xc[b])
             ww = np.einsum("ij,ij->i", YZc[a], YZc[b])
             ok &= np.clip((1.0 + xx + np.abs(ww)) * 0.25, 0.0, 1.0) >= s_min - 1e-12
-            for i, j in pairs[ok].tolist():
-                nbr[i].append(j)
-                nbr[j].append(i)
-        out = np.zeros(len(free), bool)
-        new = []
-        for i in range(len(free)):
-            if out[i]:
-                continue
-            new.append(free[i])
-            if len(kept) + len(new) == limit:
-                break
-            if nbr[i]:
-                out[nbr[i]] = True
-        if new:
+            pairs = pairs[ok]
+        new = free[_greedy_independent(len(free), pairs)]  # in walk order
+        if len(kept) + len(new) > limit:
+            new = new[:limit - len(kept)]
+        if len(new):
             kept.extend(idx[new].tolist())
             if len(kept) >= limit:
                 break
