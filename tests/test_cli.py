@@ -328,11 +328,8 @@ def test_demo_writes_its_outputs(tmp_path, capsys):
         assert system in dot
     err = capsys.readouterr().err
     assert "attempt 1: can_soup" in err and "LIFTED" in err
-    # One self-contained recording of the run: the robot, and what it saw and planned at the look.
-    html = (out / "run.html").read_text()
-    assert len(html) > 100_000
-    for path in ("looks/0/clusters/0", "looks/0/grasps/000", "looks/0/chosen", "r_gripper_palm_link"):
-        assert path in html, path
+    # One self-contained recording of the run (its content is checked in tests/test_station.py).
+    assert (out / "run.html").stat().st_size > 1_000_000
 
 
 @pytest.mark.slow  # one station run

@@ -137,3 +137,19 @@ def test_the_diagram_is_documented_by_its_graphviz():
     ports = {p for s in station.diagram.GetSystems() for p in
              [s.get_input_port(i).get_name() for i in range(s.num_input_ports())]}
     assert {"segmentation", "detections", "cluster_plan", "representations", "world_model", "choice"} <= ports
+
+
+@pytest.mark.slow  # one PR2 execution, recorded
+def test_meshcat_shows_what_the_robot_saw_and_planned_at_each_look():
+    from pydrake.geometry import Meshcat
+
+    meshcat = Meshcat()
+    station = build_station(_scenario(ObjectPlacement(model="can_soup", x=0.65, y=-0.05)), planner="cluster",
+                            meshcat=meshcat)
+    report = run_report(run_station(station, record=True))
+    assert report.success, report.reason
+    for path in ("looks/0/clusters/0", "looks/0/grasps/000/palm", "looks/0/chosen", "visualizer/pr2",
+                 "visualizer/table_visual"):
+        assert meshcat.HasPath(f"/drake/{path}"), path
+    assert not meshcat.HasPath("/drake/looks/1")  # one look: the table was not cleared, the run is one attempt
+    assert len(meshcat.StaticHtml()) > 1_000_000
