@@ -122,7 +122,8 @@ def combine_plans(cluster: Cluster, table: TablePlane, cluster_plan: ClusterPlan
     evaluators = [cluster_evaluator(cluster, table, params=cluster_params, calibration=cluster_calibration)]
     evaluators += [r.evaluator for r in reps]
     result = combine(proposals, evaluators, [w_cluster, *w_detect], return_components=True, **combine_options)
-    n_proposals = int(sum(len(p) for p, used in zip(proposals, result.evaluated) if used))
+    pooled = result.pooled if result.pooled is not None else result.evaluated
+    n_proposals = int(sum(len(p) for p, used in zip(proposals, pooled) if used))
     reason = ""
     if not len(result.grasps):
         reason = ("no proposals: " + (cluster_plan.reason or "the cluster planner found none") if n_proposals == 0
