@@ -22,6 +22,7 @@ Both take the detections as :class:`drake_grasp.recognition.recognizer.Detection
 from __future__ import annotations
 
 import dataclasses as dc
+import inspect
 import time
 
 import numpy as np
@@ -31,6 +32,8 @@ from drake_grasp.planning.cluster import ClusterPlan, ClusterPlannerParams, clus
 from drake_grasp.curves import ScoreCalibration, load_cluster_calibration as load_calibration
 from drake_grasp.core import GraspSet, combine, representation_weights
 from drake_grasp.perception.segmentation import Cluster, TablePlane
+
+_COMBINE_MIN_WEIGHT = inspect.signature(combine).parameters["min_weight"].default
 
 #: The paper's naive planner keeps the top model's grasps above this success probability.
 NAIVE_THRESHOLD = 0.9
@@ -118,7 +121,11 @@ def combine_plans(cluster: Cluster, table: TablePlane, cluster_plan: ClusterPlan
     """
     start = time.perf_counter()
     w_cluster, w_detect = representation_weights([r.probability for r in reps])
-    proposals = [cluster_plan.grasps] + [r.proposals for r in reps]
+    # combine neither pools nor evaluates a representation at or below min_weight: its proposals are
+    # not built (a detection's are its model's grasps moved to the world, ~0.5 ms each).
+    min_weight = combine_options.get("min_weight", _COMBINE_MIN_WEIGHT)
+    proposals = [cluster_plan.grasps] + [r.proposals if w > min_weight else GraspSet.empty()
+                                         for r, w in zip(reps, w_detect)]
     evaluators = [cluster_evaluator(cluster, table, params=cluster_params, calibration=cluster_calibration)]
     evaluators += [r.evaluator for r in reps]
     result = combine(proposals, evaluators, [w_cluster, *w_detect], return_components=True, **combine_options)

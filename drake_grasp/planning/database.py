@@ -253,9 +253,25 @@ class DetectionRepresentation:
     model: str
     X_WO: np.ndarray
     probability: float
-    proposals: GraspSet
+    proposals: GraspSet | None
     evaluator: ModelEvaluator
     quality: np.ndarray | None = None
+    #: The model's grasp set in its own frame: with ``proposals=None`` they are this moved to X_WO on
+    #: first use (a representation the combiner does not pool never pays for the move).
+    model_frame: GraspSet | None = None
+
+    def __post_init__(self):
+        if self.proposals is None and self.model_frame is None:
+            raise ValueError("a DetectionRepresentation needs its proposals or its model-frame grasps")
+
+    def __getattribute__(self, name):
+        if name == "proposals":
+            props = object.__getattribute__(self, "proposals")
+            if props is None:
+                props = object.__getattribute__(self, "model_frame").transform(object.__getattribute__(self, "X_WO"))
+                object.__setattr__(self, "proposals", props)
+            return props
+        return object.__getattribute__(self, name)
 
     def nominal_probability(self, calibration: GraspCalibration | None = None) -> np.ndarray:
         """(N,) P(success) of each proposal from its own quality: the Fig. 5 curve (the committed one by
@@ -280,17 +296,18 @@ def representations(detections, *, explicit: bool = False, top: int | None = Non
     out = []
     for det in _detections(detections)[:top]:
         try:
-            props = proposals(det.model, det.X_WO)
+            own = model_grasps(det.model)
             quality = load_model_grasps(det.model).quality
         except FileNotFoundError:
             continue
-        if len(quality) != len(props):  # the database file changed between the two reads
-            props = proposals(det.model, det.X_WO)
+        if len(quality) != len(own):  # the database file changed between the two reads
+            own = model_grasps(det.model)
             quality = load_model_grasps(det.model).quality
-            if len(quality) != len(props):
+            if len(quality) != len(own):
                 raise RuntimeError(f"the grasp database entry of {det.model} changed while it was read")
-        out.append(DetectionRepresentation(det.model, _pose(det.X_WO), float(det.probability), props,
-                                           ModelEvaluator(det.model, det.X_WO, explicit), quality))
+        # Proposals are moved to the world on first use (proposals(): the same transform).
+        out.append(DetectionRepresentation(det.model, _pose(det.X_WO), float(det.probability), None,
+                                           ModelEvaluator(det.model, det.X_WO, explicit), quality, own))
     return out
 
 
