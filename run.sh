@@ -8,7 +8,8 @@
 #
 # Set-up (idempotent, quick when nothing changed): finds Python 3.12+, installs the libusb-1.0
 # system library Open3D needs (apt-get, as root or with sudo), creates .venv and installs the
-# package with its test extras. DRAKE_GRASP_PYTHON=/path/to/python3.12 overrides the search.
+# package with its test extras; for `test`, also Debian's Chromium (the browser tests).
+# DRAKE_GRASP_PYTHON=/path/to/python3.12 overrides the search.
 set -euo pipefail
 cd "$(dirname "$0")"
 VENV=.venv
@@ -53,6 +54,18 @@ ensure_libusb() {
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq libusb-1.0-0 >/dev/null
 }
 
+ensure_chromium() {  # the browser tests open Meshcat pages in headless Chromium
+  if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then return; fi
+  if ! command -v apt-get >/dev/null 2>&1; then
+    log "Chromium is missing and apt-get is not available: the browser tests will be skipped"; return
+  fi
+  local sudo=""
+  [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  log "installing Chromium for the browser tests (first time: about a minute)"
+  $sudo apt-get update -qq >/dev/null
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq chromium >/dev/null
+}
+
 ensure_venv() {
   ensure_libusb
   local stamp="$VENV/.drake_grasp_installed" want
@@ -83,7 +96,7 @@ cmd="${1:-demo}"
 case "$cmd" in
   setup) ensure_venv ;;
   demo) ensure_venv; exec "$VENV/bin/drake-grasp" demo "$@" ;;
-  test) ensure_venv; exec "$VENV/bin/python" -m pytest "$@" ;;
+  test) ensure_venv; ensure_chromium; exec "$VENV/bin/python" -m pytest "$@" ;;
   cli) ensure_venv; exec "$VENV/bin/drake-grasp" "$@" ;;
   *) log "unknown job '$cmd': use demo, test, setup or cli"; exit 2 ;;
 esac

@@ -35,8 +35,16 @@ def gripper_sketch(opening: float, thickness: float = DRAW_THICKNESS) -> list[tu
     ]
 
 
+def first_per_object(object_id, k: int) -> np.ndarray:
+    """Indices of the first ``k`` grasps of each object (by ``object_id`` (N,)), in their original order:
+    the best of each object in a ranked set, so that one well-scored object does not hide the others."""
+    object_id = np.asarray(object_id)
+    keep = [np.flatnonzero(object_id == i)[:k] for i in np.unique(object_id)]
+    return np.sort(np.concatenate(keep)) if keep else np.zeros(0, dtype=np.int64)
+
+
 def draw_grasps(meshcat: Meshcat, grasps, prefix: str = "grasps", max_grasps: int = 50,
-                cmap: str = "viridis", thickness: float = DRAW_THICKNESS) -> None:
+                cmap: str = "viridis", thickness: float = DRAW_THICKNESS, per_object: int | None = None) -> None:
     """Draw grasps as small grippers coloured by confidence (``cmap``; yellow = high for viridis).
 
     Parameters
@@ -47,8 +55,11 @@ def draw_grasps(meshcat: Meshcat, grasps, prefix: str = "grasps", max_grasps: in
     prefix : Meshcat path; everything under it is replaced.
     max_grasps : draw at most the first this many (the best, for a sorted set).
     thickness : of the drawn plates (m).
+    per_object : if given, first keep at most this many of each object (``grasps.object_id``).
     """
     meshcat.Delete(prefix)
+    if per_object is not None:
+        grasps = grasps[first_per_object(grasps.object_id, per_object)]
     n = min(len(grasps), max_grasps)
     colours = confidence_colour(grasps.confidence[:n], cmap)
     for i in range(n):

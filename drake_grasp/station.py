@@ -267,9 +267,13 @@ def build_station(
     builder.Connect(executive.status_output_port, monitor.status_input_port)
 
     if meshcat is not None:
-        from drake_grasp.visualization import LookDrawer
+        from drake_grasp.visualization import VIEW_AIM_HEIGHT, LookDrawer, aim_view
 
         MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, MeshcatVisualizerParams(role=Role.kIllustration))
+        # The viewer (not the robot) knows the scene's layout: open on the objects (their mean position).
+        xy = (np.mean([[o.x, o.y] for o in scenario.objects], axis=0) if scenario.objects
+              else [table.near_edge_x + table.depth / 2, 0.0])
+        aim_view(meshcat, [xy[0], xy[1], table.height + VIEW_AIM_HEIGHT])
         drawer = builder.AddNamedSystem("look_drawer", LookDrawer(meshcat))
         builder.Connect(executive.status_output_port, drawer.status_input_port)
     diagram = builder.Build()
@@ -603,7 +607,7 @@ def plan_scenario(scenario: Scenario, *, planner: str = "collaborative", conditi
         station.diagram.ForcedPublish(context)
         draw_segmentation(meshcat, station.point_cloud(context)[np.all(np.isfinite(station.point_cloud(context)), 1)],
                           station.segmentation(context))
-        draw_grasps(meshcat, plan.grasps)
+        draw_grasps(meshcat, plan.grasps, per_object=max(1, 50 // max(1, len(scenario.objects))))
     return report, plan
 
 

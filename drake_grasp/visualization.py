@@ -20,6 +20,34 @@ CLUSTER_COLOURS = np.array(
 )
 
 
+#: Where the viewer's camera starts, relative to the point it looks at (world frame, m): in front of
+#: the table and to the robot's right, above it, so that the arm, the table top and the target object
+#: are all in view (Meshcat's own default looks at the world origin from metres away).
+VIEW_OFFSET = np.array([0.75, -0.75, 0.6])
+
+#: Height above the table top that the view aims at (m): about the middle of a household object.
+VIEW_AIM_HEIGHT = 0.06
+
+
+def aim_view(meshcat: Meshcat, p_WT, offset=VIEW_OFFSET) -> None:
+    """Point Meshcat's camera at ``p_WT`` (3,) from ``p_WT + offset``; saved pages open with this view."""
+    p_WT = np.asarray(p_WT, float).reshape(3)
+    if not np.all(np.isfinite(p_WT)):
+        raise ValueError(f"the view target must be finite, got {p_WT}")
+    meshcat.SetCameraPose(p_WT + np.asarray(offset, float), p_WT)
+
+
+def view_target(result: SegmentationResult, points: np.ndarray | None = None) -> np.ndarray | None:
+    """Where to aim the view for a segmented cloud: the first cluster's box centre, else the cloud's
+    median point, else None (nothing to look at)."""
+    if result.clusters:
+        c = result.clusters[0]
+        return np.asarray(c.X_WB)[:3, 3] + [0.0, 0.0, c.extents[2] / 2]
+    if points is not None and len(points):
+        return np.median(np.asarray(points, float), axis=0)
+    return None
+
+
 def cluster_colour(index: int) -> np.ndarray:
     return CLUSTER_COLOURS[index % len(CLUSTER_COLOURS)]
 

@@ -170,6 +170,10 @@ def test_every_planner_plans_a_saved_cloud(tmp_path, capsys):
         report = json.loads(capsys.readouterr().out)
         assert report["planner"] == planner and len(report["objects"]) == 1
         assert status == (0 if report["n_grasps"] else 1)
+    # A page of the plan on one's own cloud (tests/test_browser.py opens such pages in a browser).
+    page = tmp_path / "plan.html"
+    assert main(["plan", "--planner", "cluster", "--cloud", str(cloud), "--meshcat", "--html", str(page)]) == 0
+    assert page.stat().st_size > 1_000_000
     # The novel condition for a cloud names the models to leave out.
     assert main(["plan", "--planner", "collaborative", "--cloud", str(cloud), "--exclude", "can_soup", "--json"]) in (0, 1)
     report = json.loads(capsys.readouterr().out)

@@ -364,10 +364,13 @@ def cmd_plan(args) -> int:
         if meshcat is not None:
             from drake_grasp.grasp_drawing import draw_grasps
             from drake_grasp.perception.segmentation import segment_cloud
-            from drake_grasp.visualization import draw_segmentation
+            from drake_grasp.visualization import aim_view, draw_segmentation, view_target
 
-            draw_segmentation(meshcat, points, segment_cloud(points))
-            draw_grasps(meshcat, plan.grasps)
+            segmentation = segment_cloud(points)
+            draw_segmentation(meshcat, points, segmentation)
+            draw_grasps(meshcat, plan.grasps, per_object=max(1, 50 // max(1, len(segmentation.clusters))))
+            if (target := view_target(segmentation, points)) is not None:
+                aim_view(meshcat, target)
     else:
         from drake_grasp.station import plan_scenario
 

@@ -120,10 +120,11 @@ def recognize_report(
     )
     timings["recognize_s"] = round(time.perf_counter() - start, 4)
     if meshcat is not None:
-        from drake_grasp.visualization import draw_segmentation
+        from drake_grasp.visualization import aim_view, draw_segmentation
 
         draw_segmentation(meshcat, points, segmentation)
         draw_detections(meshcat, detections, draw_top, database=database)
+        aim_view(meshcat, np.asarray(cluster.X_WB)[:3, 3] + [0.0, 0.0, cluster.extents[2] / 2])
     names = [d.model for d in detections]
     return {
         "detections": [d.to_dict() for d in detections],
