@@ -696,6 +696,35 @@ def cmd_demo(args) -> int:
     return 0 if report.success else 1
 
 
+# --- reproduce (issue 12) -------------------------------------------------------------------------------
+
+
+def cmd_reproduce(args) -> int:
+    """The paper's figures and tables from our own data, into --out (resumable)."""
+    from drake_grasp.experiments.reproduce import ReproduceConfig, reproduce
+
+    options = {k: v for k, v in (("poses", args.poses), ("physics_per_condition", args.physics),
+                                 ("errors", args.errors), ("table_one", args.table_one)) if v is not None}
+    objects = tuple(args.objects) if args.objects else None
+    config = (ReproduceConfig.quick(objects, seed=args.seed, **options) if args.quick
+              else ReproduceConfig(objects=objects, seed=args.seed, **options))
+    flags = [f"--out {args.out}"] + (["--quick"] if args.quick else []) + \
+        ([f"--objects {' '.join(args.objects)}"] if args.objects else []) + \
+        [f"--{k.replace('_', '-')} {v}" for k, v in (("poses", args.poses), ("physics", args.physics),
+                                                     ("errors", args.errors), ("table_one", args.table_one),
+                                                     ("workers", args.workers), ("scheduler", args.scheduler))
+         if v is not None and not (k == "workers" and v == 1)]
+    result = reproduce(args.out, config, workers=args.workers, scheduler=args.scheduler,
+                       command="drake-grasp reproduce " + " ".join(flags))
+    for cell, d in result["summary"]["fig9"]["cells"].items():
+        _log(f"   Fig. 9 {cell}: {d['value']:.3f} (95 % over objects {d['low']:.3f}-{d['high']:.3f}, "
+             f"{d['n']} confident grasps)")
+    _log(f"wrote {len(result['files'])} files in {args.out} ({result['wall_s']:.0f} s); see {Path(args.out) / 'report.md'}")
+    if args.json:
+        _emit({k: result[k] for k in ("config", "summary", "table_one", "wall_s", "files")}, args.json)
+    return 0
+
+
 # --- the parser ------------------------------------------------------------------------------------------
 
 
@@ -876,6 +905,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     _add_meshcat(p, "show the run and save its recording (out/demo/run.html unless --html)")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("reproduce", help="the paper's figures (Fig. 3, 5, 7-9), runtimes and Table I from our data, "
+                       "with report.md (resumable; long without --quick)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (its work/ subfolder makes reruns resume)")
+    p.add_argument("--quick", action="store_true", help="a few objects at one pose (minutes, not hours)")
+    p.add_argument("--objects", nargs="+", metavar="NAME", help="test objects (default: the test set; --quick: three)")
+    p.add_argument("--poses", type=int, help="random poses per object (default 2; --quick: 1)")
+    p.add_argument("--physics", type=int, metavar="N", help="grasps per condition executed in physics "
+                   "(default 300; --quick: 8)")
+    p.add_argument("--errors", choices=("pr2", "exact"), help="error preset of the physics executions (default pr2)")
+    p.add_argument("--table-one", metavar="FILE", help="a bench planners result to re-plot (default: the newest cached)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_workers(p)
+    _add_json(p)
+    p.set_defaults(func=cmd_reproduce)
     return parser
 
 
