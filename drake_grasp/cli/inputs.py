@@ -29,10 +29,15 @@ def parse_grasp(text: str) -> GraspSet:
 
 def load_grasps(path: str | Path) -> GraspSet:
     """World-frame grasps from an ``.npz``: a saved :class:`~drake_grasp.core.GraspSet`, or arrays ``X``
-    (N, 4, 4) and ``width`` (N,) with an optional ``confidence`` (N,) (tried in input order without one)."""
+    (N, 4, 4) and ``width`` (N,) with an optional ``confidence`` (N,) (tried in input order without one);
+    or from a ``.npy`` in GraspNet's ``GraspGroup`` layout (:mod:`drake_grasp.interchange`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"grasp file not found: {path}")
+    if path.suffix == ".npy":
+        from drake_grasp.interchange import load_graspnet
+
+        return load_graspnet(path)
     with np.load(path, allow_pickle=False) as z:
         files = set(z.files)
         if "X" not in files or "width" not in files:

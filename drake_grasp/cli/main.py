@@ -380,7 +380,12 @@ def cmd_plan(args) -> int:
         report, plan = plan_scenario(_scenario_from_args(args), planner=args.planner, condition=condition,
                                      max_grasps=args.show, meshcat=meshcat)
     if args.save_grasps:
-        plan.grasps.save(args.save_grasps)
+        if Path(args.save_grasps).suffix == ".npy":  # GraspNet's GraspGroup layout (drake_grasp.interchange)
+            from drake_grasp.interchange import save_graspnet
+
+            save_graspnet(plan.grasps, args.save_grasps)
+        else:
+            plan.grasps.save(args.save_grasps)
         _log(f"saved {len(plan.grasps)} grasps to {args.save_grasps}")
     _emit(report, args.json)
     _log_plan(report)
@@ -792,7 +797,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --cloud/--depth: models left out of recognition")
     p.add_argument("--seed", type=int, help="stereo-noise seed (default: the scenario's, else 0)")
     p.add_argument("--show", type=int, default=20, help="grasps listed in the report (default 20)")
-    p.add_argument("--save-grasps", metavar="FILE.npz", help="save the ranked GraspSet (world frame)")
+    p.add_argument("--save-grasps", metavar="FILE.npz|FILE.npy", help="save the ranked grasps (world frame): "
+                   ".npz a GraspSet, .npy GraspNet's GraspGroup array (N, 17)")
     _add_meshcat(p, "draw the grasps as grippers coloured by confidence")
     _add_json(p)
     p.set_defaults(func=cmd_plan)
@@ -813,7 +819,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_object_options(p)
     _add_errors(p)
     grasps = p.add_mutually_exclusive_group(required=True)
-    grasps.add_argument("--grasps", metavar="FILE.npz", help="a saved GraspSet (or an npz with X, width)")
+    grasps.add_argument("--grasps", metavar="FILE.npz|FILE.npy", help="a saved GraspSet (or an npz with X, width), "
+                        "or a GraspNet GraspGroup .npy")
     grasps.add_argument("--grasp", metavar='"x y z qw qx qy qz width"', help="one grasp frame X_WG")
     p.add_argument("--seed", type=int, help="stereo noise and IK seed (default 0); the same seed, the same outcome")
     _add_meshcat(p, "show the execution and record it")
