@@ -202,3 +202,48 @@ def test_the_table_plane_does_not_depend_on_where_ransac_landed():
         np.testing.assert_array_equal(normal, fits[0][0])
         assert offset == fits[0][1]
     assert abs(fits[0][1] + 0.72) < 0.002
+
+
+def _clouds_for_the_library_checks():
+    """Object-like candidate clouds: noisy shapes with outliers, touching and separated objects."""
+    from drake_grasp.perception.segmentation import _voxels
+
+    out = []
+    for seed, shapes in ((0, SHAPES), (1, SHAPES),
+                         (2, [ShapeSpec("box", 0.7, 0.0, (0.05, 0.05, 0.1)), ShapeSpec("box", 0.7, 0.065, (0.05, 0.05, 0.1)),
+                              ShapeSpec("cylinder", 0.62, -0.2, (0.06, 0.06, 0.1))])):
+        cloud = tabletop_cloud(shapes, noise=0.002, outlier_fraction=0.02, seed=seed)
+        above = cloud[cloud[:, 2] > TABLE_Z + 0.012]
+        out.append(_voxels(above, 0.003))
+    return out
+
+
+def test_radius_outlier_filter_keeps_what_open3d_keeps():
+    """_radius_inliers (scipy k-d tree pairs) against Open3D's remove_radius_outlier, which it replaces."""
+    import open3d as o3d
+
+    from drake_grasp.perception.segmentation import _radius_inliers
+
+    for pts in _clouds_for_the_library_checks():
+        for radius, neighbors in ((0.01, 6), (0.006, 3)):
+            _, kept = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).remove_radius_outlier(neighbors, radius)
+            ours = _radius_inliers(pts, radius, neighbors)
+            assert 0 < len(ours) < len(pts)  # the check means something: some points go, some stay
+            np.testing.assert_array_equal(ours, np.sort(np.asarray(kept, dtype=int)))
+
+
+def test_euclidean_clusters_partition_like_open3d_dbscan():
+    """_euclidean_clusters (k-d tree pairs, connected components) gives Open3D's DBSCAN partition with
+    min_points 1, which it replaces: the same groups of points, whatever the label numbers."""
+    import open3d as o3d
+
+    from drake_grasp.perception.segmentation import _euclidean_clusters
+
+    for pts in _clouds_for_the_library_checks():
+        for eps in (0.03, 0.008):
+            ref = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).cluster_dbscan(eps=eps, min_points=1))
+            ours = _euclidean_clusters(pts, eps)
+            assert len(np.unique(ours)) == len(np.unique(ref)) > 1
+            # Same partition: each reference group maps to one of ours and vice versa.
+            pairs = np.unique(np.column_stack([ref, ours]), axis=0)
+            assert len(pairs) == len(np.unique(ref)) == len(np.unique(ours))

@@ -16,7 +16,9 @@ import trimesh
 from pydrake.common.value import AbstractValue
 from pydrake.perception import PointCloud
 from pydrake.systems.framework import LeafSystem
-from scipy.spatial import ConvexHull, QhullError
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 
 @dc.dataclass(frozen=True)
@@ -148,9 +150,42 @@ def principal_box(points: np.ndarray, normal: np.ndarray, offset: float) -> tupl
 
 
 def _crop(points: np.ndarray, params: SegmenterParams) -> np.ndarray:
+    """The points inside the workspace box (bounds included), in their order; non-finite rows are outside."""
     lo, hi = np.asarray(params.workspace_min), np.asarray(params.workspace_max)
-    keep = np.all((points >= lo) & (points <= hi), axis=1)
+    # Column by column: numpy's all(axis=1) over rows of three is several times slower.
+    keep = (points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0])
+    for k in (1, 2):
+        keep &= points[:, k] >= lo[k]
+        keep &= points[:, k] <= hi[k]
     return points[keep]
+
+
+def _finite_rows(points: np.ndarray) -> np.ndarray:
+    """(N,) bool: rows whose three coordinates are finite."""
+    # Column by column, as in _crop.
+    ok = np.isfinite(points[:, 0])
+    ok &= np.isfinite(points[:, 1])
+    ok &= np.isfinite(points[:, 2])
+    return ok
+
+
+def _radius_inliers(points: np.ndarray, radius: float, neighbors: int) -> np.ndarray:
+    """Sorted indices of the points with more than ``neighbors`` points (themselves included) within
+    ``radius``: Open3D's ``remove_radius_outlier(neighbors, radius)``, from scipy's k-d tree pairs."""
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    counts = 1 + np.bincount(pairs.ravel(), minlength=len(points))
+    return np.flatnonzero(counts > neighbors)
+
+
+def _euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
+    """(N,) component label of each point in the graph joining points within ``tolerance``: Euclidean
+    clustering, i.e. DBSCAN with min_points 1 (Open3D's ``cluster_dbscan(tolerance, 1)`` gives the same
+    partition), from scipy's k-d tree pairs and sparse connected components."""
+    n = len(points)
+    pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    # Weak components of the one-way edges are the undirected components, without symmetrising.
+    return connected_components(graph, directed=True, connection="weak")[1]
 
 
 def _voxels(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -248,8 +283,10 @@ def segment_cloud(points: np.ndarray, params: SegmenterParams = SegmenterParams(
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
     n_input = len(points)
-    points = points[np.all(np.isfinite(points), axis=1)]
-    n_valid = len(points)
+    finite = _finite_rows(points)
+    n_valid = int(np.count_nonzero(finite))
+    if n_valid < n_input:
+        points = points[finite]
     counts = dict(n_input_points=n_input, n_valid_points=n_valid)
     if n_input == 0:
         return SegmentationResult(None, [], "empty cloud", **counts)
@@ -273,15 +310,12 @@ def segment_cloud(points: np.ndarray, params: SegmenterParams = SegmenterParams(
     above = above[np.all(above[:, :2] @ hull.equations[:, :2].T + hull.equations[:, 2] <= 1e-9, axis=1)]
     candidates = _voxels(above, params.voxel_size) if len(above) else above
     if len(candidates) > 0 and params.outlier_neighbors > 0:
-        cpcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(candidates))
-        _, kept = cpcd.remove_radius_outlier(params.outlier_neighbors, params.outlier_radius)
-        candidates = candidates[np.sort(np.asarray(kept, dtype=int))]
+        candidates = candidates[_radius_inliers(candidates, params.outlier_radius, params.outlier_neighbors)]
     if len(candidates) == 0:
         return SegmentationResult(table, [], "nothing above the table", **counts)
 
     # Euclidean clustering = DBSCAN with min_points 1 (connected components at the tolerance).
-    cpcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(candidates))
-    labels = np.asarray(cpcd.cluster_dbscan(eps=params.cluster_tolerance, min_points=1))
+    labels = _euclidean_clusters(candidates, params.cluster_tolerance)
     clusters = []
     sizes = np.bincount(labels[labels >= 0]) if np.any(labels >= 0) else np.zeros(0, int)
     for label in np.flatnonzero(sizes >= params.min_cluster_points):
