@@ -42,6 +42,9 @@ def test_ground_truth_of_stored_grasps_on_the_true_model_is_high_and_equals_eq4(
     assert np.all(truth > 0.9)
     # The database's confidences are Eq. 4 on the model: the same computation at any pose.
     np.testing.assert_allclose(truth, g.confidence[best], atol=1e-4)
+    again, quality = R.ground_truth(X_WO @ g.X_OG[best], g.width[best], "can_soup", X_WO, return_quality=True)
+    assert quality.shape == (6, 7) and np.all(quality[:, 0] > 0)
+    np.testing.assert_allclose(R.ground_truth_from_qualities(quality), again)
 
 
 @pytest.mark.parametrize("shift", [(0.05, 0, 0), (-0.05, 0, 0), (0, 0.05, 0), (0, -0.05, 0)])
@@ -142,6 +145,16 @@ def test_agreement_by_hand():
         R.agreement([0.5], [2])
 
 
+def test_perturbation_mask_and_stats():
+    q = np.array([[0.1, 0.1, 0.1, 0.0, 0.0, 0.1, 0.1], [0.1] * 7, [0.0, 0.1, 0, 0, 0.1, 0, 0]])
+    masks = R.perturbation_mask(q)
+    np.testing.assert_array_equal(masks, [0b1100111, 0b1111111, 0b0010010])
+    st = R.perturbation_stats(masks)
+    np.testing.assert_allclose(st["accepted"], [2 / 3, 1, 2 / 3, 1 / 3, 2 / 3, 2 / 3, 2 / 3])
+    assert st["closing_axis_both_rejected"] == pytest.approx(1 / 3) and st["n"] == 3
+    assert R.perturbation_stats([])["n"] == 0
+
+
 def test_stratified_sample_covers_every_bin():
     values = [0.05, 0.1, 0.15, 0.3, 0.6, 0.61, 0.62, 0.9]
     picked = R.stratified_sample(values, 4, seed=3)
@@ -234,6 +247,7 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys):
             assert s["fig8"]["cells"][cell][t][0] is not None  # threshold 0: every returned grasp
         assert np.isfinite(s["fig9"]["cells"][cell]["value"]), cell
         assert s["fig9"]["cells"][cell]["n_groups"] == 2
+        assert s["fig7"][cell]["perturbations"]["n"] == s["fig7"][cell]["n"]
     for r in scenes:
         for cell, cr in r["cells"].items():
             assert len(cr["confidence"]) == len(cr["ground_truth"]) == cr["n"]

@@ -42,7 +42,7 @@ from typing import Sequence
 import numpy as np
 
 #: Bump when the rows a piece returns change meaning (enters every key).
-REPRODUCE_VERSION = 1
+REPRODUCE_VERSION = 2
 CONDITIONS = ("database", "novel")
 PLANNERS = ("collaborative", "naive")
 CELLS = tuple(f"{c}/{p}" for c in CONDITIONS for p in PLANNERS)
@@ -149,7 +149,7 @@ def ground_truth_from_qualities(quality_perturbed, calibration=None) -> np.ndarr
     return robust_probability(q, calibration)
 
 
-def ground_truth(X_WG, widths, model: str, X_WO, calibration=None) -> np.ndarray:
+def ground_truth(X_WG, widths, model: str, X_WO, calibration=None, *, return_quality: bool = False):
     """Ground-truth success probability of world-frame grasps on the TRUE model at its TRUE pose (Sec. V-A).
 
     The explicit quality metric (:mod:`drake_grasp.planning.grasp_quality`) of every grasp and of its six
@@ -168,11 +168,14 @@ def ground_truth(X_WG, widths, model: str, X_WO, calibration=None) -> np.ndarray
     X_WO : array_like, shape (4, 4)
         The true object's pose (its settled pose on the table).
     calibration : the Fig. 5 curve (default the committed one).
+    return_quality : also return the (N, 7) raw qualities (the grasp, then its perturbations in the order
+        of :func:`drake_grasp.core.perturb`: +-x approach, +-y closing, +-z).
 
     Returns
     -------
     ndarray, shape (N,)
-        Probabilities in [0, 1]; deterministic (the metric's surface samples have a fixed seed).
+        Probabilities in [0, 1]; deterministic (the metric's surface samples have a fixed seed). With
+        ``return_quality``, ``(probabilities, qualities)``.
     """
     from drake_grasp.planning.database import evaluate_explicit
 
@@ -191,8 +194,10 @@ def ground_truth(X_WG, widths, model: str, X_WO, calibration=None) -> np.ndarray
         if np.any(~np.isfinite(widths)) or np.any(widths < 0):
             raise ValueError("widths must be finite and non-negative")
     if not len(X):
-        return np.zeros(0)
-    return np.asarray(evaluate_explicit(X, model, T, widths, calibration=calibration, robust=True), float)
+        return (np.zeros(0), np.zeros((0, 7))) if return_quality else np.zeros(0)
+    p, q = evaluate_explicit(X, model, T, widths, calibration=calibration, robust=True, return_quality=True)
+    p = np.asarray(p, float)
+    return (p, np.asarray(q, float)) if return_quality else p
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -416,9 +421,31 @@ def _rigid(values) -> np.ndarray:
     return X
 
 
-def _cell_row(grasps, truth: np.ndarray, plan_s: float, top: str | None, reason: str = "") -> dict:
+def perturbation_mask(quality) -> np.ndarray:
+    """(N,) ints from (N, 7) qualities: bit k set where column k (the grasp, then its six perturbations)
+    has positive quality."""
+    q = np.asarray(quality, float).reshape(-1, 7)
+    return ((q > 0).astype(np.int64) << np.arange(7)).sum(axis=1)
+
+
+def perturbation_stats(masks) -> dict:
+    """From :func:`perturbation_mask` values (N,): the fraction of grasps whose grasp / each perturbation
+    is accepted by the metric (7,), and the fraction with both closing-axis (+-y) perturbations rejected,
+    whose Eq. 4 ground truth is then at most 7/9 (below Fig. 9's 0.8) whatever the rest."""
+    m = np.asarray(masks, dtype=np.int64).reshape(-1)
+    if not len(m):
+        return {"n": 0, "accepted": [None] * 7, "closing_axis_both_rejected": None}
+    bits = (m[:, None] >> np.arange(7)) & 1
+    both_y = (bits[:, 3] == 0) & (bits[:, 4] == 0)
+    return {"n": int(len(m)), "accepted": [float(v) for v in bits.mean(axis=0)],
+            "closing_axis_both_rejected": float(both_y.mean())}
+
+
+def _cell_row(grasps, truth: np.ndarray, quality: np.ndarray, plan_s: float, top: str | None,
+              reason: str = "") -> dict:
     return {"n": int(len(grasps)), "confidence": [round(float(c), 5) for c in grasps.confidence],
             "ground_truth": [round(float(t), 5) for t in truth], "source": [str(s) for s in grasps.source],
+            "perturbations_ok": [int(v) for v in perturbation_mask(quality)],
             "width": [round(float(w), 5) for w in grasps.width], "X_WG": [_matrix(X) for X in grasps.X],
             "plan_s": round(plan_s, 4), "top_detection": top, "reason": reason}
 
@@ -460,8 +487,8 @@ def run_scene(job) -> dict:
         naive_s = time.perf_counter() - t
         for planner, grasps, plan_s, reason in (("collaborative", plan.grasps, collaborative_s, plan.reason),
                                                 ("naive", naive, naive_s, "" if len(naive) else "no grasp")):
-            truth = ground_truth(grasps.X, grasps.width, job.name, X_WO) if len(grasps) else np.zeros(0)
-            row["cells"][f"{condition}/{planner}"] = _cell_row(grasps, truth, plan_s, top, reason)
+            truth, quality = ground_truth(grasps.X, grasps.width, job.name, X_WO, return_quality=True)
+            row["cells"][f"{condition}/{planner}"] = _cell_row(grasps, truth, quality, plan_s, top, reason)
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     return row
 
@@ -632,6 +659,8 @@ def summarize(scene_rows, physics_rows, latency_rows, *, n_boot: int = 2000, see
         fig7[cell]["mean_ground_truth"] = float(d["ground_truth"].mean()) if len(d["ground_truth"]) else None
         fig7[cell]["mean_confidence"] = float(d["confidence"].mean()) if len(d["confidence"]) else None
         fig7[cell]["spearman"] = _spearman(d["confidence"], d["ground_truth"])
+        fig7[cell]["perturbations"] = perturbation_stats(
+            [m for r in scene_rows for m in r.get("cells", {}).get(cell, {}).get("perturbations_ok", [])])
     agree = {}
     for label, rows in [("all", physics_rows)] + [(c, [r for r in physics_rows if r["cell"].startswith(c + "/")])
                                                    for c in CONDITIONS]:
@@ -811,9 +840,10 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
     latency_jobs = list(names)
     latency_kwargs = {"pose": (0.65, -0.05, 0.4), "seed": config.seed, "repeats": config.latency_repeats,
                       "explicit": config.explicit}
+    # Timed one object after the other in this process: parallel timings would compete for the cores.
     latency_out = run_jobs(run_latency, latency_jobs,
                            work / f"latency-r{config.latency_repeats}-{config.explicit}-x{scene_key()}.jsonl",
-                           key=str, kwargs=latency_kwargs, desc="runtimes", **run)
+                           key=str, kwargs=latency_kwargs, desc="runtimes (one at a time)", progress=progress)
     latency_rows = [row for piece in latency_out for row in piece["rows"]]
 
     summary = summarize(scene_rows, physics_rows, latency_rows, n_boot=config.n_boot, seed=config.seed)
@@ -906,7 +936,21 @@ def report_markdown(result: dict) -> str:
               "condition, the collaborative planner's drop is minimal; the collaborative planner with explicit "
               "evaluation throughout gives quite similar results to regression. The figure's bar heights are not "
               "stated in the text. The issue's aim: at least 0.90 for the collaborative planner in both "
-              "conditions.", "", "## The two ground truths", "", "![agreement](physics_agreement.png)", "",
+              "conditions.", "",
+              "### What limits the ground truth", "",
+              "Fraction of returned grasps the metric accepts on the true model, for the grasp itself and each "
+              "+-1 cm perturbation of Eq. 4 (x approach, y closing, z across the fingers), and the fraction whose "
+              "two closing-axis perturbations are both rejected: their ground truth is at most 7/9 = 0.78, below "
+              "Fig. 9's 0.8, whatever else holds.", "",
+              "| cell | grasp | +x | -x | +y | -y | +z | -z | both +-y rejected |", "|---|---|---|---|---|---|---|---|---|"]
+    for cell, d in s["fig7"].items():
+        pt = d.get("perturbations") or {}
+        if pt.get("n"):
+            lines.append(f"| {cell} | " + " | ".join(_pct(v) for v in pt["accepted"]) +
+                         f" | {_pct(pt['closing_axis_both_rejected'])} |")
+    lines += ["", "The metric checks the approach with the fingers opened to the grasp's width + 1 cm (at most the "
+              "PR2's 9 cm), so on objects within about 2 cm of the opening a 1 cm shift along the closing axis puts "
+              "a finger into the object.", "", "## The two ground truths", "", "![agreement](physics_agreement.png)", "",
               "| grasps | executions | lifted | mean Eq. 4 ground truth | Brier | AUC | accuracy at 0.5 |",
               "|---|---|---|---|---|---|---|"]
     for label, a in s["agreement"].items():
