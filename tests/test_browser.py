@@ -12,7 +12,12 @@ import os
 import numpy as np
 import pytest
 
-from drake_grasp.browser import BrowserError, HeadlessChromium, changed_pixels, find_chromium
+from drake_grasp.browser import (
+    BrowserError,
+    HeadlessChromium,
+    changed_pixels,
+    find_chromium,
+)
 
 pytestmark = pytest.mark.browser
 

@@ -5,8 +5,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from drake_grasp.core import GraspSet
-from drake_grasp.interchange import (FINGERTIP_X, GRASPNET_COLUMNS, PAD_HEIGHT, from_graspnet_array, load_graspnet,
-                                     save_graspnet, to_graspnet_array)
+from drake_grasp.interchange import (
+    FINGERTIP_X,
+    GRASPNET_COLUMNS,
+    PAD_HEIGHT,
+    from_graspnet_array,
+    load_graspnet,
+    save_graspnet,
+    to_graspnet_array,
+)
 
 
 def _graspnet_row(score, width, depth, R, t, object_id, height=0.02):

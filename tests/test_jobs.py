@@ -10,12 +10,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from dask_cluster import scheduler_address as _scheduler_address
+from dask_cluster import start_process as _start
 
 from drake_grasp.jobs import JobError, read_results, run_jobs
 
@@ -196,23 +196,6 @@ def test_two_local_worker_processes_give_the_in_process_results_in_job_order(tmp
     here = run_jobs(after_j1, jobs, tmp_path / "here.jsonl", key=key, progress=False)
     assert {r["pid"] for r in here} == {os.getpid()}
     assert without_pid(rows) == without_pid(here)
-
-
-def _start(args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
-    with open(log, "w") as out:
-        return subprocess.Popen([sys.executable, "-m", *args], stdout=out, stderr=subprocess.STDOUT, env=env)
-
-
-def _scheduler_address(path: Path) -> str:
-    """The address in the scheduler's file, once it is written (it appears empty first)."""
-    deadline = time.monotonic() + 60.0
-    while True:
-        try:
-            return json.loads(path.read_text())["address"]
-        except (FileNotFoundError, ValueError, KeyError):
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.01)
 
 
 def test_a_worker_killed_on_an_existing_scheduler_does_not_stop_the_run(tmp_path):
