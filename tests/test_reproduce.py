@@ -179,6 +179,13 @@ def test_physics_jobs_split_between_planners():
     assert cells.count("novel/naive") == 6 and "novel/collaborative" not in cells
     assert len({j.key for j in jobs}) == len(jobs)
     assert jobs == R.physics_jobs([row], 6, "pr2", 0)
+    # Another grasp at the same rank (the scene planned again by changed code) is another job.
+    moved = json.loads(json.dumps(row))
+    moved["cells"]["database/collaborative"]["X_WG"][0][3] = 0.01
+    again = {j.key: j for j in R.physics_jobs([moved], 6, "pr2", 0)}
+    before = {j.key: j for j in jobs}
+    changed = set(before) - set(again)
+    assert len(changed) == 1 and before[changed.pop()].cell == "database/collaborative"
 
 
 def test_executed_grasp_moves_by_the_camera_error():

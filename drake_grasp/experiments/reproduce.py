@@ -637,8 +637,12 @@ def physics_jobs(scene_rows: Sequence[dict], per_condition: int, errors: str, se
             for j in chosen:
                 r, i, truth = items[j]
                 cr = r["cells"][cell]
-                key = f"{r['key']}/{cell}/{i}/{errors}"
-                grasp_seed = int.from_bytes(hashlib.sha256(f"{seed}:{key}".encode()).digest()[:4], "little")
+                # Keyed by the grasp and the scene it is executed in, not only by its rank: a scene planned
+                # again by changed code never reuses an execution of a different grasp.
+                what = json.dumps([r["X_WO"], r["X_WC"], cr["X_WG"][i], cr["width"][i]])
+                key = f"{r['key']}/{cell}/{i}/{errors}/{hashlib.sha256(what.encode()).hexdigest()[:10]}"
+                grasp_seed = int.from_bytes(hashlib.sha256(f"{seed}:{r['key']}/{cell}/{i}".encode()).digest()[:4],
+                                            "little")
                 jobs.append(PhysicsJob(key, r["object"], tuple(r["X_WO"]), tuple(r["X_WC"]), tuple(cr["X_WG"][i]),
                                        float(cr["width"][i]), float(truth), float(cr["confidence"][i]), cell,
                                        grasp_seed, errors))
@@ -842,7 +846,7 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
                       "explicit": config.explicit}
     # Timed one object after the other in this process: parallel timings would compete for the cores.
     latency_out = run_jobs(run_latency, latency_jobs,
-                           work / f"latency-r{config.latency_repeats}-{config.explicit}-x{scene_key()}.jsonl",
+                           work / f"latency-seed{config.seed}-r{config.latency_repeats}-{config.explicit}-x{scene_key()}.jsonl",
                            key=str, kwargs=latency_kwargs, desc="runtimes (one at a time)", progress=progress)
     latency_rows = [row for piece in latency_out for row in piece["rows"]]
 
