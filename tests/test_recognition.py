@@ -156,6 +156,28 @@ def test_distance_field_cache_rebuilds_when_the_mesh_changes(tmp_path):
     assert built
 
 
+def test_missing_fields_are_built_in_parallel_processes_with_the_same_grids(tmp_path, monkeypatch):
+    """A first run builds the missing fields in worker processes (load_bank); each grid is the one
+    build_distance_field gives in this process, and a second load builds nothing."""
+    from drake_grasp.recognition import distance_field as df
+
+    names = ["can_tuna", "can_soup", "jar_jam", "cup_plastic"]
+    models = {n: object_models.get_model(n) for n in names}
+    monkeypatch.setenv("DRAKE_GRASP_FIELD_WORKERS", "2")
+    assert df._build_workers(len(names)) == 2
+    calls = []
+    real = df._build_in_parallel
+    monkeypatch.setattr(df, "_build_in_parallel", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    bank, built = df.load_bank(models, cache=tmp_path)
+    assert sorted(built) == sorted(names) and [sorted(c) for c in calls] == [sorted(names)]
+    for n in names:
+        want = build_distance_field(models[n].load_mesh(), name=n)
+        np.testing.assert_array_equal(bank.field(n).grid, want.grid)
+        np.testing.assert_array_equal(bank.field(n).origin, want.origin)
+    _, built = df.load_bank(models, cache=tmp_path)
+    assert built == [] and len(calls) == 1
+
+
 def test_database_fields_are_compact(database):
     assert database.bank.data.dtype == np.uint8
     cells = sum(int(np.prod(s)) for s in database.bank.shapes)

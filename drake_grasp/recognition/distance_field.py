@@ -189,9 +189,16 @@ def build_distance_field(
     nearest_cell = ndimage.distance_transform_edt(occupied, return_distances=False, return_indices=True)
     src = owner[nearest_cell[0], nearest_cell[1], nearest_cell[2]]
     del nearest_cell
-    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    dist = np.linalg.norm(centres - points[src], axis=-1)
-    del centres, src
+    # |centre - point| axis by axis, summed in norm's order (x, y, z): the same floats as
+    # np.linalg.norm over a stacked (nx, ny, nz, 3) grid of centres, without building it.
+    dist = None
+    for i in range(3):
+        d = points[:, i][src]
+        d -= axes[i].reshape([-1 if j == i else 1 for j in range(3)])
+        d *= d
+        dist = d if dist is None else np.add(dist, d, out=dist)
+    np.sqrt(dist, out=dist)
+    del src, d
 
     # Near band: exact distance to the best candidate triangle (those of the nearest surface points;
     # duplicates removed, since neighbouring samples often lie on the same triangle).
@@ -208,7 +215,9 @@ def build_distance_field(
     closest = trimesh.triangles.closest_point(mesh.triangles[tri_of], p_band[cell_of])
     pair_d = np.linalg.norm(closest - p_band[cell_of], axis=1)
     exact = np.full(len(p_band), np.inf)
-    np.minimum.at(exact, cell_of, pair_d)
+    if len(cell_of):  # cell_of is sorted: the minimum per cell is a segment reduction
+        starts = np.flatnonzero(np.r_[True, cell_of[1:] != cell_of[:-1]])
+        exact[cell_of[starts]] = np.minimum.reduceat(pair_d, starts)
     flat = dist.reshape(-1)
     flat[band] = np.minimum(flat[band], exact)  # a sample can only over-estimate the distance
     dist = np.minimum(dist, trunc)
@@ -591,7 +600,10 @@ def load_bank(
     # The bar is only worth showing when fields have to be built (loading takes a fraction of a second).
     shas = {n: mesh_file_sha256(models[n].mesh_path) for n in names}
     missing = [n for n in names if not field_cache_path(n, shas[n], params, cache).with_suffix(".json").is_file()]
-    for name in tqdm(names, desc="building distance fields", disable=not (progress and missing)):
+    workers = _build_workers(len(missing))
+    if workers > 1:  # a first run: the missing fields are built side by side, then loaded below
+        built += sorted(_build_in_parallel({n: models[n] for n in missing}, shas, params, cache, workers, progress))
+    for name in tqdm(names, desc="building distance fields", disable=not (progress and missing and workers <= 1)):
         m = models[name]
         field, was_built = load_or_build_field(
             name, m.mesh_path, params, cache=cache, mesh_loader=m.load_mesh, mmap=True, mesh_sha256=shas[name]
@@ -600,3 +612,47 @@ def load_bank(
         if was_built:
             built.append(name)
     return FieldBank.from_fields(fields), built
+
+
+def _build_workers(n_missing: int) -> int:
+    """Processes that build ``n_missing`` fields: ``$DRAKE_GRASP_FIELD_WORKERS``, else one per CPU this
+    process may use; 1 (in this process) for fewer than 4 fields, where starting processes costs more."""
+    if n_missing < 4:
+        return 1
+    env = os.environ.get("DRAKE_GRASP_FIELD_WORKERS")
+    if env:
+        return max(1, min(int(env), n_missing))
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(cpus, n_missing))
+
+
+def _build_one(name: str, model, sha: str, params: DistanceFieldParams, cache: Path | None) -> str:
+    """Worker: build and cache one field (as :func:`load_or_build_field` does); returns the name."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core per worker
+    load_or_build_field(name, model.mesh_path, params, cache=cache, mesh_loader=model.load_mesh, mesh_sha256=sha)
+    return name
+
+
+def _build_in_parallel(models: Mapping[str, "object"], shas: Mapping[str, str], params: DistanceFieldParams,
+                       cache: Path | None, workers: int, progress: bool) -> list[str]:
+    """Build the fields of ``models`` in ``workers`` processes (the largest meshes first, so the last
+    jobs are short); returns the names built. The results are the same as built one by one: each
+    worker runs :func:`build_distance_field` and writes the cache atomically."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    order = sorted(models, key=lambda n: -Path(models[n].mesh_path).stat().st_size)
+    # "spawn": a fresh interpreter per worker, safe whatever threads this process runs (Drake, Open3D).
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        jobs = [pool.submit(_build_one, n, models[n], shas[n], params, cache) for n in order]
+        with tqdm(total=len(jobs), desc=f"building distance fields ({workers} processes)",
+                  disable=not progress) as bar:
+            for job in as_completed(jobs):
+                job.result()
+                bar.update()
+    return order
