@@ -57,10 +57,28 @@ def _centroid(mask):
     return np.array([cols.mean() / mask.shape[1], rows.mean() / mask.shape[0]])  # (x, y) in [0, 1]
 
 
-def _check_drawings(full, without):
+def _keep(name, full, masks):
+    """With ``DRAKE_GRASP_BROWSER_CAPTURES=DIR``, save the capture and its difference masks there (the
+    committed docs/browser_test/ pictures come from this)."""
+    folder = os.environ.get("DRAKE_GRASP_BROWSER_CAPTURES")
+    if not folder:
+        return
+    from pathlib import Path
+
+    from PIL import Image
+
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    Image.fromarray(full).save(Path(folder) / f"{name}.png", optimize=True)
+    tinted = [np.where(m[..., None], full, (full * 0.25).astype(np.uint8)) for m in masks]
+    Image.fromarray(np.hstack(tinted)).save(Path(folder) / f"{name}_robot_table_grasps.png", optimize=True)
+
+
+def _check_drawings(full, without, name=None):
     """``without[name]``: the capture with that drawing hidden; each must have drawn pixels where expected."""
     area = full.shape[0] * full.shape[1]
     robot, table, grasps = (changed_pixels(full, without[k]) for k in ("robot", "table", "grasps"))
+    if name:
+        _keep(name, full, (robot, table, grasps))
     # The view is aimed at the target object, so its grasps are drawn around the middle of the image.
     assert grasps.sum() > 0.002 * area, grasps.sum()
     assert np.all(np.abs(_centroid(grasps) - 0.5) < 0.12), _centroid(grasps)
@@ -88,7 +106,7 @@ def test_a_saved_page_shows_robot_table_and_grasps_aimed_at_the_object(browser, 
     full = capture("full")
     without = {"robot": capture("no_robot", ROBOT), "table": capture("no_table", TABLE),
                "grasps": capture("no_grasps", GRASPS)}
-    _check_drawings(full, without)
+    _check_drawings(full, without, "saved_page")
 
 
 def test_the_live_server_page_shows_the_same_scene(browser, planned_meshcat):
@@ -101,7 +119,7 @@ def test_the_live_server_page_shows_the_same_scene(browser, planned_meshcat):
             without[name] = browser.screenshot(meshcat.web_url())
         finally:
             meshcat.SetProperty(path, "visible", True)
-    _check_drawings(full, without)
+    _check_drawings(full, without, "live_page")
 
 
 def test_a_blank_page_has_no_drawings(browser, tmp_path):

@@ -346,14 +346,15 @@ def test_bench_database_physics_runs_through_the_station(tmp_path, capsys, monke
 
 def test_plan_from_a_depth_image_of_your_own(tmp_path, capsys):
     """The station's head camera as a user's sensor: its depth image (.npy, metres), intrinsics and pose go
-    through `plan --depth`, and the object is found where it stands."""
+    through `plan --depth`; the object is found where it stands, and the collaborative planner returns the
+    grasps the station planned from the same image (tolerance: 0.1 mm, confidence 1e-6)."""
     from drake_grasp.perception.camera import head_camera_info
     from drake_grasp.scenario import ObjectPlacement, load_scenario
     from drake_grasp.station import build_station, observe
 
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model="can_soup", x=0.66, y=-0.03)]
-    station = build_station(scenario, planner="cluster")
+    station = build_station(scenario, planner="collaborative")
     _, context = observe(station)
     noise = station.camera.noise
     depth = noise.noisy_depth_image_output_port.Eval(noise.GetMyContextFromRoot(context))
@@ -374,6 +375,14 @@ def test_plan_from_a_depth_image_of_your_own(tmp_path, capsys):
     from drake_grasp.core import GraspSet
 
     assert len(GraspSet.load(tmp_path / "g.npz")) == report["n_grasps"]
+    # The collaborative plan from the depth file equals the station's (the scene path) on the same image.
+    assert main(["plan", "--planner", "collaborative", *argv[3:9], "--save-grasps", str(tmp_path / "c.npz")]) == 0
+    capsys.readouterr()
+    ours, scene = GraspSet.load(tmp_path / "c.npz"), station.plan(context).grasps
+    assert len(ours) == len(scene) > 0
+    np.testing.assert_allclose(ours.positions, scene.positions, atol=1e-4)
+    np.testing.assert_allclose(ours.confidence, scene.confidence, atol=1e-6)
+    assert list(ours.source) == list(scene.source)
     # Missing pieces are clear errors.
     assert main(argv[:5]) == 2
     assert "--depth needs --intrinsics FILE.json and --camera-pose" in capsys.readouterr().err
