@@ -10,8 +10,8 @@ made. Per stage the benchmark reports the median, the 90th percentile and the ma
 ``segment``       :func:`~drake_grasp.perception.segmentation.segment_cloud` on that cloud;
 ``recognize``     :func:`~drake_grasp.recognition.recognizer.recognize_cluster` (10 detections);
 ``cluster_plan``  :func:`~drake_grasp.planning.cluster.plan_cluster_grasps`;
-``proposals``     :func:`~drake_grasp.planning.database.representations` (each detection's grasps
-                  moved to the world, its evaluator);
+``proposals``     :func:`~drake_grasp.planning.database.representations` (each detection's evaluator,
+                  and the grasps of those the combiner pools moved to the world);
 ``eval/<rep>``    cross-evaluation, per representation: ``eval/cluster``, ``eval/d1`` .. ``eval/d10``
                   (the detections by rank), ``eval/detections`` (their sum), ``eval/total``;
 ``combine``       :func:`~drake_grasp.core.combine` without the evaluators' time (weights,
@@ -196,11 +196,12 @@ def plan_stages(cluster, table, detections, calibration=None) -> dict:
     out["cluster_plan"] = time.perf_counter() - t
     t = time.perf_counter()
     reps = database_planner.representations(detections)
+    w_cluster, w_detect = representation_weights([r.probability for r in reps])
+    # As combine_plans: only the pooled representations' proposals are moved to the world.
+    proposals = [plan.grasps] + [r.proposals if w > 0.001 else GraspSet.empty() for r, w in zip(reps, w_detect)]
     out["proposals"] = time.perf_counter() - t
     t = time.perf_counter()
-    w_cluster, w_detect = representation_weights([r.probability for r in reps])
     evaluators = [_Timed(cluster_evaluator(cluster, table, calibration=cal))] + [_Timed(r.evaluator) for r in reps]
-    proposals = [plan.grasps] + [r.proposals for r in reps]
     result = combine(proposals, evaluators, [w_cluster, *w_detect], return_components=True)
     combine_s = time.perf_counter() - t
     eval_s = [e.seconds for e in evaluators]
