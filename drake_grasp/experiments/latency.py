@@ -19,7 +19,8 @@ made. Per stage the benchmark reports the median, the 90th percentile and the ma
 ``plan``          :func:`~drake_grasp.planning.collaborative.plan_collaborative` itself, end to end
                   (cluster + detections in, ranked grasps out): the figure the targets refer to;
 ``total``         segment + recognize + plan: from the cloud to the ranked grasps;
-``plan_cpu``, ``total_cpu``  the same as process CPU time (less disturbed by other processes).
+``segment_cpu``, ``recognize_cpu``, ``plan_cpu``, ``total_cpu``  the same as process CPU time (less
+                  disturbed by other processes on a shared machine).
 
 Every timed stage is repeated (``repeats``, default 3, after one untimed warm-up plan whose time is
 kept as ``first_plan_s``: the per-model caches are built there) and its median taken per run. The
@@ -81,7 +82,7 @@ STAGES = ("render", "segment", "recognize", "cluster_plan", "proposals", "eval/c
           *(f"eval/d{i}" for i in range(1, MAX_DETECTIONS + 1)), "eval/detections", "eval/total", "combine",
           "plan", "total")
 #: The same two figures as process CPU time (less disturbed by other processes on a shared machine).
-CPU_STAGES = ("plan_cpu", "total_cpu")
+CPU_STAGES = ("segment_cpu", "recognize_cpu", "plan_cpu", "total_cpu")
 
 
 def _load1() -> float:
@@ -338,6 +339,8 @@ def run_latency_benchmark(names=None, *, conditions=CONDITIONS, pose=DEFAULT_POS
                                             repeats)
                 row["plan"] = plan_s
                 row["total"] = seg_s + rec_s + plan_s
+                row["segment_cpu"] = seg_cpu
+                row["recognize_cpu"] = rec_cpu
                 row["plan_cpu"] = plan_cpu
                 row["total_cpu"] = seg_cpu + rec_cpu + plan_cpu
                 staged = [plan_stages(cluster, table, dets, cal) for _ in range(max(1, repeats))]
