@@ -908,6 +908,9 @@ def report_markdown(result: dict) -> str:
     if quick:
         lines += ["**This is the quick run**: a few objects at one pose. Its figures show that the pipeline works "
                   "and which way the numbers lean, not the paper's statistics; the intervals are wide.", ""]
+    elif len(cfg["objects"]) < 25 or cfg["physics_per_condition"] < 300:
+        lines += ["**This run is smaller than the full protocol** (the 25 test objects, at least 300 physics "
+                  "executions per condition).", ""]
     lines += ["## Fig. 7: confidence against ground truth", "", "![Fig. 7](fig7_confidence_vs_truth.png)", "",
               "| cell | grasps | mean confidence | mean ground truth | Spearman |", "|---|---|---|---|---|"]
     for cell, d in s["fig7"].items():
