@@ -5,10 +5,12 @@ Three experiments in :mod:`drake_grasp.calibration` fit a curve each and write i
 
 * recognition score -> P(correct detection) (paper Fig. 3), :func:`load_recognition_calibration`;
 * cluster planner score -> P(success), :func:`load_cluster_calibration`;
-* grasp quality -> P(success) (paper Fig. 5), :func:`load_grasp_calibration`.
+* grasp quality -> P(success) (paper Fig. 5), :func:`load_grasp_calibration`;
+* primitive fit residual -> P(the fitted shape is adequate), :func:`load_primitive_calibration` (beyond
+  the paper: its Sec. VI's primitive-shape representation).
 
 A missing or unreadable file falls back to the original implementation's curve (recognition, cluster,
-with a :class:`CalibrationWarning`) or to a stated provisional curve (grasp quality).
+with a :class:`CalibrationWarning`) or to a stated provisional curve (grasp quality, primitives).
 """
 
 from __future__ import annotations
@@ -291,3 +293,37 @@ def robust_probability(quality_perturbed, calibration: GraspCalibration | None =
 
     q = np.asarray(quality_perturbed, dtype=np.float64).reshape(-1, 7)
     return success_probability(q, calibration) @ PERTURBATION_WEIGHTS
+
+
+# ---------------------------------------------------------------------------------------------------
+# Primitive fit residual -> P(adequate)
+
+#: Without a calibration file: P = 0.8 / (1 + exp((residual_mm - 2.5) / 0.5)), a provisional guess (a
+#: clean fit leaves about the stereo noise, 1-2 mm).
+PRIMITIVE_FALLBACK = ScoreCalibration({"k": 0.8, "s0": -25.0, "w": 5.0}, "provisional (no primitives.json)")
+
+
+def primitive_calibration_path() -> Path:
+    """``models/calibration/primitives.json`` of the model database."""
+    return cluster_calibration_path().with_name("primitives.json")
+
+
+def load_primitive_calibration(path: Path | str | None = None, *, warn: bool = True) -> ScoreCalibration:
+    """P(adequate | residual) as a :class:`ScoreCalibration` over ``score = -1e4 * residual_m`` (minus
+    the residual in 0.1 mm); :data:`PRIMITIVE_FALLBACK` (with a warning) without a file."""
+    path = Path(path) if path is not None else primitive_calibration_path()
+    try:
+        return _load_cluster_cached(str(path), path.stat().st_mtime_ns)
+    except FileNotFoundError:
+        why = "not found"
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        why = f"unreadable ({exc})"
+    if warn:
+        warnings.warn(f"primitive calibration {path} {why}; using a provisional curve", CalibrationWarning,
+                      stacklevel=2)
+    return PRIMITIVE_FALLBACK
+
+
+def primitive_adequacy(residual_m, calibration: ScoreCalibration | None = None) -> np.ndarray:
+    """P(a primitive fit is adequate) for fit residuals in metres (any shape)."""
+    return (calibration or load_primitive_calibration()).probability(-1e4 * np.asarray(residual_m, float))

@@ -46,8 +46,9 @@ from drake_grasp.execution.world_model import TRUST, WorldModelEstimator
 from drake_grasp.perception.camera import HeadCamera, add_head_camera
 from drake_grasp.perception.segmentation import PointCloudSegmenter, SegmentationResult, SegmenterParams, \
     point_cloud_to_numpy
-from drake_grasp.planning.systems import (PLANNERS, ClusterGraspPlanner, CollaborativeGraspPlanner,
-                                          DatabaseGraspPlanner, GivenGrasps, NaiveGraspPlanner)
+from drake_grasp.planning.systems import (COLLABORATIVE_PLANNERS, PLANNERS, ClusterGraspPlanner,
+                                          CollaborativeGraspPlanner, DatabaseGraspPlanner, GivenGrasps,
+                                          NaiveGraspPlanner, PrimitiveFitter)
 from drake_grasp.scenario import Scenario, validate_scenario
 from drake_grasp.world import PlacedObject, add_floor, add_table
 
@@ -194,7 +195,7 @@ def build_station(
         raise ValueError(f"condition must be one of {CONDITIONS}, got {condition!r}")
     if (planner == "given") != (grasps is not None):
         raise ValueError("give grasps exactly when planner='given'")
-    uses_detections = planner in ("collaborative", "naive", "database")
+    uses_detections = planner in ("naive", "database", *COLLABORATIVE_PLANNERS)
     if condition == "oracle" and uses_detections and any(not o.model for o in scenario.objects):
         raise ValueError("the oracle condition needs database models, not user meshes")
     clear_table = len(scenario.objects) > 1 if clear_table is None else bool(clear_table)
@@ -296,20 +297,24 @@ def add_planners(builder: DiagramBuilder, segmentation_port, detections_port, pl
     (cluster_planner or None, database_planner or None, the chosen planner)
     """
     cluster_planner = database_planner = None
-    if planner in ("collaborative", "cluster"):
+    if planner in ("cluster", *COLLABORATIVE_PLANNERS):
         cluster_planner = builder.AddNamedSystem("cluster_planner", ClusterGraspPlanner(calibration=cluster_calibration))
         builder.Connect(segmentation_port, cluster_planner.segmentation_input_port)
-    if planner in ("collaborative", "naive", "database"):
+    if planner in ("naive", "database", *COLLABORATIVE_PLANNERS):
         if detections_port is None:
             raise ValueError(f"the {planner} planner needs detections")
         database_planner = builder.AddNamedSystem("database_planner", DatabaseGraspPlanner(top=top_detections))
         builder.Connect(detections_port, database_planner.detections_input_port)
-    if planner == "collaborative":
+    if planner in COLLABORATIVE_PLANNERS:
         chosen = builder.AddNamedSystem("collaborative_planner",
                                         CollaborativeGraspPlanner(cluster_calibration=cluster_calibration))
         builder.Connect(segmentation_port, chosen.segmentation_input_port)
         builder.Connect(cluster_planner.plan_output_port, chosen.cluster_plan_input_port)
         builder.Connect(database_planner.representations_output_port, chosen.representations_input_port)
+        if planner == "collaborative+primitives":  # beyond the paper: its Sec. VI's primitive shapes
+            fitter = builder.AddNamedSystem("primitive_fitter", PrimitiveFitter())
+            builder.Connect(segmentation_port, fitter.segmentation_input_port)
+            builder.Connect(fitter.representations_output_port, chosen.primitives_input_port)
     elif planner == "naive":
         chosen = builder.AddNamedSystem("naive_planner", NaiveGraspPlanner())
         builder.Connect(database_planner.representations_output_port, chosen.representations_input_port)

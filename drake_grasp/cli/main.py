@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 DEFAULT_X, DEFAULT_Y, DEFAULT_YAW = 0.65, 0.0, 0.0
-PLANNERS = ("collaborative", "naive", "cluster", "database")
-DETECTION_PLANNERS = ("collaborative", "naive", "database")
+PLANNERS = ("collaborative", "naive", "cluster", "database", "collaborative+primitives")
+DETECTION_PLANNERS = ("collaborative", "naive", "database", "collaborative+primitives")
 #: The demo's default table: three test objects to clear.
 DEMO_SCENARIO = "three_objects.yaml"
 
@@ -488,6 +488,16 @@ def cmd_calibrate_cluster(args) -> int:
     return 0
 
 
+def cmd_calibrate_primitives(args) -> int:
+    from drake_grasp.calibration.primitives import run_primitive_calibration
+
+    out = run_primitive_calibration(poses_per_object=args.poses, seed=args.seed, workers=args.workers,
+                                    scheduler=args.scheduler)
+    out.pop("models", None)
+    _emit(_jsonable(out), args.json or "-")
+    return 0
+
+
 def cmd_calibrate_grasps(args) -> int:
     from drake_grasp.calibration.grasps import run_grasp_calibration
 
@@ -855,6 +865,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "station, as on the real robot (unreachable grasps recorded apart)")
     _add_errors(p)
     p.set_defaults(func=cmd_calibrate_grasps)
+    p = cal.add_parser("primitives", help="primitive fit residual -> P(adequate) (beyond the paper; renders "
+                       "the training models)")
+    p.add_argument("--poses", type=int, default=2, help="random poses per training model (default 2)")
+    p.set_defaults(func=cmd_calibrate_primitives)
     for p in cal.choices.values():
         p.add_argument("--seed", type=int, default=0)
         _add_workers(p)

@@ -29,8 +29,11 @@ from drake_grasp.planning import database as database_planner
 from drake_grasp.planning.cluster import REASON_NO_CLUSTER, ClusterPlannerParams, plan_cluster_grasps
 from drake_grasp.planning.collaborative import NAIVE_THRESHOLD, combine_plans
 
-#: The planner kinds a station can use.
-PLANNERS = ("collaborative", "naive", "cluster", "database")
+#: The planner kinds a station can use. "collaborative+primitives" adds the primitive-shape
+#: representation (:mod:`drake_grasp.planning.primitive`) to the collaborative planner's.
+PLANNERS = ("collaborative", "naive", "cluster", "database", "collaborative+primitives")
+#: Planners that combine representations with the collaborative combiner.
+COLLABORATIVE_PLANNERS = ("collaborative", "collaborative+primitives")
 
 
 @dc.dataclass(frozen=True, eq=False)
@@ -274,12 +277,14 @@ class CollaborativeGraspPlanner(_PlannerSystem):
         - segmentation
         - cluster_plan
         - representations
+        - primitives
         output_ports:
         - grasps
         - plan
 
     ``cluster_plan``: the :class:`ClusterGraspPlanner`'s ``plan``; ``representations``: the
-    :class:`DatabaseGraspPlanner`'s output of that name (unconnected: the cluster alone). ``plan``'s
+    :class:`DatabaseGraspPlanner`'s output of that name (unconnected: the cluster alone); ``primitives``:
+    the :class:`PrimitiveFitter`'s representations, combined as more detections (unconnected: none). ``plan``'s
     ``per_object`` are :class:`~drake_grasp.planning.collaborative.CollaborativePlan` (weights and each
     representation's confidence of every returned grasp). Keyword options go to
     :func:`~drake_grasp.planning.collaborative.combine_plans`.
@@ -295,8 +300,9 @@ class CollaborativeGraspPlanner(_PlannerSystem):
         self.cluster_plan_input_port = self.DeclareAbstractInputPort(
             "cluster_plan", AbstractValue.Make(ScenePlan.empty("cluster", "not connected")))
         self.representations_input_port = _representations_port(self)
+        self.primitives_input_port = self.DeclareAbstractInputPort("primitives", AbstractValue.Make(()))
         self._declare_outputs("collaborative", [self.segmentation_input_port, self.cluster_plan_input_port,
-                                                self.representations_input_port])
+                                                self.representations_input_port, self.primitives_input_port])
 
     def _plan(self, context) -> ScenePlan:
         seg = self.segmentation_input_port.Eval(context)
@@ -308,11 +314,49 @@ class CollaborativeGraspPlanner(_PlannerSystem):
                              f"{len(seg.clusters)}: connect the ClusterGraspPlanner of the same segmentation")
         reps = (self.representations_input_port.Eval(context) if self.representations_input_port.HasValue(context)
                 else ())
+        primitives = (self.primitives_input_port.Eval(context) if self.primitives_input_port.HasValue(context)
+                      else ())
         plans = []
         for i, cluster in enumerate(seg.clusters):
-            object_reps = reps[i] if i < len(reps) else ()
+            object_reps = tuple(reps[i] if i < len(reps) else ()) + tuple(primitives[i] if i < len(primitives) else ())
             plans.append(combine_plans(cluster, seg.table, cluster_plan.per_object[i], object_reps, **self._options))
         return pool_objects("collaborative", [p.grasps for p in plans], [p.reason for p in plans], plans)
+
+
+class PrimitiveFitter(LeafSystem):
+    """Primitive shapes fitted to every cluster, as representations for the combiner (beside the recognizer).
+
+    .. pydrake_system::
+
+        name: PrimitiveFitter
+        input_ports:
+        - segmentation
+        output_ports:
+        - representations
+
+    ``representations``: per cluster, a tuple of
+    :class:`~drake_grasp.planning.primitive.PrimitiveRepresentation` (a cylinder, box or sphere fitted on
+    the table plane, its analytic grasps scored on the shape, a regression evaluator over them and its
+    calibrated P(adequate | residual)), most probably adequate first.
+    """
+
+    def __init__(self, calibration: ScoreCalibration | None = None, seed: int = 0):
+        super().__init__()
+        from drake_grasp.curves import load_primitive_calibration
+
+        self._calibration = calibration if calibration is not None else load_primitive_calibration()
+        self._seed = int(seed)
+        self.segmentation_input_port = _segmentation_port(self)
+        self.representations_output_port = self.DeclareAbstractOutputPort(
+            "representations", lambda: AbstractValue.Make(()), self._calc_representations,
+            prerequisites_of_calc={self.input_port_ticket(self.segmentation_input_port.get_index())})
+
+    def _calc_representations(self, context, output):
+        from drake_grasp.planning.primitive import primitive_representations
+
+        seg = self.segmentation_input_port.Eval(context)
+        output.set_value(tuple(tuple(primitive_representations(c, seg.table, calibration=self._calibration,
+                                                                seed=self._seed)) for c in seg.clusters))
 
 
 class GivenGrasps(LeafSystem):
