@@ -391,6 +391,12 @@ def test_reality_statistics_and_jobs():
         [r["results"]["database/naive"]["success"] for r in rows])}}
     text = reality.table_markdown(result, ["collaborative", "naive"], ["database"])
     assert "| collaborative | 9/10 (90 %" in text and "3 trials only collaborative, 0 only naive, p = 0.25" in text
+    # An extended collaborative planner is compared with the plain one.
+    result["mcnemar_variants"] = {"database": {"collaborative+primitives": reality.mcnemar_exact(
+        [True] * 10, [r["results"]["database/collaborative"]["success"] for r in rows])}}
+    text = reality.table_markdown(result, ["collaborative", "naive"], ["database"])
+    assert ("collaborative+primitives vs collaborative: 1 trials only collaborative+primitives, 0 only "
+            "collaborative, p = 1") in text
 
 
 @pytest.mark.slow  # one PR2 execution in physics (~20 s)

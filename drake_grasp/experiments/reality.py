@@ -216,6 +216,13 @@ def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None =
             a = [bool(r["results"][f"{c}/collaborative"]["success"]) for r in rows]
             b = [bool(r["results"][f"{c}/naive"]["success"]) for r in rows]
             result["mcnemar"][c] = mcnemar_exact(a, b)
+    # Beyond the paper: each extended collaborative planner against the plain one, on the same trials.
+    variants = [p for p in planners if p.startswith("collaborative+")]
+    if "collaborative" in planners and variants:
+        result["mcnemar_variants"] = {
+            c: {v: mcnemar_exact([bool(r["results"][f"{c}/{v}"]["success"]) for r in rows],
+                                 [bool(r["results"][f"{c}/collaborative"]["success"]) for r in rows])
+                for v in variants} for c in conditions}
     out = Path(out_dir) if out_dir is not None else work
     out.mkdir(parents=True, exist_ok=True)
     (out / "table_one.json").write_text(json.dumps(result, indent=1))
@@ -239,6 +246,11 @@ def table_markdown(result: dict, planners: Sequence[str], conditions: Sequence[s
         lines.append("")
         lines.append(f"{c}: exact McNemar, collaborative vs naive: {test['only_a']} trials only collaborative, "
                      f"{test['only_b']} only naive, p = {test['p_value']:.3g}")
+    for c, tests in result.get("mcnemar_variants", {}).items():
+        for v, test in tests.items():
+            lines.append("")
+            lines.append(f"{c}: exact McNemar, {v} vs collaborative: {test['only_a']} trials only {v}, "
+                         f"{test['only_b']} only collaborative, p = {test['p_value']:.3g}")
     return "\n".join(lines) + "\n"
 
 
