@@ -203,6 +203,11 @@ def load_cluster_calibration(path: Path | str | None = None, *, warn: bool = Tru
     warn : warn (:class:`CalibrationWarning`) when falling back.
     """
     path = Path(path) if path is not None else cluster_calibration_path()
+    return _load_logistic(path, CLUSTER_FALLBACK, f"cluster calibration {path}", "the original's sigmoid", warn)
+
+
+def _load_logistic(path: Path, fallback: ScoreCalibration, what: str, instead: str, warn: bool) -> ScoreCalibration:
+    """A logistic calibration file (cached by modification time), or ``fallback`` with a warning."""
     try:
         return _load_cluster_cached(str(path), path.stat().st_mtime_ns)
     except FileNotFoundError:
@@ -210,9 +215,8 @@ def load_cluster_calibration(path: Path | str | None = None, *, warn: bool = Tru
     except (OSError, ValueError, KeyError, TypeError) as exc:
         why = f"unreadable ({exc})"
     if warn:
-        warnings.warn(f"cluster calibration {path} {why}; using the original's sigmoid", CalibrationWarning,
-                      stacklevel=2)
-    return CLUSTER_FALLBACK
+        warnings.warn(f"{what} {why}; using {instead}", CalibrationWarning, stacklevel=3)
+    return fallback
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -312,16 +316,7 @@ def load_primitive_calibration(path: Path | str | None = None, *, warn: bool = T
     """P(adequate | residual) as a :class:`ScoreCalibration` over ``score = -1e4 * residual_m`` (minus
     the residual in 0.1 mm); :data:`PRIMITIVE_FALLBACK` (with a warning) without a file."""
     path = Path(path) if path is not None else primitive_calibration_path()
-    try:
-        return _load_cluster_cached(str(path), path.stat().st_mtime_ns)
-    except FileNotFoundError:
-        why = "not found"
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        why = f"unreadable ({exc})"
-    if warn:
-        warnings.warn(f"primitive calibration {path} {why}; using a provisional curve", CalibrationWarning,
-                      stacklevel=2)
-    return PRIMITIVE_FALLBACK
+    return _load_logistic(path, PRIMITIVE_FALLBACK, f"primitive calibration {path}", "a provisional curve", warn)
 
 
 def primitive_adequacy(residual_m, calibration: ScoreCalibration | None = None) -> np.ndarray:
