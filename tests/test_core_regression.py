@@ -292,6 +292,32 @@ def test_symmetric_index_modes_agree():
     assert outs[0].max() > 0.3
 
 
+@pytest.mark.parametrize("index", ["auto", "grid"])
+def test_symmetric_tolerance_stays_within_its_bound(index):
+    """tolerance=t: every value within t of the computed one (the brackets' midpoint is used only
+    where they pin C to 2 t), most of the quadrature skipped; t=0 is the computed value itself."""
+    from drake_grasp.core import bench, symmetry as sym
+    Xk, c, Xq = bench.make_symmetric_data(539, 400, np.random.default_rng(31))
+    reg = GraspRegressor(Xk, c, symmetry_axis=(0, 0, 1), index=index, reuse_known=False)
+    exact = reg(Xq)
+    np.testing.assert_array_equal(reg(Xq, tolerance=0.0), exact)
+    integrated = []
+    real = sym.PairIntegrals.add
+    for t in (0.001, 0.005, 0.02):
+        calls = []
+        sym.PairIntegrals.add = lambda self, *a: calls.append(len(a[0])) or real(self, *a)
+        try:
+            approx = reg(Xq, tolerance=t)
+        finally:
+            sym.PairIntegrals.add = real
+        diff = np.abs(approx - exact)
+        assert diff.max() <= t + 1e-12
+        assert diff.max() > 0.05 * t  # some values did take the midpoint
+        integrated.append(sum(calls))
+    assert integrated[0] >= integrated[1] >= integrated[2] and integrated[2] < 0.5 * integrated[0]
+    assert exact.max() > 0.3
+
+
 def test_symmetric_truncation_only_drops_pairs_below_the_cutoff():
     # Truncated = dense restricted to the pairs within the cutoff in the reduced embedding
     # (whose distance lower-bounds sqrt(-2 log sup N)): every dropped pair has N < e^-8 under

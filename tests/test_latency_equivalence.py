@@ -5,7 +5,8 @@
 * the cluster evaluator's fixed-pose score equals ``score_on_cluster``;
 * the regressor's reuse of its known grasps' values, its closed-form shortcut for symmetric models and
   its tight bound agree with the direct computation (the bound from above);
-* ``skip_bound`` lowers the consensus by at most its value;
+* ``skip_bound`` lowers the consensus by at most its value, and the planner's regression tolerance on
+  symmetric models moves each detection's value by at most its value;
 * the latency benchmark's stage breakdown reproduces ``plan_collaborative`` and summarises rows.
 """
 
@@ -207,6 +208,30 @@ def test_regressor_reuse_shortcut_and_bound(mug):
             shortcut, _ = reg._evaluate(X_OG, "truncated")
             np.testing.assert_array_equal(shortcut, integrated)
             assert np.median(bound - values) < 0.01  # tight: the second term of Eq. 3
+
+
+def test_detection_evaluators_stay_within_the_regression_tolerance(mug):
+    """The planner's ModelEvaluators (REGRESSION_TOLERANCE on symmetric models) against exact ones
+    (tolerance 0) on the recorded mug_tall pool, moved off the models too: each value within the
+    tolerance, hence the consensus within it times the detections' total weight (<= 1)."""
+    from drake_grasp.core import representation_weights
+    from drake_grasp.planning import database as database_planner
+
+    _, _, dets = mug
+    reps, X = pooled_grasps(dets, k=1500, seed=2)
+    Xr = X.copy()
+    Xr[:, :3, 3] += np.random.default_rng(3).normal(0.0, 0.005, (len(X), 3))
+    X = np.concatenate([X, Xr])
+    tol = database_planner.REGRESSION_TOLERANCE
+    _, w = representation_weights([r.probability for r in reps])
+    diffs = []
+    for rep in reps:
+        assert rep.evaluator.tolerance == tol
+        exact = database_planner.ModelEvaluator(rep.model, rep.X_WO, tolerance=0.0)(X)
+        diffs.append(rep.evaluator(X) - exact)
+    diffs = np.array(diffs)
+    assert np.abs(diffs).max() <= tol + 1e-12 and np.abs(diffs).max() > 0.1 * tol  # used, and bounded
+    assert np.abs(w @ diffs).max() <= tol * w.sum() + 1e-12
 
 
 def test_benchmark_stages_reproduce_the_plan_and_summaries(mug):

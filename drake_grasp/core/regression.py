@@ -401,7 +401,8 @@ class GraspRegressor:
         return self
 
     # -- evaluation --------------------------------------------------------------------------
-    def __call__(self, X_query, method: str = "truncated", return_bound: bool = False):
+    def __call__(self, X_query, method: str = "truncated", return_bound: bool = False,
+                 tolerance: float = 0.0):
         """Regressed confidence of each query grasp.
 
         Parameters
@@ -413,6 +414,12 @@ class GraspRegressor:
             Also return, per query, a bound on the difference from the exact truncated value
             (non-zero only with ``max_neighbors``, where a query had more known grasps within
             the cutoff than the cap).
+        tolerance : float, default 0
+            Symmetric models only: a query whose value the closed-form brackets of its pair
+            integrals already pin to an interval at most ``2 * tolerance`` wide gets the interval's
+            midpoint, within ``tolerance`` of the computed value, without quadrature (see
+            :meth:`_sym_solve`). 0: every value computed. Queries equal to a known grasp take its
+            cached value (:meth:`known_values`, always computed with 0).
 
         Returns
         -------
@@ -434,19 +441,19 @@ class GraspRegressor:
                 self.last_pairs = 0
                 rest = np.flatnonzero(~hit)
                 if len(rest):
-                    out[rest], _ = self._evaluate(Xq[rest], method)
+                    out[rest], _ = self._evaluate(Xq[rest], method, tolerance)
                 return (out, np.zeros(n)) if return_bound else out
-        out, bound = self._evaluate(Xq, method)
+        out, bound = self._evaluate(Xq, method, tolerance)
         return (out, bound) if return_bound else out
 
-    def _evaluate(self, Xq, method):
+    def _evaluate(self, Xq, method, tolerance: float = 0.0):
         """(values, bounds) of validated queries Xq, computed (no reuse of known values)."""
         n = len(Xq)
         bound = np.zeros(n)
         if n == 0 or len(self) == 0:
             out = np.zeros(n)
         elif self.symmetric:
-            out = self._symmetric(Xq, method)
+            out = self._symmetric(Xq, method, float(tolerance))
         elif method == "dense":
             out = self._dense(Xq)
             self.last_pairs = n * len(self)
@@ -644,7 +651,7 @@ class GraspRegressor:
         keep = diff.sum(axis=1) <= c2
         return i[keep], k[keep]
 
-    def _symmetric(self, Xq, method):
+    def _symmetric(self, Xq, method, tolerance: float = 0.0):
         n, M = len(Xq), len(self)
         self.build_index()
         rho_q, z_q, Rc_q = _sym.reduce_poses(Xq, self._R_MA)
@@ -672,7 +679,7 @@ class GraspRegressor:
                     flat = np.flatnonzero(d2.ravel() <= c2)
                     terms = [t[flat] for t in terms]
                 qi, ki = np.divmod(flat, M)
-                out[s:s + nq] = self._sym_solve(terms, qi, ki, nq)
+                out[s:s + nq] = self._sym_solve(terms, qi, ki, nq, tolerance)
         else:
             i, k = self._sym_candidates(eq)
             edges = np.r_[np.arange(0, n, _SYM_QUERY_BLOCK), n]
@@ -681,10 +688,10 @@ class GraspRegressor:
                 ib, kb = i[p0:p1], k[p0:p1]
                 terms = _sym.pair_terms(np.take(Fq, ib, axis=1),
                                         np.take(self._sym_feat_s, kb, axis=1), self.kappa)
-                out[s:e] = self._sym_solve(terms, ib - s, kb, e - s)
+                out[s:e] = self._sym_solve(terms, ib - s, kb, e - s, tolerance)
         return out
 
-    def _sym_solve(self, terms, i, k, n):
+    def _sym_solve(self, terms, i, k, n, tolerance: float = 0.0):
         """Eq. 2-3 for n queries from pair coefficients (i local query, k known index, grouped by
         query).
 
@@ -693,7 +700,13 @@ class GraspRegressor:
         (:func:`.symmetry.branch_brackets`), so with non-negative confidences L >= sum_h c_h
         lower_h / sum_h upper_h; a query whose bound exceeds its second term (by a relative 1e-7,
         above the quadrature's 1e-8) gets the second term, computed from the same suprema as the
-        full path. Only the other queries' pairs are integrated.
+        full path.
+
+        Brackets (``tolerance > 0``): with the same brackets L <= sum_h c_h upper_h / sum_h lower_h
+        too, so C = min(L, c_h* N(g, h*)) lies in [min(L_lo, second), min(L_hi, second)]; a query
+        whose interval is at most ``2 * tolerance`` wide gets its midpoint, within ``tolerance`` of
+        C (plus rounding; the quadrature's own 1e-8 relative error aside). Only the other queries'
+        pairs are integrated.
         """
         self.last_pairs += len(i)
         c = self._sym_c_s
@@ -707,9 +720,19 @@ class GraspRegressor:
             with np.errstate(invalid="ignore", divide="ignore"):
                 L_lo = np.where(S_hi > 0, A_lo / np.where(S_hi > 0, S_hi, 1.0), 0.0)
             done = (L_lo >= second * (1.0 + 1e-7)) & (S_hi > 0)
-            if done.all():
-                return second
             out = second
+            if tolerance > 0 and not done.all():
+                A_hi = np.bincount(i, weights=upper * c[k], minlength=n)
+                S_lo = np.bincount(i, weights=lower, minlength=n)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    L_hi = np.where(S_lo > 0, A_hi / np.where(S_lo > 0, S_lo, 1.0), 0.0)
+                lo, hi = np.minimum(L_lo, second), np.minimum(L_hi, second)
+                pinned = ~done & (S_lo > 0) & (hi - lo <= 2.0 * tolerance)
+                out = second.copy()
+                out[pinned] = 0.5 * (lo[pinned] + hi[pinned])
+                done |= pinned
+            if done.all():
+                return out
             if done.any():
                 keep = ~done[i]
                 queries = np.flatnonzero(~done)

@@ -145,12 +145,20 @@ def proposals(model: str, X_WO) -> GraspSet:
     return model_grasps(model).transform(_pose(X_WO))
 
 
-def evaluate_on_model(X_WG, model: str, X_WO) -> np.ndarray:
-    """Regression confidence (Eq. 2-3) of world-frame grasps (N, 4, 4) on ``model`` at pose X_WO: (N,)."""
+#: The collaborative planner's regression on a rotationally symmetric model may return, for a query
+#: whose closed-form integral brackets pin its value to an interval at most twice this wide, the
+#: interval's midpoint: within this of the computed value (GraspRegressor's ``tolerance``). With the
+#: detections' weights summing to at most 1, a consensus moves by at most this much.
+REGRESSION_TOLERANCE = 0.005
+
+
+def evaluate_on_model(X_WG, model: str, X_WO, tolerance: float = 0.0) -> np.ndarray:
+    """Regression confidence (Eq. 2-3) of world-frame grasps (N, 4, 4) on ``model`` at pose X_WO: (N,).
+    ``tolerance``: see :class:`~drake_grasp.core.GraspRegressor` (symmetric models; 0 computes every value)."""
     X_OG = _inverse(_pose(X_WO)) @ _poses(X_WG)
     if len(X_OG) == 0:
         return np.zeros(0)
-    return np.asarray(model_regressor(model)(X_OG), float)
+    return np.asarray(model_regressor(model)(X_OG, tolerance=tolerance), float)
 
 
 def evaluate_explicit(X_WG, model: str, X_WO, widths=None, *, calibration: GraspCalibration | None = None,
@@ -183,15 +191,17 @@ def evaluate_explicit(X_WG, model: str, X_WO, widths=None, *, calibration: Grasp
 
 class ModelEvaluator:
     """Evaluator ``f(X_WG (N,4,4)) -> (N,)`` of one detection for the combiner: regression (default) or
-    explicit evaluation of ``model`` at ``X_WO``."""
+    explicit evaluation of ``model`` at ``X_WO``. ``tolerance`` (regression on a symmetric model): each
+    value within this of the computed one (:data:`REGRESSION_TOLERANCE` by default, 0: exact)."""
 
-    def __init__(self, model: str, X_WO, explicit: bool = False):
+    def __init__(self, model: str, X_WO, explicit: bool = False, tolerance: float = REGRESSION_TOLERANCE):
         self.model, self.X_WO, self.explicit = model, _pose(X_WO), bool(explicit)
+        self.tolerance = float(tolerance)
 
     def __call__(self, X_WG) -> np.ndarray:
         if self.explicit:
             return evaluate_explicit(X_WG, self.model, self.X_WO)
-        return evaluate_on_model(X_WG, self.model, self.X_WO)
+        return evaluate_on_model(X_WG, self.model, self.X_WO, self.tolerance)
 
     @property
     def max_confidence(self) -> float:
