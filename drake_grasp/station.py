@@ -492,6 +492,31 @@ def plan_report(station: Station, context: Context, max_grasps: int = 20):
                       {"perceive_s": round(t1 - t0, 4), "recognize_s": round(t2 - t1, 4), "plan_s": round(t3 - t2, 4)})
 
 
+def _diagnosis(run: StationRun, choice, i: int) -> dict | None:
+    """For a collaborative plan without a trusted grasp for perceived object ``i``: whether it needs another
+    view or has no good grasp (:mod:`drake_grasp.planning.diagnosis`), from what the robot saw at that
+    look; None otherwise."""
+    from drake_grasp.perception.camera import head_camera_info
+    from drake_grasp.perception.segmentation import Cluster, principal_box
+    from drake_grasp.planning.collaborative import CollaborativePlan
+    from drake_grasp.planning.diagnosis import diagnose, touches_image_border
+
+    per_object = getattr(choice.plan, "per_object", ())
+    world = choice.world
+    if not (0 <= i < len(per_object)) or not isinstance(per_object[i], CollaborativePlan) or world.table is None:
+        return None
+    points = np.asarray(world.objects[i].points, float)
+    X_WB, extents = principal_box(points, world.table.normal, world.table.offset)
+    pose = run.station.camera.pose
+    X_WC = pose.X_WC_output_port.Eval(pose.GetMyContextFromRoot(run.simulator.get_context())).GetAsMatrix4()
+    info = head_camera_info(run.station.scenario)
+    intrinsics = {"fx": info.focal_x(), "fy": info.focal_y(), "cx": info.center_x(), "cy": info.center_y(),
+                  "width": info.width(), "height": info.height()}
+    d = diagnose(per_object[i], Cluster(points, points.mean(axis=0), X_WB, extents),
+                 touches_border=touches_image_border(points, X_WC, intrinsics))
+    return None if d.kind == "confident" else d.to_dict()  # trusted grasps that failed: the reason says why
+
+
 def run_report(run: StationRun):
     """The :class:`~drake_grasp.reports.RunReport` of a finished run."""
     from drake_grasp.reports import AttemptReport, RunReport
@@ -529,12 +554,14 @@ def run_report(run: StationRun):
     for k in on_table:
         # The robot's reason for the cluster nearest this object at the last look.
         reason = "not attempted (attempt limit)" if final is None else "not perceived"
+        diagnosis = None
         if final is not None and final.world is not None and final.world.objects:
             centres = [np.mean(o.points, axis=0) for o in final.world.objects]
             p = run.final_poses[k].translation()
             i = int(np.argmin([np.linalg.norm(c[:2] - p[:2]) for c in centres]))
             reason = reasons[i] if i < len(reasons) else reason
-        left.append({"object": names[k], "reason": reason})
+            diagnosis = _diagnosis(run, final, i)
+        left.append({"object": names[k], "reason": reason, **({"diagnosis": diagnosis} if diagnosis else {})})
     n_ok = len(cleared) if clearing else len(lifted)
     success = n_ok == len(names) and len(names) > 0
     if success:

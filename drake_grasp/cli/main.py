@@ -400,7 +400,9 @@ def _log_run(report) -> None:
              + ("LIFTED" if a.success else f"failed ({a.reason})")
              + ("" if a.cleared is None else (", cleared" if a.cleared else ", not cleared")))
     for left in report.left:
-        _log(f"  left on the table: {left['object']} ({left['reason']})")
+        d = left.get("diagnosis")
+        _log(f"  left on the table: {left['object']} ({left['reason']})"
+             + (f"; {d['kind']}: {'; '.join(d['reasons'])}" if d and d["kind"] != "confident" else ""))
     t = report.timings
     _log(f"{'SUCCESS' if report.success else 'FAILURE'}" + (f" ({report.reason})" if report.reason else "")
          + f"; {report.n_lifted} lifted, {report.n_cleared} cleared; {t['sim_time_s']:.1f} s simulated in "
