@@ -170,17 +170,19 @@ def _finite_rows(points: np.ndarray) -> np.ndarray:
 
 
 def _radius_inliers(points: np.ndarray, radius: float, neighbors: int) -> np.ndarray:
-    """Sorted indices of the points with more than ``neighbors`` points (themselves included) within
-    ``radius``: Open3D's ``remove_radius_outlier(neighbors, radius)``, from scipy's k-d tree pairs."""
+    """(K,) sorted indices of the (N, 3) points with more than ``neighbors`` points (themselves
+    included) within ``radius``: Open3D's ``remove_radius_outlier(neighbors, radius)``, from scipy's
+    k-d tree pairs."""
     pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
     counts = 1 + np.bincount(pairs.ravel(), minlength=len(points))
     return np.flatnonzero(counts > neighbors)
 
 
 def _euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
-    """(N,) component label of each point in the graph joining points within ``tolerance``: Euclidean
-    clustering, i.e. DBSCAN with min_points 1 (Open3D's ``cluster_dbscan(tolerance, 1)`` gives the same
-    partition), from scipy's k-d tree pairs and sparse connected components."""
+    """(N,) component label of each of the (N, 3) points in the graph joining points within
+    ``tolerance``: Euclidean clustering, i.e. DBSCAN with min_points 1 (Open3D's
+    ``cluster_dbscan(tolerance, 1)`` gives the same partition), from scipy's k-d tree pairs and
+    sparse connected components."""
     n = len(points)
     pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
