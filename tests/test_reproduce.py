@@ -296,3 +296,21 @@ def test_reproduce_cli_errors(tmp_path, capsys):
     assert "unknown object model" in capsys.readouterr().err
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--poses", "0"]) == 2
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--table-one", str(tmp_path / "none.json")]) == 2
+
+
+def test_explicit_planner_condition(tmp_path):
+    """Fig. 9's extra condition: the collaborative planner evaluating the detections explicitly."""
+    from drake_grasp.experiments import reproduce_plots
+    from drake_grasp.experiments.trials import make_jobs
+
+    (job,) = make_jobs(["can_soup"], 1, 0, salt="reproduce")
+    row = R.run_scene(job, explicit_planner=True)
+    explicit, regression = row["cells"]["database/collaborative_explicit"], row["cells"]["database/collaborative"]
+    assert explicit["n"] > 0 and len(explicit["ground_truth"]) == explicit["n"]
+    # Explicit and regression evaluation agree on the best grasps' neighbourhood: both rank high-truth grasps.
+    assert np.mean(explicit["ground_truth"]) > 0.5 and np.mean(regression["ground_truth"]) > 0.5
+    summary = R.summarize([row], [], [], n_boot=50)
+    assert "database/collaborative_explicit" in summary["fig9"]["cells"]
+    assert set(summary["fig9"]["cells"]) >= set(R.CELLS)
+    files = reproduce_plots.write_all(tmp_path, [row], [], summary, None, {})
+    assert all((tmp_path / f).stat().st_size > 0 for f in files)

@@ -722,6 +722,8 @@ def cmd_reproduce(args) -> int:
 
     options = {k: v for k, v in (("poses", args.poses), ("physics_per_condition", args.physics),
                                  ("errors", args.errors), ("table_one", args.table_one)) if v is not None}
+    if args.explicit_planner:
+        options["explicit_planner"] = True
     objects = tuple(args.objects) if args.objects else None
     config = (ReproduceConfig.quick(objects, seed=args.seed, **options) if args.quick
               else ReproduceConfig(objects=objects, seed=args.seed, **options))
@@ -730,7 +732,8 @@ def cmd_reproduce(args) -> int:
         [f"--{k.replace('_', '-')} {v}" for k, v in (("poses", args.poses), ("physics", args.physics),
                                                      ("errors", args.errors), ("table_one", args.table_one),
                                                      ("workers", args.workers), ("scheduler", args.scheduler))
-         if v is not None and not (k == "workers" and v == 1)]
+         if v is not None and not (k == "workers" and v == 1)] + \
+        (["--explicit-planner"] if args.explicit_planner else [])
     result = reproduce(args.out, config, workers=args.workers, scheduler=args.scheduler,
                        command="drake-grasp reproduce " + " ".join(flags))
     for cell, d in result["summary"]["fig9"]["cells"].items():
@@ -939,6 +942,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default 300; --quick: 8)")
     p.add_argument("--errors", choices=("pr2", "exact"), help="error preset of the physics executions (default pr2)")
     p.add_argument("--table-one", metavar="FILE", help="a bench planners result to re-plot (default: the newest cached)")
+    p.add_argument("--explicit-planner", action="store_true",
+                   help="also the collaborative planner with explicit evaluation throughout (Fig. 9; slow)")
     p.add_argument("--seed", type=int, default=0)
     _add_workers(p)
     _add_json(p)

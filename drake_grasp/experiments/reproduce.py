@@ -46,6 +46,8 @@ REPRODUCE_VERSION = 2
 CONDITIONS = ("database", "novel")
 PLANNERS = ("collaborative", "naive")
 CELLS = tuple(f"{c}/{p}" for c in CONDITIONS for p in PLANNERS)
+#: Fig. 9's extra condition (``ReproduceConfig.explicit_planner``): explicit evaluation throughout.
+EXPLICIT_PLANNER = "collaborative_explicit"
 #: Fig. 8's ground-truth levels and Fig. 9's cut-offs (Sec. V-A).
 FIG8_LEVELS = (0.7, 0.8, 0.9)
 FIG9_CONFIDENCE = 0.6
@@ -83,6 +85,8 @@ class ReproduceConfig:
     n_boot : bootstrap resamples (over objects) of Fig. 9.
     table_one : a ``bench planners`` result to re-plot (``table_one.json`` or its ``.jsonl`` rows);
         None: the newest one in the cache, if any.
+    explicit_planner : also plan each scene with the collaborative planner evaluating every detected model
+        explicitly (:data:`EXPLICIT_PLANNER`, Fig. 9's regression check; seconds to minutes per object).
     """
 
     objects: tuple[str, ...] | None = None
@@ -94,6 +98,7 @@ class ReproduceConfig:
     explicit: str = "sampled"
     n_boot: int = 2000
     table_one: str | None = None
+    explicit_planner: bool = False
 
     def __post_init__(self):
         if self.objects is not None:
@@ -450,9 +455,10 @@ def _cell_row(grasps, truth: np.ndarray, quality: np.ndarray, plan_s: float, top
             "plan_s": round(plan_s, 4), "top_detection": top, "reason": reason}
 
 
-def run_scene(job) -> dict:
+def run_scene(job, *, explicit_planner: bool = False) -> dict:
     """One scene (a :class:`~drake_grasp.experiments.trials.SceneJob`): perceive, recognise and plan in both
-    conditions with both planners, score every returned grasp with :func:`ground_truth`."""
+    conditions with both planners (and, with ``explicit_planner``, the collaborative planner evaluating
+    the detections explicitly), score every returned grasp with :func:`ground_truth`."""
     from drake_grasp.perception.segmentation import nearest_cluster
     from drake_grasp.planning.collaborative import plan_collaborative, plan_naive
     from drake_grasp.recognition.recognizer import recognize_cluster
@@ -485,8 +491,13 @@ def run_scene(job) -> dict:
         t = time.perf_counter()
         naive = plan_naive(detections)
         naive_s = time.perf_counter() - t
-        for planner, grasps, plan_s, reason in (("collaborative", plan.grasps, collaborative_s, plan.reason),
-                                                ("naive", naive, naive_s, "" if len(naive) else "no grasp")):
+        planned = [("collaborative", plan.grasps, collaborative_s, plan.reason),
+                   ("naive", naive, naive_s, "" if len(naive) else "no grasp")]
+        if explicit_planner:
+            t = time.perf_counter()
+            explicit = plan_collaborative(cluster, table, detections, explicit=True)
+            planned.append((EXPLICIT_PLANNER, explicit.grasps, time.perf_counter() - t, explicit.reason))
+        for planner, grasps, plan_s, reason in planned:
             truth, quality = ground_truth(grasps.X, grasps.width, job.name, X_WO, return_quality=True)
             row["cells"][f"{condition}/{planner}"] = _cell_row(grasps, truth, quality, plan_s, top, reason)
     row["wall_s"] = round(time.perf_counter() - t0, 2)
@@ -653,7 +664,9 @@ def summarize(scene_rows, physics_rows, latency_rows, *, n_boot: int = 2000, see
     """Fig. 7-9 data and statistics, the physics agreement and the runtime table from the pieces' rows."""
     thresholds = np.round(np.linspace(0.0, 1.0, 101), 4)
     fig8, fig9, fig7 = {}, {}, {}
-    for cell in CELLS:
+    extra = [f"{c}/{EXPLICIT_PLANNER}" for c in CONDITIONS
+             if any(f"{c}/{EXPLICIT_PLANNER}" in r.get("cells", {}) for r in scene_rows)]
+    for cell in (*CELLS, *extra):
         d = pooled(scene_rows, cell)
         fig7[cell] = {"n": int(len(d["confidence"])), "objects": sorted(set(d["object"].tolist()))}
         fig8[cell] = {f"{t:g}": [None if not np.isfinite(v) else float(v)
@@ -836,8 +849,9 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
     run = dict(workers=workers, scheduler=scheduler, progress=progress)
 
     scenes = make_jobs(names, config.poses, config.seed, salt="reproduce")
-    scene_rows = run_jobs(run_scene, scenes, work / f"scenes-seed{config.seed}-x{scene_key()}.jsonl",
-                          desc="scenes (Fig. 7-9)", **run)
+    tag = "-explicit" if config.explicit_planner else ""
+    scene_rows = run_jobs(run_scene, scenes, work / f"scenes-seed{config.seed}{tag}-x{scene_key()}.jsonl",
+                          kwargs={"explicit_planner": config.explicit_planner}, desc="scenes (Fig. 7-9)", **run)
     pjobs = physics_jobs(scene_rows, config.physics_per_condition, config.errors, config.seed)
     physics_rows = run_jobs(physics_grasp, pjobs, work / f"physics-{config.errors}-x{physics_key(config.errors)}.jsonl",
                             desc="physics ground truth", **run) if pjobs else []
@@ -1042,8 +1056,12 @@ def report_markdown(result: dict) -> str:
               "with our cluster evaluation's share of the plan.",
               f"* Explicit evaluation everywhere is timed `{cfg['explicit']}` by the latency benchmark "
               "(`sampled`: the explicit metric's per-grasp time on each trusted model times the pooled grasps, "
-              "an extrapolation from measured rates); the Fig. 9 condition 'collaborative with explicit "
-              "evaluation' is not run yet.",
+              "an extrapolation from measured rates). " + (
+                  "Fig. 9's condition 'collaborative with explicit evaluation throughout' is the "
+                  f"`{EXPLICIT_PLANNER}` row (every detected model evaluated with the explicit metric, the "
+                  "combiner's exact pruning kept)." if cfg.get("explicit_planner") else
+                  "Fig. 9's condition 'collaborative with explicit evaluation throughout' was not run "
+                  "(`--explicit-planner`; seconds to minutes per object)."),
               "* Runtimes on the shared 2-vCPU VM, each object at the latency benchmark's default pose.", "",
               "## Files", "", ", ".join(f"`{f}`" for f in result["files"]), ""]
     return "\n".join(lines)

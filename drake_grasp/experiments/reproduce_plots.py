@@ -11,9 +11,15 @@ from pathlib import Path
 
 import numpy as np
 
-COLOURS = {"collaborative": "tab:green", "naive": "tab:red"}
+COLOURS = {"collaborative": "tab:green", "naive": "tab:red", "collaborative_explicit": "tab:olive"}
 CONDITIONS = ("database", "novel")
 PLANNERS = ("collaborative", "naive")
+
+
+def _planners(cells) -> list[str]:
+    """The planners present in a set of "condition/planner" cells, the paper's two first."""
+    present = {c.split("/", 1)[1] for c in cells}
+    return [p for p in PLANNERS if p in present] + sorted(present - set(PLANNERS))
 
 
 def _plt():
@@ -35,15 +41,18 @@ def fig7(scene_rows, path: Path) -> None:
     """Confidence against ground truth of every returned grasp: one panel per condition."""
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5), sharex=True, sharey=True)
+    planners = _planners([c for r in scene_rows for c in r.get("cells", {})] or
+                         [f"d/{p}" for p in PLANNERS])
     for ax, condition in zip(axes, CONDITIONS):
-        for planner in PLANNERS:
+        for planner in planners:
             c, g = [], []
             for r in scene_rows:
                 cr = r.get("cells", {}).get(f"{condition}/{planner}")
                 if cr:
                     c += cr["confidence"]
                     g += cr["ground_truth"]
-            ax.scatter(g, c, s=9, alpha=0.45, color=COLOURS[planner], label=f"{planner} ({len(c)} grasps)")
+            ax.scatter(g, c, s=9, alpha=0.45, color=COLOURS.get(planner, "tab:gray"),
+                       label=f"{planner} ({len(c)} grasps)")
         ax.plot([0, 1], [0, 1], color="0.6", lw=0.8, ls=":")
         ax.set_title(f"{condition} condition")
         ax.set_xlabel("ground truth (Eq. 4 on the true model at its true pose)")
@@ -64,11 +73,14 @@ def fig8(summary: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
     styles = {0.7: ":", 0.8: "-", 0.9: "--"}
     for ax, condition in zip(axes, CONDITIONS):
-        for planner in PLANNERS:
-            curves = f8["cells"][f"{condition}/{planner}"]
+        for planner in _planners(f8["cells"]):
+            curves = f8["cells"].get(f"{condition}/{planner}")
+            if curves is None:
+                continue
             for t in f8["levels"]:
                 y = np.array([np.nan if v is None else v for v in curves[f"{t:g}"]], float)
-                ax.plot(th, y, styles.get(t, "-"), color=COLOURS[planner], label=f"{planner}, t = {t:g}")
+                ax.plot(th, y, styles.get(t, "-"), color=COLOURS.get(planner, "tab:gray"),
+                        label=f"{planner}, t = {t:g}")
         ax.set_title(f"{condition} condition")
         ax.set_xlabel("planner confidence threshold")
         ax.set_xlim(0, 1)
@@ -87,14 +99,16 @@ def fig9(summary: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     labels, x = [], 0
     for condition in CONDITIONS:
-        for planner in PLANNERS:
-            d = f9["cells"][f"{condition}/{planner}"]
+        for planner in _planners(f9["cells"]):
+            d = f9["cells"].get(f"{condition}/{planner}")
+            if d is None:
+                continue
             v = d["value"] if np.isfinite(d["value"]) else 0.0
             lo = d["low"] if np.isfinite(d["low"]) else v
             hi = d["high"] if np.isfinite(d["high"]) else v
-            ax.bar(x, v, 0.7, color=COLOURS[planner], yerr=[[max(0.0, v - lo)], [max(0.0, hi - v)]], capsize=4)
+            ax.bar(x, v, 0.7, color=COLOURS.get(planner, "tab:gray"), yerr=[[max(0.0, v - lo)], [max(0.0, hi - v)]], capsize=4)
             ax.text(x, 0.02, f"n={d['n']}", ha="center", fontsize=7, color="white" if v > 0.1 else "black")
-            labels.append(f"{condition}\n{planner}")
+            labels.append(f"{condition}\n{planner.replace('_', chr(10))}")
             x += 1
     ax.set_xticks(range(len(labels)), labels, fontsize=8)
     ax.set_ylim(0, 1.05)
@@ -151,7 +165,11 @@ def runtimes(summary: dict, path: Path) -> None:
         ax.bar(x, med, width, label=condition, yerr=[np.zeros(len(med)), np.maximum(0, np.subtract(p90, med))],
                capsize=3, color=("tab:blue", "tab:orange")[i])
     ax.set_xticks(range(len(keys)), [k[1] for k in keys], fontsize=8)
-    ax.set_yscale("log")
+    measured = [rt.get(c, {}).get(k, {}).get("median") for c in CONDITIONS for k, _ in keys]
+    if any(v is not None and v > 0 for v in measured):
+        ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "no runtime measured", transform=ax.transAxes, ha="center")
     ax.set_ylabel("seconds per object (median, bar to p90)")
     ax.set_title("Runtimes (paper: 3.2 s, +2.3 s, about 600 s)")
     ax.grid(alpha=0.3, axis="y")
