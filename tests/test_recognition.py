@@ -178,6 +178,33 @@ def test_missing_fields_are_built_in_parallel_processes_with_the_same_grids(tmp_
     assert built == [] and len(calls) == 1
 
 
+def test_a_first_run_from_a_plain_script_builds_its_fields_in_parallel(tmp_path):
+    """A user's script without a ``__main__`` guard: the worker processes must not re-run it (they are
+    fresh interpreters), so it runs once and every field is built by a worker."""
+    import os
+    import subprocess
+    import sys
+
+    names = ["can_tuna", "jar_jam", "cup_plastic", "bowl_small"]
+    script = tmp_path / "first_run.py"
+    script.write_text(
+        "from drake_grasp.objects.models import get_model\n"
+        "from drake_grasp.recognition import distance_field as df\n"
+        "real = df.load_or_build_field\n"
+        "df.load_or_build_field = lambda *a, **k: (lambda r: (print('built here', a[0]) if r[1] else None) or r)(real(*a, **k))\n"
+        "print('script ran')\n"
+        f"bank, built = df.load_bank({{n: get_model(n) for n in {names!r}}}, cache={str(tmp_path / 'cache')!r})\n"
+        "print('built', sorted(built))\n")
+    out = subprocess.run([sys.executable, str(script)], env={**os.environ, "DRAKE_GRASP_FIELD_WORKERS": "2"},
+                         capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    assert lines.count("script ran") == 1
+    assert lines[-1] == f"built {sorted(names)}"
+    assert not any(line.startswith("built here") for line in lines)  # all by the workers
+    assert "worker failed" not in out.stderr
+
+
 def test_database_fields_are_compact(database):
     assert database.bank.data.dtype == np.uint8
     cells = sum(int(np.prod(s)) for s in database.bank.shapes)

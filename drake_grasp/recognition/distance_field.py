@@ -603,7 +603,8 @@ def load_bank(
     workers = _build_workers(len(missing))
     if workers > 1:  # a first run: the missing fields are built side by side, then loaded below
         built += sorted(_build_in_parallel({n: models[n] for n in missing}, shas, params, cache, workers, progress))
-    for name in tqdm(names, desc="building distance fields", disable=not (progress and missing and workers <= 1)):
+    left = [n for n in missing if n not in built]
+    for name in tqdm(names, desc="building distance fields", disable=not (progress and left)):
         m = models[name]
         field, was_built = load_or_build_field(
             name, m.mesh_path, params, cache=cache, mesh_loader=m.load_mesh, mmap=True, mesh_sha256=shas[name]
@@ -629,30 +630,87 @@ def _build_workers(n_missing: int) -> int:
     return max(1, min(cpus, n_missing))
 
 
-def _build_one(name: str, model, sha: str, params: DistanceFieldParams, cache: Path | None) -> str:
-    """Worker: build and cache one field (as :func:`load_or_build_field` does); returns the name."""
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core per worker
-    load_or_build_field(name, model.mesh_path, params, cache=cache, mesh_loader=model.load_mesh, mesh_sha256=sha)
-    return name
+def _worker_mesh_path(model) -> str | None:
+    """The mesh file of ``model`` if a worker process loads it exactly as ``model.load_mesh()`` does
+    (a database or user :class:`~drake_grasp.objects.models.ObjectModel`), else None."""
+    from drake_grasp.objects.models import ObjectModel
+
+    return str(model.mesh_path) if type(model).load_mesh is ObjectModel.load_mesh else None
 
 
 def _build_in_parallel(models: Mapping[str, "object"], shas: Mapping[str, str], params: DistanceFieldParams,
                        cache: Path | None, workers: int, progress: bool) -> list[str]:
-    """Build the fields of ``models`` in ``workers`` processes (the largest meshes first, so the last
-    jobs are short); returns the names built. The results are the same as built one by one: each
-    worker runs :func:`build_distance_field` and writes the cache atomically."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    """Build the fields of ``models`` in ``workers`` processes; returns the names built.
+
+    Each worker is ``python -m drake_grasp.recognition.distance_field`` (a fresh interpreter: unlike
+    multiprocessing's spawn it never re-runs the caller's main script, and unlike fork it inherits no
+    threads) building a share of the fields, largest meshes first, with :func:`load_or_build_field`
+    (same grids, atomic cache writes). Models whose mesh a worker cannot load the same way, and any
+    field a failed worker left out, are built afterwards in this process by :func:`load_bank`.
+    """
+    import subprocess
+    import sys
+    import threading
+    import warnings
 
     from tqdm import tqdm
 
-    order = sorted(models, key=lambda n: -Path(models[n].mesh_path).stat().st_size)
-    # "spawn": a fresh interpreter per worker, safe whatever threads this process runs (Drake, Open3D).
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        jobs = [pool.submit(_build_one, n, models[n], shas[n], params, cache) for n in order]
-        with tqdm(total=len(jobs), desc=f"building distance fields ({workers} processes)",
-                  disable=not progress) as bar:
-            for job in as_completed(jobs):
-                job.result()
-                bar.update()
-    return order
+    import drake_grasp
+
+    jobs = [(n, _worker_mesh_path(models[n]), shas[n]) for n in models]
+    jobs = sorted((j for j in jobs if j[1] is not None), key=lambda j: -Path(j[1]).stat().st_size)
+    shares = [jobs[i::workers] for i in range(workers)]
+    shares = [s for s in shares if s]
+    if len(shares) < 2:
+        return []
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    root = str(Path(drake_grasp.__file__).resolve().parent.parent)  # this drake_grasp, not another
+    env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+    header = {"params": dc.asdict(params), "cache": None if cache is None else str(cache)}
+    built, lock = [], threading.Lock()
+    with tqdm(total=len(jobs), desc=f"building distance fields ({len(shares)} processes)",
+              disable=not progress) as bar:
+        procs = []
+        for share in shares:
+            proc = subprocess.Popen([sys.executable, "-m", "drake_grasp.recognition.distance_field"], env=env,
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            proc.stdin.write(json.dumps({**header, "fields": share}))
+            proc.stdin.close()
+            procs.append(proc)
+
+        def follow(proc):
+            for line in proc.stdout:
+                with lock:
+                    built.append(line.strip())
+                    bar.update()
+
+        readers = [threading.Thread(target=follow, args=(p,), daemon=True) for p in procs]
+        for r in readers:
+            r.start()
+        for proc, r in zip(procs, readers):
+            err = proc.stderr.read()
+            proc.wait()
+            r.join()
+            if proc.returncode != 0:
+                warnings.warn(f"a distance-field worker failed (exit {proc.returncode}); the fields it left are "
+                              f"built in this process: {err.strip()[-500:]}", RuntimeWarning, stacklevel=3)
+    return built
+
+
+def _worker_main(stream_in, stream_out) -> None:
+    """Worker of :func:`_build_in_parallel`: build the fields named in the JSON job on ``stream_in``,
+    printing each name to ``stream_out`` when its field is cached."""
+    job = json.load(stream_in)
+    params = DistanceFieldParams(**job["params"])
+    cache = Path(job["cache"]) if job["cache"] is not None else None
+    for name, mesh_path, sha in job["fields"]:
+        # As ObjectModel.load_mesh (the vertices and faces as stored).
+        loader = lambda p=mesh_path: trimesh.load(p, file_type="obj", force="mesh", process=False)  # noqa: E731
+        load_or_build_field(name, Path(mesh_path), params, cache=cache, mesh_loader=loader, mesh_sha256=sha)
+        print(name, file=stream_out, flush=True)
+
+
+if __name__ == "__main__":
+    import sys
+
+    _worker_main(sys.stdin, sys.stdout)
