@@ -275,6 +275,7 @@ class DetectionRepresentation:
             raise ValueError("a DetectionRepresentation needs its proposals or its model-frame grasps")
 
     def __getattribute__(self, name):
+        # ``proposals`` stays a plain field (constructor, dc.replace, repr) but is filled on first read.
         if name == "proposals":
             props = object.__getattribute__(self, "proposals")
             if props is None:
