@@ -19,12 +19,19 @@ def _cluster(extents=(0.07, 0.07, 0.1), n=800):
     return Cluster(points, points.mean(0), X_WB, np.asarray(extents, float))
 
 
-def _plan(confidence, components=None, weights=(1.0,), names=("cluster",)):
+def _plan(confidence, components=None, weights=(1.0,), names=("cluster",), best_own=()):
     n = len(confidence)
     grasps = GraspSet(np.tile(np.eye(4), (n, 1, 1)), 0.06, confidence) if n else GraspSet.empty()
     comp = np.asarray(components, float) if components is not None else np.asarray(confidence, float)[:, None]
     return CollaborativePlan(grasps, tuple(names), np.asarray(weights, float), comp.reshape(n, len(weights)),
-                             ClusterPlan.empty(""), n)
+                             ClusterPlan.empty(""), n, best_own=tuple(best_own))
+
+
+def _own(confidence, rates):
+    """A representation's best own grasp (at the origin, this confidence) and an evaluator rating any grasp
+    ``rates``."""
+    grasp = GraspSet(np.eye(4)[None], 0.06, confidence)
+    return grasp, (lambda X: np.full(len(np.reshape(X, (-1, 4, 4))), rates))
 
 
 def test_a_trusted_grasp_is_confident():
@@ -42,21 +49,24 @@ def test_a_cluster_at_the_image_edge_needs_another_view():
 
 def test_thin_clusters_and_disagreeing_representations_need_another_view():
     assert diagnose(_plan([0.3]), _cluster(n=60)).kind == NEEDS_VIEW
-    # The detected model finds a grasp good (0.7) that the cluster, of similar weight, rejects (0.1).
-    plan = _plan([0.4], components=[[0.1, 0.7]], weights=(0.45, 0.55), names=("cluster", "mug_tall"))
+    # The combine returned nothing (consensus 0.6 * 0 + 0.4 * 0.7 = 0.28 < 0.3), but the detected model's
+    # best own grasp (0.7) is one the cluster, with a comparable weight, rejects (0.0).
+    plan = _plan([], weights=(0.6, 0.4), names=("cluster", "mug_tall"),
+                 best_own=[_own(0.2, 0.0), _own(0.7, 0.7)])
     d = diagnose(plan, _cluster())
-    assert d.kind == NEEDS_VIEW and "mug_tall rates 1 grasp(s)" in d.reasons[0]
+    assert d.kind == NEEDS_VIEW and "mug_tall rates its best grasp 0.70, cluster 0.00" in d.reasons[0]
     # The same disagreement from a representation with almost no weight does not count.
-    plan = _plan([0.4], components=[[0.1, 0.7]], weights=(0.95, 0.05), names=("cluster", "mug_tall"))
+    plan = _plan([], weights=(0.95, 0.05), names=("cluster", "mug_tall"), best_own=[_own(0.2, 0.0), _own(0.7, 0.7)])
     assert diagnose(plan, _cluster()).kind == NO_GOOD_GRASP
 
 
 def test_an_object_wider_than_the_gripper_has_no_good_grasp():
     d = diagnose(_plan([]), _cluster(extents=(0.15, 0.12, 0.2)))
     assert d.kind == NO_GOOD_GRASP and "wider than the gripper" in d.reasons[0]
-    d = diagnose(_plan([0.2], components=[[0.2, 0.1]], weights=(0.5, 0.5), names=("cluster", "can_soup")),
-                 _cluster())
-    assert d.kind == NO_GOOD_GRASP and "agree" in d.reasons[0]
+    # Both rate everything low, their own best grasps included: they agree that nothing works.
+    plan = _plan([], weights=(0.5, 0.5), names=("cluster", "can_soup"), best_own=[_own(0.25, 0.1), _own(0.4, 0.1)])
+    d = diagnose(plan, _cluster())
+    assert d.kind == NO_GOOD_GRASP and "the representations agree" in d.reasons[0]
 
 
 @pytest.mark.slow  # one look through the station (no execution: nothing fits the gripper)
@@ -69,3 +79,22 @@ def test_the_run_report_says_a_too_wide_object_has_no_good_grasp():
     (left,) = report.left
     assert left["diagnosis"]["kind"] == NO_GOOD_GRASP
     assert "wider than the gripper" in left["diagnosis"]["reasons"][0]
+
+
+def test_the_combiner_keeps_what_the_diagnosis_cross_examines():
+    """combine_plans hands each representation's best own proposal and evaluator to the plan (no extra work)."""
+    from drake_grasp.planning.collaborative import combine_plans
+    from drake_grasp.planning.cluster import plan_cluster_grasps
+    from drake_grasp.perception.segmentation import TablePlane, principal_box
+
+    table = TablePlane(np.array([0.0, 0.0, 1.0]), -0.72, np.zeros((0, 2)), 0)
+    rng = np.random.default_rng(5)
+    theta = rng.uniform(-1.2, 1.2, 1500)  # the camera-facing half of a 6.7 cm can, 10 cm tall
+    points = np.column_stack([0.62 - 0.0335 * np.cos(theta), -0.0335 * np.sin(theta), rng.uniform(0.725, 0.82, 1500)])
+    X_WB, extents = principal_box(points, table.normal, table.offset)
+    cluster = Cluster(points, points.mean(0), X_WB, extents)
+    cluster_plan = plan_cluster_grasps(cluster, table)
+    plan = combine_plans(cluster, table, cluster_plan)
+    ((best, evaluator),) = plan.best_own
+    assert len(best) == 1 and best.confidence[0] == cluster_plan.grasps.confidence.max()
+    np.testing.assert_allclose(evaluator(best.X), best.confidence, atol=1e-9)

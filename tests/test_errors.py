@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses as dc
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -400,7 +399,7 @@ def test_reality_statistics_and_jobs():
 
 
 @pytest.mark.slow  # one PR2 execution in physics (~20 s)
-def test_a_robustness_sweep_runs_and_resumes(tmp_path):
+def test_a_robustness_sweep_runs_and_resumes(tmp_path, monkeypatch):
     from drake_grasp.experiments import reality
 
     options = dict(names=["can_soup"], poses_per_object=1, planners=("cluster",), work_dir=tmp_path / "work",
@@ -411,6 +410,10 @@ def test_a_robustness_sweep_runs_and_resumes(tmp_path):
     (rows_file,) = (tmp_path / "work").glob("robustness-*.jsonl")
     row = json.loads(rows_file.read_text().splitlines()[0])
     assert row["errors"]["camera_offset_mm"] > 0 and row["errors"]["friction"]  # the drawn errors, recorded
-    t0 = time.perf_counter()
-    again = reality.robustness_sweep((5.0,), **options)  # resumed: nothing runs again
-    assert time.perf_counter() - t0 < 5 and again["levels"] == first["levels"]
+    # Resumed: nothing runs again (a trial that ran would be an error here) and the result is the same.
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("the resumed sweep ran a trial again")
+
+    monkeypatch.setattr(reality, "run_reality_trial", must_not_run)
+    again = reality.robustness_sweep((5.0,), **options)
+    assert again["levels"] == first["levels"]

@@ -96,6 +96,13 @@ def test_analytic_grasps_fit_the_gripper_and_score_on_the_shape():
     assert len(X_PG) > 20 and np.allclose(widths, 0.067)
     R = X_PG[:, :3, :3]
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0)
+    # Side grasps approach the axis horizontally from outside; top grasps come straight down.
+    side = np.abs(R[:, 2, 0]) < 1e-9
+    p = X_PG[side, :3, 3]
+    np.testing.assert_allclose(p[:, :2], 0.0, atol=1e-12)  # the origin (between the pads) on the axis
+    assert np.all(np.abs(R[side, 2, 1]) < 1e-9)  # closing horizontal, across the diameter
+    np.testing.assert_allclose(R[~side, :, 0], np.broadcast_to([0.0, 0.0, -1.0], (int((~side).sum()), 3)))
     rep = primitive_representation(can, 0.9)
     assert len(rep.proposals) > 10 and rep.proposals.confidence.min() > 0
     assert set(rep.proposals.source) == {"primitive:cylinder"}
@@ -177,3 +184,18 @@ def test_the_calibration_refuses_test_models(tmp_path):
 
     with pytest.raises(ValueError, match="training models only"):
         run_primitive_calibration(names=[sorted(test_set())[0]], work_dir=tmp_path, out_dir=tmp_path)
+
+
+def test_a_wall_seen_face_on_is_no_huge_cylinder_and_flat_clusters_are_refused():
+    import trimesh
+
+    rng = np.random.default_rng(4)
+    box = trimesh.creation.box(extents=(0.06, 0.12, 0.15))
+    box.apply_translation([0, 0, 0.075])
+    # Seen face-on (its 12 cm face toward the camera): a metre-radius cylinder would fit that face well.
+    fits = fit_primitives(_cluster(_partial_cloud(box, (0.65, 0.0), np.pi / 2, rng)), TABLE)
+    assert fits and fits[0].kind == "box"
+    assert all(f.width < 0.2 for f in fits), [(f.kind, f.dimensions) for f in fits]
+    flat = np.column_stack([rng.uniform(0.6, 0.7, 400), rng.uniform(-0.05, 0.05, 400), np.full(400, TABLE_Z + 0.002)])
+    with pytest.raises(PrimitiveError, match="flat"):
+        fit_primitives(_cluster(flat), TABLE)

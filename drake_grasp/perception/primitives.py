@@ -41,6 +41,13 @@ COVERAGE_SAMPLES = 1500
 BASE_CLEARANCE = 0.004
 #: The cylinder's circle is fitted to the side points below this fraction of the height.
 SIDE_FRACTION = 0.6
+#: Largest size a fit may take (m), and how far beyond the cluster's own footprint and height a fitted
+#: shape may reach (a factor): a flat face is fitted "well" by a cylinder or sphere of huge radius,
+#: which has nothing to do with the object, so such fits are dropped.
+MAX_SIZE = 1.0
+MAX_OVERREACH = 1.5
+#: A cluster lower than this above the table (m) is too flat to fit.
+MIN_HEIGHT = 0.005
 #: Points are drawn from at most this many (the fits need the shape, not every point).
 MAX_POINTS = 3000
 
@@ -186,8 +193,8 @@ def fit_cylinder(p_B: np.ndarray, X_WB: np.ndarray) -> PrimitiveFit:
     def residuals(v):
         return np.hypot(xy[:, 0] - v[0], xy[:, 1] - v[1]) - v[2]
 
-    fit = least_squares(residuals, [a, b, r0], loss="soft_l1", f_scale=LOSS_SCALE,
-                        bounds=([-np.inf, -np.inf, 1e-3], [np.inf, np.inf, 1.0]))
+    fit = least_squares(residuals, [a, b, float(np.clip(r0, 2e-3, MAX_SIZE / 2))], loss="soft_l1",
+                        f_scale=LOSS_SCALE, bounds=([-np.inf, -np.inf, 1e-3], [np.inf, np.inf, MAX_SIZE / 2]))
     cx, cy, r = fit.x
     dims = np.array([r, height])
     p_P = p_B - [cx, cy, 0.0]
@@ -204,8 +211,9 @@ def fit_box(p_B: np.ndarray, X_WB: np.ndarray, extents) -> PrimitiveFit:
     def residuals(v):
         return surface_distance("box", v[2:], p_B - [v[0], v[1], 0.0])
 
-    fit = least_squares(residuals, [0.0, 0.0, a0, b0, h0], loss="soft_l1", f_scale=LOSS_SCALE,
-                        bounds=([-np.inf, -np.inf, 1e-3, 1e-3, 1e-3], [np.inf, np.inf, 2.0, 2.0, 2.0]))
+    start = [0.0, 0.0, *np.clip([a0, b0, h0], 2e-3, MAX_SIZE)]
+    fit = least_squares(residuals, start, loss="soft_l1", f_scale=LOSS_SCALE,
+                        bounds=([-np.inf, -np.inf, 1e-3, 1e-3, 1e-3], [np.inf, np.inf, MAX_SIZE, MAX_SIZE, MAX_SIZE]))
     cx, cy, a, b, h = fit.x
     dims = np.array([a, b, h])
     p_P = p_B - [cx, cy, 0.0]
@@ -215,13 +223,13 @@ def fit_box(p_B: np.ndarray, X_WB: np.ndarray, extents) -> PrimitiveFit:
 
 def fit_sphere(p_B: np.ndarray, X_WB: np.ndarray) -> PrimitiveFit:
     """A sphere resting on the table (centre at its radius above the plane) fitted to points in the box frame."""
-    r0 = max(float(np.quantile(p_B[:, 2], 0.995)) / 2, 5e-3)
+    r0 = float(np.clip(np.quantile(p_B[:, 2], 0.995) / 2, 5e-3, MAX_SIZE / 2))
 
     def residuals(v):
         return np.linalg.norm(p_B - [v[0], v[1], v[2]], axis=1) - v[2]
 
     fit = least_squares(residuals, [0.0, 0.0, r0], loss="soft_l1", f_scale=LOSS_SCALE,
-                        bounds=([-np.inf, -np.inf, 1e-3], [np.inf, np.inf, 1.0]))
+                        bounds=([-np.inf, -np.inf, 1e-3], [np.inf, np.inf, MAX_SIZE / 2]))
     cx, cy, r = fit.x
     dims = np.array([r])
     p_P = p_B - [cx, cy, 0.0]
@@ -248,6 +256,8 @@ def fit_primitives(cluster: Cluster, table: TablePlane | None, *, kinds=KINDS, s
         raise PrimitiveError(f"a primitive needs at least {min_points} finite points, the cluster has "
                              f"{int(np.isfinite(points).all(axis=1).sum()) if points.ndim == 2 else 0}")
     p_B = _in_box_frame(cluster, table, np.random.default_rng(seed))
+    if np.quantile(p_B[:, 2], 0.995) < MIN_HEIGHT:
+        raise PrimitiveError(f"the cluster is flat (lower than {MIN_HEIGHT * 1000:.0f} mm above the table)")
     X_WB = np.asarray(cluster.X_WB, float)
     fits = []
     for kind in kinds:
@@ -257,4 +267,19 @@ def fit_primitives(cluster: Cluster, table: TablePlane | None, *, kinds=KINDS, s
             fits.append(fit_box(p_B, X_WB, cluster.extents))
         else:
             fits.append(fit_sphere(p_B, X_WB))
-    return sorted(fits, key=lambda f: f.residual)
+    return sorted([f for f in fits if plausible(f, cluster.extents)], key=lambda f: f.residual)
+
+
+def plausible(fit: PrimitiveFit, extents) -> bool:
+    """Whether a fit stays within :data:`MAX_OVERREACH` times the cluster's footprint and height (``extents``
+    (a, b, h) of its box) and off its size bounds. A wall seen face-on fits a cylinder of a metre's radius
+    with a residual as small as a can's: such a shape says nothing about the object."""
+    a, b, h = (float(v) for v in extents)
+    d = fit.dimensions
+    if fit.kind == "box":  # footprint sizes compared longer with longer
+        sizes = np.array([max(d[0], d[1]), min(d[0], d[1]), d[2]])
+        limits = np.array([max(a, b), min(a, b), h]) * MAX_OVERREACH + 0.01
+    else:
+        sizes = np.array([2 * d[0], fit.height])
+        limits = np.array([max(a, b), h]) * MAX_OVERREACH + 0.01
+    return bool(np.all(sizes <= limits) and np.all(d < 0.99 * (MAX_SIZE if fit.kind == "box" else MAX_SIZE / 2)))

@@ -63,6 +63,10 @@ class CollaborativePlan:
         Why there is no grasp ("" when there is one).
     plan_s : float
         Wall time (s).
+    best_own : tuple of (GraspSet, evaluator)
+        Per representation (in the order of ``representations``), its own best proposal (one grasp, or
+        none) and its evaluator: what :func:`drake_grasp.planning.diagnosis.diagnose` cross-examines when
+        nothing is trusted. References only; nothing is evaluated for it while planning.
     """
 
     grasps: GraspSet
@@ -73,6 +77,7 @@ class CollaborativePlan:
     n_proposals: int
     reason: str = ""
     plan_s: float = 0.0
+    best_own: tuple = ()
 
     @staticmethod
     def empty(reason: str) -> "CollaborativePlan":
@@ -135,8 +140,15 @@ def combine_plans(cluster: Cluster, table: TablePlane, cluster_plan: ClusterPlan
     if not len(result.grasps):
         reason = ("no proposals: " + (cluster_plan.reason or "the cluster planner found none") if n_proposals == 0
                   else f"none of {n_proposals} proposals reached the confidence threshold")
+    best_own = tuple((_best(p), e) for p, e in zip(proposals, evaluators))
     return CollaborativePlan(result.grasps, ("cluster", *(r.model for r in reps)), np.asarray(result.weights),
-                             result.components, cluster_plan, n_proposals, reason, time.perf_counter() - start)
+                             result.components, cluster_plan, n_proposals, reason, time.perf_counter() - start,
+                             best_own)
+
+
+def _best(grasps: GraspSet) -> GraspSet:
+    """The most confident grasp of a set (empty for an empty set)."""
+    return grasps[[int(np.argmax(grasps.confidence))]] if len(grasps) else grasps
 
 
 def plan_naive(detections, threshold: float = NAIVE_THRESHOLD) -> GraspSet:

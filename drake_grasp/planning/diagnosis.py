@@ -64,20 +64,27 @@ def touches_image_border(points_W: np.ndarray, X_WC: np.ndarray, intrinsics: dic
 
 
 def _disagreement(plan) -> str:
-    """A reason when trusted representations disagree on the plan's grasps, else ""."""
-    components, weights = np.asarray(plan.components, float), np.asarray(plan.weights, float)
-    if components.size == 0:
+    """A reason when two trusted representations disagree, else "": one's own best proposal reaches
+    :data:`ACCEPT_LEVEL` and the other rates it below :data:`REJECT_LEVEL`.
+
+    The proposals are examined before the combiner's threshold: a disagreement is exactly what keeps a
+    consensus below it, so the returned grasps alone would hide it."""
+    weights = np.asarray(plan.weights, float)
+    best_own = tuple(getattr(plan, "best_own", ()))
+    if len(best_own) != len(weights):
         return ""
-    trusted = np.flatnonzero(weights >= MIN_WEIGHT)
+    trusted = [i for i in np.flatnonzero(weights >= MIN_WEIGHT) if len(best_own[i][0])]
     for a in trusted:
-        for b in trusted:
-            if a == b:
+        grasp = best_own[a][0]
+        if grasp.confidence[0] < ACCEPT_LEVEL:
+            continue
+        for b in np.flatnonzero(weights >= MIN_WEIGHT):
+            if b == a:
                 continue
-            ca, cb = components[:, a], components[:, b]
-            clash = np.isfinite(ca) & np.isfinite(cb) & (ca >= ACCEPT_LEVEL) & (cb < REJECT_LEVEL)
-            if np.any(clash):
-                return (f"{plan.representations[a]} rates {int(clash.sum())} grasp(s) at least {ACCEPT_LEVEL} that "
-                        f"{plan.representations[b]} rates below {REJECT_LEVEL}")
+            rating = float(np.asarray(best_own[b][1](grasp.X))[0])
+            if rating < REJECT_LEVEL:
+                return (f"{plan.representations[a]} rates its best grasp {grasp.confidence[0]:.2f}, "
+                        f"{plan.representations[b]} {rating:.2f}")
     return ""
 
 
@@ -108,5 +115,6 @@ def diagnose(plan, cluster, *, touches_border: bool = False, threshold: float = 
         return Diagnosis(NO_GOOD_GRASP, (f"wider than the gripper opening in every direction "
                                          f"({a * 100:.1f} x {b * 100:.1f} cm, opening {pr2.MAX_OPENING * 100:.0f} cm)",),
                          best)
-    return Diagnosis(NO_GOOD_GRASP, (f"the representations agree: no grasp reaches {threshold}"
+    who = "the representations agree" if len(plan.weights) > 1 else "the cluster alone"
+    return Diagnosis(NO_GOOD_GRASP, (f"{who}: no grasp reaches {threshold}"
                                      + (f" (best {best:.2f})" if len(plan.grasps) else ""),), best)

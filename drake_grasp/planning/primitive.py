@@ -123,10 +123,10 @@ class PrimitiveEvaluator:
     """Evaluator ``f(X_WG (N,4,4)) -> (N,)`` of a primitive for the combiner: regression over its scored
     proposals in its own frame (symmetric about z for a cylinder and a sphere)."""
 
-    cost = 1.0
-
     def __init__(self, fit: PrimitiveFit, X_PG: np.ndarray, confidence: np.ndarray):
         self.kind, self.X_WP = fit.kind, np.asarray(fit.X_WP, float)
+        # Relative cost per grasp for the combiner's order, as a database model's: symmetric regression ~8.
+        self.cost = 8.0 if fit.kind in ("cylinder", "sphere") else 1.0
         self._X_PW = np.linalg.inv(self.X_WP)
         axis = [0.0, 0.0, 1.0] if fit.kind in ("cylinder", "sphere") else None
         self._regressor = GraspRegressor(X_PG, confidence, symmetry_axis=axis) if len(X_PG) else None
