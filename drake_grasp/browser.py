@@ -32,7 +32,7 @@ CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrom
 # Headless, software WebGL, and nothing that reaches for the network on its own (a closed network makes
 # Chromium's background services retry without end).
 _FLAGS = (
-    "--headless=new", "--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--hide-scrollbars",
+    "--headless=new", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--hide-scrollbars",
     "--no-first-run", "--no-default-browser-check", "--disable-background-networking", "--disable-component-update",
     "--disable-sync", "--disable-extensions", "--mute-audio", "--remote-debugging-pipe",
 )
@@ -96,7 +96,11 @@ class HeadlessChromium:
         self.close()
 
     def start(self) -> None:
+        if self._process is not None:
+            raise BrowserError("the browser is already running")
         self._profile = tempfile.TemporaryDirectory(prefix="drake_grasp_chromium_")
+        # Chromium's own log goes to a file: a pipe nobody reads would fill and block it.
+        self._log = open(Path(self._profile.name) / "chromium.log", "w+b")
         child_in, self._to_child = (_high_fd(fd) for fd in os.pipe())
         self._from_child, child_out = (_high_fd(fd) for fd in os.pipe())
         # bash maps the pipe ends to the descriptors 3 and 4 Chromium expects, then becomes Chromium (a
@@ -108,7 +112,13 @@ class HeadlessChromium:
         try:
             self._process = subprocess.Popen([shutil.which("bash") or "/bin/bash", "-c", script, "chromium", *command],
                                              pass_fds=(child_in, child_out), stdin=subprocess.DEVNULL,
-                                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                                             stdout=subprocess.DEVNULL, stderr=self._log)
+        except OSError as exc:
+            for fd in (self._to_child, self._from_child):
+                os.close(fd)
+            self._log.close()
+            self._profile.cleanup()
+            raise BrowserError(f"could not start {self.executable}: {exc}") from exc
         finally:
             os.close(child_in)
             os.close(child_out)
@@ -134,8 +144,7 @@ class HeadlessChromium:
                     os.close(fd)
                 except OSError:
                     pass
-            if self._process.stderr is not None:
-                self._process.stderr.close()
+            self._log.close()
             self._process = None
             self._profile.cleanup()
 
@@ -175,23 +184,31 @@ class HeadlessChromium:
                 self._buffer += chunk
 
     def _stderr_tail(self) -> str:
-        if self._process is None or self._process.poll() is None or self._process.stderr is None:
-            return "still running"
-        tail = self._process.stderr.read().decode(errors="replace").strip().splitlines()[-3:]
-        return f"exit code {self._process.returncode}: " + " | ".join(tail)
+        """The exit code and the last lines of Chromium's log (after its pipe closed, it is exiting)."""
+        try:
+            code = self._process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            code = "none yet"
+        self._log.flush()
+        self._log.seek(0)
+        tail = self._log.read().decode(errors="replace").strip().splitlines()[-3:]
+        return f"exit code {code}" + (": " + " | ".join(tail) if tail else "")
 
     # --- pages -----------------------------------------------------------------------------------
 
     def screenshot(self, url: str | Path, *, interval: float = 1.0, min_wait: float = 2.0,
-                   max_wait: float = 45.0) -> np.ndarray:
+                   max_wait: float = 45.0, still_for: int = 2, require_drawn: bool = True) -> np.ndarray:
         """Open ``url`` (a URL, or a path of a local file) in a new tab and capture it once it is still.
 
         Parameters
         ----------
         url : ``http://...``, ``file://...`` or a path of a local page.
-        interval : seconds between captures; the page is still when two in a row are equal.
+        interval : seconds between captures.
         min_wait : capture no earlier than this many seconds after opening.
         max_wait : give up waiting for stillness after this many seconds and return the last capture.
+        still_for : the page is still when this many captures in a row equal the one before.
+        require_drawn : a capture of one colour (nothing drawn yet) never counts as still; False for a page
+            that is one colour.
 
         Returns
         -------
@@ -201,27 +218,37 @@ class HeadlessChromium:
 
         if self._process is None:
             raise BrowserError("the browser is not running: use it in a `with` block or call start()")
-        if isinstance(url, Path) or "://" not in str(url):
+        if isinstance(url, Path) or not str(url).partition(":")[1] or len(str(url).partition(":")[0]) == 1:
             path = Path(url).resolve()
             if not path.is_file():
                 raise FileNotFoundError(f"no page at {path}")
             url = path.as_uri()
         target = self._call("Target.createTarget", {"url": str(url)})
-        session = self._call("Target.attachToTarget", {"targetId": target["targetId"], "flatten": True})["sessionId"]
         try:
+            session = self._call("Target.attachToTarget", {"targetId": target["targetId"], "flatten": True})["sessionId"]
             self._call("Emulation.setDeviceMetricsOverride", {"width": self.width, "height": self.height,
                                                               "deviceScaleFactor": 1, "mobile": False}, session)
-            start, previous = time.monotonic(), None
+            start, previous, repeats = time.monotonic(), None, 0
             while True:
                 time.sleep(interval)
                 png = base64.b64decode(self._call("Page.captureScreenshot", {"format": "png"}, session)["data"])
                 waited = time.monotonic() - start
-                if (png == previous and waited >= min_wait) or waited >= max_wait:
+                repeats = repeats + 1 if png == previous else 0
+                drawn = not require_drawn or _has_content(png)
+                if (repeats >= still_for and drawn and waited >= min_wait) or waited >= max_wait:
                     break
                 previous = png
         finally:
             self._call("Target.closeTarget", {"targetId": target["targetId"]})
         return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def _has_content(png: bytes) -> bool:
+    """Whether a PNG capture shows more than one colour."""
+    from PIL import Image
+
+    lo, hi = zip(*Image.open(io.BytesIO(png)).convert("RGB").getextrema())
+    return lo != hi
 
 
 def changed_pixels(a: np.ndarray, b: np.ndarray, threshold: int = 24) -> np.ndarray:

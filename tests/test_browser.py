@@ -128,7 +128,7 @@ def test_a_blank_page_has_no_drawings(browser, tmp_path):
 
     page = tmp_path / "empty.html"
     page.write_text(Meshcat().StaticHtml())
-    a, b = browser.screenshot(page), browser.screenshot(page)
+    a, b = (browser.screenshot(page) for _ in range(2))
     assert a.shape == (HEIGHT, WIDTH, 3)
     assert not changed_pixels(a, b).any()
     with pytest.raises(AssertionError):
@@ -147,3 +147,8 @@ def test_a_browser_that_does_not_start_is_a_clear_error():
         HeadlessChromium(executable="/bin/false", width=8)
     with pytest.raises(ValueError, match="differ in size"):
         changed_pixels(np.zeros((2, 2, 3), np.uint8), np.zeros((3, 2, 3), np.uint8))
+
+
+def test_a_url_that_is_no_file_is_opened_as_a_url(browser):
+    image = browser.screenshot("data:text/html,<body style='background:rgb(255,0,0)'></body>", require_drawn=False)
+    assert image.shape == (HEIGHT, WIDTH, 3) and np.all(image[HEIGHT // 2, WIDTH // 2] == [255, 0, 0])
