@@ -117,6 +117,9 @@ def load_graspnet(path: str | Path, *, source: str = "graspnet") -> GraspSet:
         array = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError, pickle.UnpicklingError) as exc:
         raise ValueError(f"{path}: not a numpy array file ({exc})") from None
+    if not isinstance(array, np.ndarray):  # an .npz archive (ours is GraspSet.load's)
+        array.close()
+        raise ValueError(f"{path}: an .npz archive, not a GraspNet .npy array (read it with GraspSet.load)")
     try:
         return from_graspnet_array(array, source=source)
     except ValueError as exc:

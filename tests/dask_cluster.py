@@ -39,7 +39,7 @@ def local_cluster(folder: Path, n_workers: int = 2):
     from dask.distributed import Client
 
     # The scheduler and the workers unpickle test functions too: they import the tests' modules.
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(TESTS), os.environ.get("PYTHONPATH")) if p)}
     scheduler_file = folder / "scheduler.json"
     procs = [start_process(["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
                             "--no-dashboard", "--scheduler-file", str(scheduler_file)], folder / "scheduler.log", env)]
@@ -57,6 +57,11 @@ def local_cluster(folder: Path, n_workers: int = 2):
             if proc.poll() is None:
                 proc.kill()
                 proc.wait(timeout=60)
+
+
+def _executing(dask_worker) -> list:
+    """Run on a worker: the keys of the tasks it is executing."""
+    return sorted(str(ts.key) for ts in dask_worker.state.executing)
 
 
 class BusyWorkerKiller(threading.Thread):
@@ -78,7 +83,9 @@ class BusyWorkerKiller(threading.Thread):
         with Client(self.address, set_as_default=False) as client:
             deadline = time.monotonic() + self.timeout
             while time.monotonic() < deadline:
-                busy = {w: keys for w, keys in client.processing().items() if keys}
+                # Tasks a worker is executing now (not merely assigned to it, which the scheduler's
+                # processing() would also list).
+                busy = {w: keys for w, keys in client.run(_executing).items() if keys}
                 if busy:
                     worker, keys = sorted(busy.items())[0]
                     name = client.scheduler_info()["workers"][worker]["name"]

@@ -106,6 +106,10 @@ def test_bad_graspnet_files_are_clear_errors(tmp_path):
         load_graspnet(tmp_path / "text.npy")
     with pytest.raises(ValueError, match=r"\.npy"):
         save_graspnet(GraspSet.empty(), tmp_path / "g.npz")
+    GraspSet.empty().save(tmp_path / "ours.npz")
+    (tmp_path / "ours.npz").rename(tmp_path / "ours.npy")
+    with pytest.raises(ValueError, match="npz archive"):
+        load_graspnet(tmp_path / "ours.npy")
 
 
 def test_plan_saves_graspnet_and_execute_reads_it(tmp_path):
