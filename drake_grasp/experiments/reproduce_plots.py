@@ -37,6 +37,16 @@ def _save(fig, path: Path) -> None:
     _plt().close(fig)
 
 
+def _unit_panel(ax, condition: str, xlabel: str, xlim, legend: dict) -> None:
+    """One condition's panel of values in [0, 1]: title, x label and limits, grid, legend."""
+    ax.set_title(f"{condition} condition")
+    ax.set_xlabel(xlabel)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(**legend)
+
+
 def fig7(scene_rows, path: Path) -> None:
     """Confidence against ground truth of every returned grasp: one panel per condition."""
     plt = _plt()
@@ -54,12 +64,8 @@ def fig7(scene_rows, path: Path) -> None:
             ax.scatter(g, c, s=9, alpha=0.45, color=COLOURS.get(planner, "tab:gray"),
                        label=f"{planner} ({len(c)} grasps)")
         ax.plot([0, 1], [0, 1], color="0.6", lw=0.8, ls=":")
-        ax.set_title(f"{condition} condition")
-        ax.set_xlabel("ground truth (Eq. 4 on the true model at its true pose)")
-        ax.set_xlim(-0.02, 1.02)
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper left")
+        _unit_panel(ax, condition, "ground truth (Eq. 4 on the true model at its true pose)", (-0.02, 1.02),
+                    legend=dict(fontsize=8, loc="upper left"))
     axes[0].set_ylabel("planner confidence")
     fig.suptitle("Fig. 7: collaborative (green) and naive (red) planners")
     _save(fig, path)
@@ -81,12 +87,7 @@ def fig8(summary: dict, path: Path) -> None:
                 y = np.array([np.nan if v is None else v for v in curves[f"{t:g}"]], float)
                 ax.plot(th, y, styles.get(t, "-"), color=COLOURS.get(planner, "tab:gray"),
                         label=f"{planner}, t = {t:g}")
-        ax.set_title(f"{condition} condition")
-        ax.set_xlabel("planner confidence threshold")
-        ax.set_xlim(0, 1)
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
+        _unit_panel(ax, condition, "planner confidence threshold", (0, 1), legend=dict(fontsize=7, loc="lower right"))
     axes[0].set_ylabel("fraction of grasps with ground truth >= t")
     fig.suptitle("Fig. 8: choosing a confidence threshold")
     _save(fig, path)
