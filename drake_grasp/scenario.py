@@ -216,8 +216,16 @@ def camera_height(scenario: Scenario) -> float:
 def camera_pose(scenario: Scenario) -> np.ndarray:
     """X_WC (4, 4): the camera frame (Drake convention: +z optical axis, +x right, +y down)."""
     cam = scenario.camera
-    p_WC = np.array([cam.mount_forward, 0.0, camera_height(scenario)])
-    z = np.asarray(cam.look_at, float) - p_WC
+    return look_at_pose([cam.mount_forward, 0.0, camera_height(scenario)], cam.look_at)
+
+
+def look_at_pose(p_WC, p_WT) -> np.ndarray:
+    """X_WC (4, 4) of a camera at ``p_WC`` whose optical axis (+z) passes through ``p_WT``, image rows
+    (+y) pointing down as much as possible, +x right."""
+    p_WC = np.asarray(p_WC, float)
+    z = np.asarray(p_WT, float) - p_WC
+    if not np.linalg.norm(z) > 1e-9:
+        raise ValueError("the camera and the point it looks at coincide")
     z /= np.linalg.norm(z)
     x = np.cross(z, [0.0, 0.0, 1.0])
     if np.linalg.norm(x) < 1e-9:  # looking straight down: any right vector will do

@@ -45,7 +45,7 @@ from drake_grasp.execution.outcome import OutcomeMonitor
 from drake_grasp.execution.world_model import TRUST, WorldModelEstimator
 from drake_grasp.perception.camera import HeadCamera, add_head_camera
 from drake_grasp.perception.segmentation import PointCloudSegmenter, SegmentationResult, SegmenterParams, \
-    point_cloud_to_numpy
+    point_cloud_to_numpy, segment_cloud
 from drake_grasp.planning.systems import (COLLABORATIVE_PLANNERS, PLANNERS, ClusterGraspPlanner,
                                           CollaborativeGraspPlanner, DatabaseGraspPlanner, GivenGrasps,
                                           NaiveGraspPlanner, PrimitiveFitter)
@@ -701,6 +701,45 @@ def look(scenario: Scenario, *, meshcat: Meshcat | None = None,
     valid = points[np.all(np.isfinite(points), axis=1)]
     return (Observation(valid, len(points), segmentation, station.object_poses(context), render_s, segment_s,
                         settle_s), station, context)
+
+
+@dc.dataclass
+class SecondLook:
+    """A second view (:func:`look_again`): both viewpoints, the clouds and the plan on the fused cloud."""
+
+    X_WC_first: np.ndarray  # (4, 4) believed camera poses
+    X_WC_second: np.ndarray
+    first: np.ndarray  # (N, 3) world-frame clouds (valid points)
+    second: np.ndarray
+    fused: np.ndarray
+    segmentation: SegmentationResult  # of the fused cloud
+    report: "PlanReport"
+    plan: ScenePlan
+
+
+def look_again(station: Station, context: Context, p_WT, *, raise_by: float | None = None) -> SecondLook:
+    """Take a second view of the scene at ``context``'s state: the torso raised and the head aimed at
+    ``p_WT`` (:mod:`drake_grasp.perception.second_view`), fuse it with the first view and plan again with
+    the station's planner on the fused cloud (the novel condition's exclusions kept).
+
+    The view is rendered, not simulated: the head and torso motion takes no time here.
+    """
+    from drake_grasp.perception.second_view import RAISE, fuse_clouds, render_view, second_view_pose
+
+    if station.planner_name == "given":
+        raise ValueError("a second view replans: the station must have a planner, not given grasps")
+    first = station.point_cloud(context)
+    first = first[np.all(np.isfinite(first), axis=1)]
+    pose = station.camera.pose
+    X_WC = pose.X_WC_output_port.Eval(pose.GetMyContextFromRoot(context)).GetAsMatrix4()
+    X_WC2 = second_view_pose(X_WC, p_WT, raise_by=RAISE if raise_by is None else raise_by)
+    second = render_view(station, context, X_WC2, seed=int(station.scenario.seed) + 1)
+    fused = fuse_clouds(first, second)
+    exclude = (sorted({o.model for o in station.scenario.objects if o.model}) if station.condition == "novel"
+               else ())
+    report, plan = plan_cloud(fused, planner=station.planner_name, exclude=exclude,
+                              segmenter_params=station.segmenter.params)
+    return SecondLook(X_WC, X_WC2, first, second, fused, segment_cloud(fused, station.segmenter.params), report, plan)
 
 
 def plan_cloud(points: np.ndarray, *, planner: str = "collaborative", exclude=(), top_detections: int = 10,

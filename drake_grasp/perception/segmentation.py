@@ -367,6 +367,10 @@ class PointCloudSegmenter(LeafSystem):
             self._calc_segmentation,
         )
 
+    @property
+    def params(self) -> SegmenterParams:
+        return self._params
+
     def _calc_segmentation(self, context, output):
         cloud = self.point_cloud_input_port.Eval(context)
         output.set_value(segment_cloud(point_cloud_to_numpy(cloud), self._params))

@@ -1,0 +1,54 @@
+"""A second view from a raised torso, fused with the first (issue 14 item 2, the view itself)."""
+
+import numpy as np
+import pytest
+
+from drake_grasp.perception.second_view import fuse_clouds, second_view_pose, surface_coverage
+
+
+def test_the_second_viewpoint_is_raised_and_aimed_at_the_target():
+    X_WC = np.eye(4)
+    X_WC[:3, 3] = [0.0, 0.0, 1.3]
+    target = np.array([0.65, -0.1, 0.78])
+    X = second_view_pose(X_WC, target, raise_by=0.25)
+    np.testing.assert_allclose(X[:3, 3], [0.0, 0.0, 1.55])
+    z = X[:3, 2]
+    np.testing.assert_allclose(np.cross(z, target - X[:3, 3]), 0.0, atol=1e-12)  # the optical axis hits it
+    assert np.dot(z, target - X[:3, 3]) > 0 and X[2, 1] < 0  # looking at it, image rows downwards
+    np.testing.assert_allclose(X[:3, :3] @ X[:3, :3].T, np.eye(3), atol=1e-12)
+    with pytest.raises(ValueError, match="torso rises at most"):
+        second_view_pose(X_WC, target, raise_by=0.5)
+
+
+def test_fusing_keeps_the_union_on_a_voxel_grid():
+    a = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    b = np.array([[0.0005, 0.0, 0.0], [0.0, 0.2, 0.0], [np.nan, 0.0, 0.0]])
+    fused = fuse_clouds(a, b, voxel=0.01)
+    assert len(fused) == 3  # the two points within a voxel merge; NaN is dropped
+    assert len(fuse_clouds()) == 0
+
+
+@pytest.mark.slow  # one settled scene, rendered twice and planned on the fused cloud
+def test_a_second_view_covers_more_of_the_object_and_is_planned_on():
+    import trimesh
+
+    from drake_grasp.objects.models import get_model
+    from drake_grasp.perception.segmentation import nearest_cluster
+    from drake_grasp.scenario import ObjectPlacement, Scenario
+    from drake_grasp.station import build_station, look_again, observe
+
+    scenario = Scenario(objects=[ObjectPlacement(model="mug_tall", x=0.66, y=-0.05, yaw=0.4)])
+    station = build_station(scenario, planner="collaborative", condition="novel")
+    _, context = observe(station)
+    first = station.segmentation(context).clusters[0]
+    target = first.X_WB[:3, 3] + [0.0, 0.0, first.extents[2] / 2]
+    look = look_again(station, context, target)
+    assert look.X_WC_second[2, 3] == pytest.approx(look.X_WC_first[2, 3] + 0.25)
+    fused = look.segmentation.clusters[nearest_cluster(look.segmentation, target[:2])]
+    mesh = trimesh.load(get_model("mug_tall").mesh_path, force="mesh")
+    X_WO = station.object_poses(context)[0].GetAsMatrix4()
+    before, after = surface_coverage(first.points, mesh, X_WO), surface_coverage(fused.points, mesh, X_WO)
+    assert after > before + 0.03, (before, after)  # measured against the true mesh
+    assert look.report.n_grasps > 0 and look.report.planner == "collaborative"
+    # The novel condition is kept: the mug's own model is not among the detections.
+    assert "mug_tall" not in [d["model"] for o in look.report.objects for d in o["detections"]]
