@@ -149,6 +149,9 @@ class RunReport:
     timings: dict
     seed: int = 0
     errors: dict = dc.field(default_factory=dict)  # the trial's drawn errors (drake_grasp.errors.DrawnErrors.to_dict)
+    #: Second views taken (beyond the paper; ``build_station(second_view=True)``): per view the look, the
+    #: target, the diagnosis that asked for it and what the look through both views found.
+    second_views: list = dc.field(default_factory=list)
 
     def to_dict(self) -> dict:
         return dc.asdict(self)

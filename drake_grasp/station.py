@@ -147,6 +147,8 @@ def build_station(
     recognition_database=None,
     meshcat: Meshcat | None = None,
     errors: "DrawnErrors | None" = None,  # [errors] issue 15
+    second_view: bool = False,
+    trust_threshold: float | None = None,
 ) -> Station:
     """Build the station diagram of a scenario (not yet simulated).
 
@@ -177,6 +179,11 @@ def build_station(
     segmenter_params, cluster_calibration, recognition_database : perception and planning overrides.
     meshcat : Meshcat, optional
         Visualise the station (and draw what the robot perceives and plans at each look).
+    second_view : bool
+        Beyond the paper: when nothing is trusted and the object needs another view, raise the torso, aim
+        the head at it and look again through both views fused (a ``ViewFusion`` before the segmenter).
+    trust_threshold : float, optional
+        With ``second_view``: the confidence from which a grasp is trusted (default 0.5).
     errors : drake_grasp.errors.DrawnErrors, optional
         The trial's errors (camera calibration, arm encoder offsets, object friction and mass), applied by
         :mod:`drake_grasp.errors` and never told to the robot. Default: drawn from ``scenario.errors`` with
@@ -225,7 +232,17 @@ def build_station(
     camera = add_head_camera(builder, plant, scene_graph, scenario, torso, pr2_model.torso_pose(scenario.torso_height),
                              X_CC_error=applied.X_CC_error)  # [errors] camera-to-arm calibration
     segmenter = builder.AddNamedSystem("segmenter", PointCloudSegmenter(segmenter_params))
-    builder.Connect(camera.to_point_cloud.GetOutputPort("point_cloud"), segmenter.point_cloud_input_port)
+    fusion = None
+    if second_view:  # beyond the paper (issue 14): the head camera's cloud, or it fused with a second view
+        from drake_grasp.perception.second_view import ViewFusion
+
+        fusion = builder.AddNamedSystem("view_fusion", ViewFusion(camera, scenario.camera, seed=scenario.seed))
+        builder.Connect(camera.to_point_cloud.GetOutputPort("point_cloud"), fusion.point_cloud_input_port)
+        builder.Connect(scene_graph.get_query_output_port(), fusion.query_object_input_port)
+        builder.Connect(camera.pose.X_WC_output_port, fusion.camera_pose_input_port)
+        builder.Connect(fusion.point_cloud_output_port, segmenter.point_cloud_input_port)
+    else:
+        builder.Connect(camera.to_point_cloud.GetOutputPort("point_cloud"), segmenter.point_cloud_input_port)
     recognizer = None
     if uses_detections:
         recognizer = _add_recognizer(builder, plant, scenario, objects, condition, top_detections, recognition_database)
@@ -249,10 +266,18 @@ def build_station(
     arm_position = builder.AddNamedSystem("arm_position", MatrixGain(_arm_selector(plant, pr2)))
     builder.Connect(applied.robot_state_output, arm_position.get_input_port())  # [errors] measured state
     builder.Connect(arm_position.get_output_port(), ik_filter.arm_position_input_port)
+    info = camera.camera_info
     executive = builder.AddNamedSystem(
         "grasp_executive", GraspExecutive(pr2, start_time=scenario.settle_time, max_attempts=max_attempts,
-                                          timing=timing))
+                                          timing=timing, second_view=second_view,
+                                          intrinsics={"fx": info.focal_x(), "fy": info.focal_y(),
+                                                      "cx": info.center_x(), "cy": info.center_y(),
+                                                      "width": info.width(), "height": info.height()},
+                                          trust_threshold=trust_threshold))
     builder.Connect(ik_filter.choice_output_port, executive.choice_input_port)
+    builder.Connect(camera.pose.X_WC_output_port, executive.camera_pose_input_port)
+    if fusion is not None:
+        builder.Connect(executive.view_request_output_port, fusion.view_request_input_port)
     builder.Connect(applied.robot_state_output, executive.robot_state_input_port)  # [errors] measured state
     builder.Connect(executive.desired_state_output_port, applied.desired_state_input)  # [errors] via the offsets
 
@@ -587,7 +612,7 @@ def run_report(run: StationRun):
     drawn = getattr(station, "errors", None)  # [errors] issue 15: the trial's drawn errors
     return RunReport(bool(success), reason, station.planner_name, station.condition, objects, len(lifted), len(cleared),
                      attempts, left, plan_summary, status.reason, timings, int(station.scenario.seed),
-                     errors=drawn.to_dict() if drawn is not None else {})
+                     errors=drawn.to_dict() if drawn is not None else {}, second_views=list(status.second_views))
 
 
 def _attempt_detections(world_obj, per_object) -> list:

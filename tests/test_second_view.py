@@ -52,3 +52,24 @@ def test_a_second_view_covers_more_of_the_object_and_is_planned_on():
     assert look.report.n_grasps > 0 and look.report.planner == "collaborative"
     # The novel condition is kept: the mug's own model is not among the detections.
     assert "mug_tall" not in [d["model"] for o in look.report.objects for d in o["detections"]]
+
+
+@pytest.mark.slow  # one PR2 run with two looks
+def test_the_executive_takes_a_second_view_when_the_object_is_cut_by_the_image_border():
+    from drake_grasp.scenario import ObjectPlacement, Scenario
+    from drake_grasp.station import build_station, run_report, run_station
+
+    # The mug stands where the head camera's image cuts it; with a strict trust threshold its first plan
+    # is not trusted, and the diagnosis asks for another view.
+    scenario = Scenario(objects=[ObjectPlacement(model="mug_tall", x=0.62, y=-0.42, yaw=0.4)])
+    station = build_station(scenario, planner="collaborative", condition="novel", second_view=True,
+                            trust_threshold=0.99)
+    assert "view_fusion" in {s.get_name() for s in station.diagram.GetSystems()}
+    report = run_report(run_station(station))
+    (view,) = report.second_views
+    assert view["before"]["kind"] == "needs another view" and "image border" in view["before"]["reasons"][0]
+    assert view["after"]["feasible"] and view["after"]["confidence"] > view["before"]["best_confidence"]
+    assert report.success and report.attempts[0].grasp["confidence"] == view["after"]["confidence"]
+    # Without a second view the station is as before: no fusion system, nothing recorded.
+    plain = build_station(scenario, planner="collaborative", condition="novel")
+    assert "view_fusion" not in {s.get_name() for s in plain.diagram.GetSystems()}

@@ -404,6 +404,10 @@ def _log_run(report) -> None:
         _log(f"  left on the table: {left['object']} ({left['reason']})"
              + (f"; {d['kind']}: {'; '.join(d['reasons'])}" if d and d["kind"] != "confident" else ""))
     t = report.timings
+    for view in report.second_views:
+        after = view["after"]
+        _log(f"  second view at look {view['look']} ({'; '.join(view['before']['reasons'])}): "
+             + (f"a grasp of confidence {after['confidence']:.2f}" if after["feasible"] else "still nothing feasible"))
     _log(f"{'SUCCESS' if report.success else 'FAILURE'}" + (f" ({report.reason})" if report.reason else "")
          + f"; {report.n_lifted} lifted, {report.n_cleared} cleared; {t['sim_time_s']:.1f} s simulated in "
          f"{t['wall_s']:.1f} s (real-time factor {t['realtime_factor']:.2f})")
@@ -415,9 +419,11 @@ def cmd_run(args) -> int:
     scenario = _scenario_from_args(args)
     condition = _condition(args)
     meshcat = _start_meshcat(args)
+    if args.second_view and args.planner not in ("collaborative", "collaborative+primitives"):
+        raise CliError("--second-view follows the collaborative planner's diagnosis: use a collaborative planner")
     report = run_scenario(scenario, planner=args.planner, condition=condition, meshcat=meshcat,
                           record=meshcat is not None, clear_table=args.clear, max_attempts=args.max_attempts,
-                          progress=_log)
+                          progress=_log, second_view=args.second_view)
     _emit(report, args.json)
     _log_run(report)
     _finish_meshcat(meshcat, args.html)
@@ -826,6 +832,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clear", action=argparse.BooleanOptionalAction, default=None,
                    help="carry each object to the drop zone and look again (default: with several objects)")
     p.add_argument("--max-attempts", type=int, help="attempts at most (default: objects + 2 when clearing, else 1)")
+    p.add_argument("--second-view", action="store_true",
+                   help="beyond the paper: when nothing is trusted and the object needs another view, raise the "
+                        "torso, aim the head at it and look again (collaborative planners)")
     _add_meshcat(p, "show the run and record it")
     _add_json(p)
     p.set_defaults(func=cmd_run)

@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from drake_grasp.execution import robot as pr2_model
@@ -169,7 +170,8 @@ class ExecutiveStatus:
     Attributes
     ----------
     mode : str
-        ``"waiting"`` (before ``start_time``), ``"executing"`` or ``"done"``.
+        ``"waiting"`` (before ``start_time``), ``"viewing"`` (a second view was asked for: the next update
+        looks again through it), ``"executing"`` or ``"done"``.
     attempts : tuple of Attempt
         Every attempt so far, the current one last.
     final_choice : GraspChoice or None
@@ -189,6 +191,12 @@ class ExecutiveStatus:
     reason: str = ""
     looks: int = 0
     final_look_s: float = 0.0
+    #: The point the second view aims at while one is asked for (mode "viewing" and the look after it).
+    view_target: tuple | None = None
+    #: The diagnosis that asked for the pending second view.
+    view_diagnosis: dict | None = None
+    #: One dict per second view taken: the look, the target, the diagnosis before, the outcome after.
+    second_views: tuple = ()
 
     def __deepcopy__(self, memo):
         return self  # immutable (frozen; its parts are never modified)
@@ -202,6 +210,15 @@ class ExecutiveStatus:
         return self.attempts[-1].schedule if self.attempts else None
 
 
+def _choice_summary(choice: GraspChoice) -> dict:
+    """What a look found: the feasible grasp (rank, confidence, object) or why there was none."""
+    if choice.result.plan is None:
+        return {"feasible": False, "n_grasps": int(len(choice.grasps)) if choice.grasps is not None else 0}
+    k = choice.result.index
+    return {"feasible": True, "n_grasps": int(len(choice.grasps)), "rank": int(k),
+            "confidence": round(float(choice.grasps.confidence[k]), 4), "object": int(choice.grasps.object_id[k])}
+
+
 class GraspExecutive(LeafSystem):
     """Looks, plans the first feasible grasp and streams PD set points for the PR2; clears a table.
 
@@ -211,9 +228,11 @@ class GraspExecutive(LeafSystem):
         input_ports:
         - choice
         - robot_state
+        - camera_pose
         output_ports:
         - desired_state
         - status
+        - view_request
 
     ``choice`` (abstract): the :class:`~drake_grasp.execution.ik_filter.IkFeasibilityFilter`'s output, evaluated
     at each look (which runs perception and planning at the current state). ``robot_state`` (18,): the PR2
@@ -234,11 +253,35 @@ class GraspExecutive(LeafSystem):
     timing : ExecutionTiming
     period : float
         Update period of the mode logic (s).
+    second_view : bool
+        Take a second view when nothing is trusted and the object needs one (see the notes).
+    intrinsics : dict
+        The head camera's fx, fy, cx, cy, width, height (needed with ``second_view``).
+    trust_threshold : float
+        The confidence from which a grasp is trusted (default
+        :data:`~drake_grasp.planning.diagnosis.TRUST_THRESHOLD`).
+
+    Notes
+    -----
+    With ``second_view`` (beyond the paper): when a look's best feasible grasp is not trusted (below
+    :data:`~drake_grasp.planning.diagnosis.TRUST_THRESHOLD`, or nothing feasible) and its object needs another
+    view (:func:`~drake_grasp.planning.diagnosis.diagnose`; ``camera_pose``, the believed X_WC, and
+    ``intrinsics`` give the image-border check), the executive sets ``view_request`` to the object's centre
+    and looks again at the next update, through the
+    :class:`~drake_grasp.perception.second_view.ViewFusion` the station puts before the segmenter; that
+    look's outcome goes on, and ``status.second_views`` records both. One second view per look.
     """
 
     def __init__(self, pr2: pr2_model.Pr2, *, start_time: float = 0.0, max_attempts: int = 1,
-                 timing: ExecutionTiming = ExecutionTiming(), period: float = 0.05):
+                 timing: ExecutionTiming = ExecutionTiming(), period: float = 0.05, second_view: bool = False,
+                 intrinsics: dict | None = None, trust_threshold: float | None = None):
         super().__init__()
+        from drake_grasp.planning.diagnosis import TRUST_THRESHOLD
+
+        if second_view and intrinsics is None:
+            raise ValueError("a second view needs the camera intrinsics (for the image-border check)")
+        self._second_view, self._intrinsics = bool(second_view), intrinsics
+        self._trust = TRUST_THRESHOLD if trust_threshold is None else float(trust_threshold)
         if max_attempts < 1:
             raise ValueError(f"max_attempts must be at least 1, got {max_attempts}")
         self._timing, self._start_time, self._max_attempts = timing, start_time, int(max_attempts)
@@ -263,6 +306,15 @@ class GraspExecutive(LeafSystem):
             prerequisites_of_calc={self.time_ticket(), self.all_state_ticket()},
         )
         self.status_output_port = self.DeclareStateOutputPort("status", self._status)
+        # Beyond the paper (issue 14): when nothing is trusted and the object needs another view.
+        from drake_grasp.perception.second_view import ViewRequest
+
+        self.camera_pose_input_port = self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
+        self.view_request_output_port = self.DeclareAbstractOutputPort(
+            "view_request", lambda: AbstractValue.Make(ViewRequest()),
+            lambda context, output: output.set_value(ViewRequest(
+                context.get_abstract_state(self._status).get_value().view_target)),
+            prerequisites_of_calc={self.all_state_ticket()})
 
     @property
     def max_attempts(self) -> int:
@@ -278,6 +330,15 @@ class GraspExecutive(LeafSystem):
         choice: GraspChoice = self.choice_input_port.Eval(context)
         look_s = time.perf_counter() - start
         looks = status.looks + 1
+        if self._second_view:
+            if status.view_target is not None:  # this look saw through the second view
+                record = {"look": looks, "target": [round(v, 4) for v in status.view_target],
+                          "before": status.view_diagnosis, "after": _choice_summary(choice)}
+                status = dc.replace(status, view_target=None, view_diagnosis=None,
+                                    second_views=status.second_views + (record,))
+            elif (request := self._needs_view(context, choice)) is not None:
+                target, diagnosis = request
+                return dc.replace(status, mode="viewing", view_target=target, view_diagnosis=diagnosis, looks=looks)
         if choice.result.plan is None:
             n_objects = len(choice.world.objects) if choice.world is not None else 0
             reason = "table clear" if n_objects == 0 else "no feasible grasp"
@@ -289,11 +350,41 @@ class GraspExecutive(LeafSystem):
         attempt = Attempt(len(status.attempts), t, choice, schedule, look_s)
         return dc.replace(status, mode="executing", attempts=status.attempts + (attempt,), looks=looks)
 
+    def _needs_view(self, context, choice: GraspChoice):
+        """(target (3,), diagnosis dict) when the look's best feasible grasp is not trusted and the object it is
+        for (or, with nothing feasible, the first object) needs another view; else None."""
+        from drake_grasp.perception.segmentation import Cluster, principal_box
+        from drake_grasp.planning.collaborative import CollaborativePlan
+        from drake_grasp.planning.diagnosis import NEEDS_VIEW, diagnose, touches_image_border
+
+        world, per_object = choice.world, tuple(getattr(choice.plan, "per_object", ()) or ())
+        if world is None or world.table is None or not world.objects:
+            return None
+        if choice.result.plan is not None:
+            k = choice.result.index
+            if choice.grasps.confidence[k] >= self._trust:
+                return None
+            candidates = [int(choice.grasps.object_id[k])]
+        else:
+            candidates = range(len(world.objects))
+        X_WC = self.camera_pose_input_port.Eval(context).GetAsMatrix4()
+        for i in candidates:
+            if not (0 <= i < len(per_object)) or not isinstance(per_object[i], CollaborativePlan):
+                continue
+            points = np.asarray(world.objects[i].points, float)
+            X_WB, extents = principal_box(points, world.table.normal, world.table.offset)
+            d = diagnose(per_object[i], Cluster(points, points.mean(axis=0), X_WB, extents),
+                         touches_border=touches_image_border(points, X_WC, self._intrinsics), threshold=self._trust)
+            if d.kind == NEEDS_VIEW:
+                target = X_WB[:3, 3] + [0.0, 0.0, extents[2] / 2]
+                return tuple(float(v) for v in target), {"object": i, **d.to_dict()}
+        return None
+
     def _update(self, context, state):
         status: ExecutiveStatus = context.get_abstract_state(self._status).get_value()
         t = context.get_time()
         new = status
-        if status.mode == "waiting" and t >= self._start_time - 1e-9:
+        if (status.mode == "waiting" and t >= self._start_time - 1e-9) or status.mode == "viewing":
             new = self._look(context, status)
         elif status.mode == "executing" and t >= status.schedule.end_time - 1e-9:
             if len(status.attempts) >= self._max_attempts:
