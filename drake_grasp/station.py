@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses as dc
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Role, SceneGraph
@@ -51,6 +52,10 @@ from drake_grasp.planning.systems import (COLLABORATIVE_PLANNERS, PLANNERS, Clus
                                           NaiveGraspPlanner, PrimitiveFitter)
 from drake_grasp.scenario import Scenario, validate_scenario
 from drake_grasp.world import PlacedObject, add_floor, add_table
+
+if TYPE_CHECKING:
+    from drake_grasp.planning.systems import ScenePlan
+    from drake_grasp.reports import PlanReport
 
 #: Detection conditions: the recognizer with the whole database, without the scenario's own models (the
 #: paper's novel-object condition), or the true model at its true pose.
@@ -738,7 +743,7 @@ class SecondLook:
     second: np.ndarray
     fused: np.ndarray
     segmentation: SegmentationResult  # of the fused cloud
-    report: "PlanReport"
+    report: PlanReport
     plan: ScenePlan
 
 
