@@ -38,7 +38,7 @@ class CalibrationWarning(UserWarning):
 # Recognition: raw score -> probability of a correct detection (Fig. 3)
 
 
-#: The original implementation's curve (DESIGN.md section 5), in metres.
+#: The original implementation's curve, in metres.
 ORIGINAL_TWO_GAUSSIANS = {
     "k": 0.8, "correct_mean": 0.002335, "correct_sd": 0.000622,
     "incorrect_mean": 0.003524, "incorrect_sd": 0.000769,

@@ -2,7 +2,7 @@
 
 The defaults place a PR2-like robot at the world origin (base footprint frame = W), a table in
 front of it and one object on the table, seen by the PR2 head narrow-stereo camera. The numbers
-follow DESIGN.md section 6; the table and torso heights are chosen so that grasps from above and
+follow the PR2's published geometry; the table and torso heights are chosen so that grasps from above and
 from the side are reachable by the right arm.
 
 A scenario is read with :func:`load_scenario` (``pydrake.common.yaml.yaml_load_typed``) and can be
@@ -82,7 +82,7 @@ class CameraConfig:
 
 @dc.dataclass
 class ErrorModel:
-    """What a real PR2 gets wrong, drawn afresh for every trial (DESIGN.md 7; issue 15).
+    """What a real PR2 gets wrong, drawn afresh for every trial (issue 15; drake_grasp/errors.py).
 
     Every error is drawn by :func:`drake_grasp.errors.draw_errors` from the trial's ``Scenario.seed`` and
     this model's own ``seed``, so a trial is reproducible; the planners, the IK filter and the executive

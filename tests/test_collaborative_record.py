@@ -35,7 +35,7 @@ from drake_grasp.recognition.recognizer import Detection
 RECORD = Path(__file__).parent / "data" / "collaborative_record.npz"
 TOLERANCE = 0.01
 TOP_RANKED = 20
-#: The combiner's defaults (DESIGN.md 4): threshold, merge radius and angle, list length.
+#: The combiner's defaults (docs/core.md): threshold, merge radius and angle, list length.
 MIN_CONFIDENCE, MERGE_DISTANCE, MERGE_ANGLE, MAX_GRASPS = 0.3, 0.01, np.deg2rad(15), 100
 #: Poses of one grasp computed along two paths agree to rounding (the planner moves them only by
 #: composing rigid transforms).

@@ -1,4 +1,4 @@
-"""The PR2 model (models/pr2) and its controllers: DESIGN.md section 6 facts, contact, PD + force limit."""
+"""The PR2 model (models/pr2) and its controllers: the PR2's published facts, contact, PD + force limit."""
 
 from __future__ import annotations
 

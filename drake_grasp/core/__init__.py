@@ -14,7 +14,7 @@ Implements the algorithmic heart of Brook, Ciocarlie and Hsiao (ICRA 2011):
 * :func:`representation_weights`, :func:`combine`, :func:`naive_select` -- representation
   confidences (Eq. 5-6), consensus ranking with post-processing (Eq. 1), the naive baseline.
 
-Conventions (DESIGN.md Sec. 3): metres and radians; poses are (N, 4, 4) homogeneous transforms
+Conventions (docs/core.md): metres and radians; poses are (N, 4, 4) homogeneous transforms
 X_AG of the grasp frame G (+x approach, +y closing direction); a symmetric model's axis is given
 in the model frame and passes through its origin.
 """

@@ -1,6 +1,6 @@
 """IK feasibility filter: can the PR2's right arm execute a grasp, and along which joint path?
 
-For a grasp X_WG (grasp frame G in the world, DESIGN.md 3) and its opening width, :func:`plan_grasp`
+For a grasp X_WG (grasp frame G in the world, docs/core.md) and its opening width, :func:`plan_grasp`
 looks for a collision-free execution with Drake's ``InverseKinematics``:
 
 1. the **grasp** configuration: G within 2 mm and 2 degrees of X_WG, joint limits, clearance from the

@@ -1,7 +1,7 @@
 """The simulated PR2: model files, adding it to a plant, frame and joint names, gripper geometry.
 
 The models (``models/pr2/pr2_base.sdf`` and ``models/pr2/pr2_right_arm.sdf``) are written by
-``models/pr2/generate_pr2_sdf.py`` from DESIGN.md section 6. :func:`add_pr2` welds the base footprint
+``models/pr2/generate_pr2_sdf.py`` from the PR2's published geometry. :func:`add_pr2` welds the base footprint
 to the world (W = base footprint) and the torso at the scenario's torso height, couples the two
 fingers and sets the gripper's force limit.
 
@@ -48,7 +48,7 @@ BASE_LINK = "base_footprint"
 GRIPPER_BODIES = ("r_gripper_palm_link", "r_gripper_l_finger_link", "r_gripper_r_finger_link")
 FINGER_BODIES = ("r_gripper_l_finger_link", "r_gripper_r_finger_link")
 
-#: Torso frame in the base footprint with the torso down (DESIGN.md 6: the shoulder pan joint is at
+#: Torso frame in the base footprint with the torso down (PR2 geometry: the shoulder pan joint is at
 #: (-0.05, -0.188, 0.7907 + torso)).
 p_BT_TORSO_DOWN = np.array([-0.05, 0.0, 0.7907])
 TORSO_RANGE = (0.0, 0.33)
@@ -60,7 +60,7 @@ DEFAULT_OPEN = 0.086
 #: Default squeeze force of each pad on the object (N); the real gripper holds a can with ~15 N.
 DEFAULT_GRIP_FORCE = 40.0
 
-#: Gripper boxes in the grasp frame G (x range, y range, z range), from DESIGN.md 6 (palm) and the
+#: Gripper boxes in the grasp frame G (x range, y range, z range), from the PR2's published geometry (palm) and the
 #: model (pads at the fingertip, centred on G). The finger boxes are given at ``opening = 0`` and
 #: move outwards by ``opening / 2``; see :func:`gripper_boxes`.
 PALM_BOX_G = ((0.04 - TOOL_OFFSET, 0.138 - TOOL_OFFSET), (-0.0755, 0.0755), (-0.026, 0.026))

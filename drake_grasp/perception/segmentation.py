@@ -1,6 +1,6 @@
 """Tabletop segmentation: find the table plane and the clusters of points standing on it.
 
-The pipeline follows the original ROS tabletop segmenter (DESIGN.md section 6): crop to the
+The pipeline follows the original ROS tabletop segmenter (the PR2's published geometry): crop to the
 workspace, voxel-downsample (3 mm), fit the table plane with RANSAC, keep the points above the
 table top, and split them into Euclidean clusters (3 cm tolerance, at least 300 points).
 

@@ -1,6 +1,6 @@
 """Stereo depth-noise model: what a PR2 narrow-stereo pair does to a perfect depth image.
 
-Two effects dominate real stereo clouds (DESIGN.md section 6):
+Two effects dominate real stereo clouds (the PR2's published geometry):
 
 * depth noise that grows with the square of depth, because a constant disparity error maps to a
   depth error ``sigma_z = z**2 * sigma_disparity / (f * b)``;

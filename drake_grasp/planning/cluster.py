@@ -5,7 +5,7 @@ database and no recognition: it proposes grasps from the cluster's geometry and 
 the same geometric heuristics (``C(s|g, r_c)``), so the combiner can cross-evaluate proposals of the
 other representations.
 
-Candidates (DESIGN.md 6), in the principal bounding box frame B of the cluster (:class:`Cluster`):
+Candidates (the PR2's published geometry), in the principal bounding box frame B of the cluster (:class:`Cluster`):
 
 * **overhead** grasps (approach straight down the table normal), closing along either axis of the box,
   at positions stepped every 2 cm along the other axis;
@@ -46,7 +46,7 @@ Pure functions: :func:`plan_cluster_grasps`, :func:`plan_segmentation`, :func:`s
 :func:`drake_grasp.grasp_drawing.draw_grasps`; the calibration: :mod:`drake_grasp.calibration.cluster`.
 
 Conventions: world frame W (z up), grasp frame G (+x approach, +y closing, origin midway between
-the pads; DESIGN.md 3); poses are (N, 4, 4) arrays.
+the pads; docs/core.md); poses are (N, 4, 4) arrays.
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ class ClusterPlannerParams:
     box_axis_max_angle_deg: float = 75.0  # box-axis approaches this close to the robot-facing one
     duplicate_azimuth_deg: float = 7.5
     #: Side approaches fan out around the direction from here to the object: the PR2's right
-    #: shoulder pan joint in W = base footprint (DESIGN.md 6: (-0.05, -0.188)).
+    #: shoulder pan joint in W = base footprint (PR2 geometry: (-0.05, -0.188)).
     shoulder_xy: tuple[float, float] = (pr2.p_BT_TORSO_DOWN[0], -0.188)
     max_high_points: int = 40
     high_point_band: float = 0.02  # high points are within this of the top

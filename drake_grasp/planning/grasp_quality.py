@@ -41,7 +41,7 @@ from scipy.spatial import ConvexHull, QhullError
 from drake_grasp.execution import robot
 from drake_grasp.core import perturb
 
-#: Fingertip pad in G (DESIGN.md 6: about 0.036 along x by 0.022 along z, centred on G).
+#: Fingertip pad in G (PR2 geometry: about 0.036 along x by 0.022 along z, centred on G).
 PAD_X_G = (robot.FINGER_X_G[1] - 0.036, robot.FINGER_X_G[1])
 PAD_HALF_Z = 0.011
 #: Thickness of the compliant pad layer; the rigid fingertip behind it starts there (generate_pr2_sdf.py).

@@ -17,7 +17,7 @@ from drake_grasp.objects.models import ObjectModel
 MAX_WIDTH = 0.082
 #: Objects shorter than this are grasped from above.
 SHORT_HEIGHT = 0.08
-#: Distance from the grasp-frame origin back to the palm's front face (DESIGN.md section 6).
+#: Distance from the grasp-frame origin back to the palm's front face (the PR2's published geometry).
 PALM_SETBACK = 0.042
 #: Clearance kept between the palm and the object's near face.
 PALM_CLEARANCE = 0.006

@@ -1,7 +1,7 @@
 """Truncated distance fields of the object models, cached on disk, packed for vectorised lookups.
 
 The recognizer (:mod:`drake_grasp.recognition.recognizer`) scores a point cluster against a model by the mean
-truncated distance from the points to the model surface (DESIGN.md section 6, the original ROS
+truncated distance from the points to the model surface (the original ROS
 tabletop object detector). Looking that distance up in a precomputed grid is what makes fitting ~90
 models per cluster cheap. Each field is
 
@@ -54,7 +54,7 @@ _QMAX = 255  # uint8 quantisation: value q means q / 255 * truncation
 
 @dc.dataclass(frozen=True)
 class DistanceFieldParams:
-    """How a field is computed (defaults: the original implementation's, DESIGN.md section 6).
+    """How a field is computed (defaults: the original implementation's).
 
     Attributes
     ----------

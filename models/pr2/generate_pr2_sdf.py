@@ -1,4 +1,4 @@
-"""Write the simplified PR2 models (``pr2_right_arm.sdf``, ``pr2_base.sdf``) from DESIGN.md section 6.
+"""Write the simplified PR2 models (``pr2_right_arm.sdf``, ``pr2_base.sdf``) from the PR2's published geometry.
 
 Run from anywhere (standard library only); the files land beside this script::
 
@@ -12,8 +12,8 @@ Modelling choices (why, briefly):
   ``pr2`` starts at ``torso_lift_link``; :func:`drake_grasp.robot.add_pr2` welds it at the torso height
   of the scenario, so one file serves every torso height without a locked prismatic joint.
 * All link frames sit at their joint origins with zero rpy (the PR2 convention in the table of
-  DESIGN.md 6): at q = 0 the arm points straight ahead along +x.
-* Masses are the DESIGN.md values; inertias are those of solid boxes/cylinders filling the link's
+  its published geometry): at q = 0 the arm points straight ahead along +x.
+* Masses are the published values; inertias are those of solid boxes/cylinders filling the link's
   bounding volume, which is all a simplified model needs.
 * Collision geometry is boxes and cylinders (point contact) except the gripper. The fingertip pads
   are soft compliant hydroelastic boxes with high friction, so grasps get a pressure-distributed
@@ -36,7 +36,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 
-# --- facts (DESIGN.md section 6) -------------------------------------------------------------------
+# --- facts (the PR2's published geometry) -------------------------------------------------------------------
 
 #: Shoulder pan joint in the base-footprint frame with the torso down; the torso lift adds to z.
 SHOULDER_PAN_IN_BASE = (-0.05, -0.188, 0.7907)
@@ -237,12 +237,12 @@ def arm_links() -> list[str]:
          [cyl("shoulder_pan", 0.1, 0.4, "z", WHITE, (0, 0, -0.05))]),
         ("r_shoulder_lift_link", 2.75, (0, 0, 0), cylinder_inertia(2.75, 0.07, 0.16, "y"),
          [cyl("shoulder_lift", 0.07, 0.16, "y", GREY)]),
-        # The upper arm is carried by the roll link; its box is DESIGN.md's bounding box.
+        # The upper arm is carried by the roll link; its box is the published bounding box.
         ("r_upper_arm_roll_link", 6.02, (0.215, 0, 0), box_inertia(6.02, 0.535, 0.152, 0.169),
          [box_from_ranges("upper_arm", (-0.05, 0.485), (-0.076, 0.076), (-0.0845, 0.0845), WHITE)]),
         ("r_elbow_flex_link", 1.90, (0, 0, 0), cylinder_inertia(1.9, 0.06, 0.14, "y"),
          [cyl("elbow_flex", 0.06, 0.14, "y", GREY)]),
-        # The forearm's bounding box (DESIGN.md) is its visual; its collision is the motor housing
+        # The forearm's published bounding box is its visual; its collision is the motor housing
         # plus the slimmer wrist end, so the hand can work a few centimetres above a table.
         ("r_forearm_roll_link", 2.58, (0.225, 0, 0), box_inertia(2.58, 0.27, 0.12, 0.12),
          [box_from_ranges("forearm", (0.09, 0.36), (-0.06, 0.06), (-0.06, 0.06), WHITE, collide=False),
