@@ -208,6 +208,7 @@ def build_station(
     if (planner == "given") != (grasps is not None):
         raise ValueError("give grasps exactly when planner='given'")
     uses_detections = planner in ("naive", "database", *COLLABORATIVE_PLANNERS)
+    second_view = second_view or planner == "collaborative+view"
     if condition == "oracle" and uses_detections and any(not o.model for o in scenario.objects):
         raise ValueError("the oracle condition needs database models, not user meshes")
     clear_table = len(scenario.objects) > 1 if clear_table is None else bool(clear_table)

@@ -315,7 +315,8 @@ def test_bench_planners_reaches_its_runner(monkeypatch, capsys):
     assert main(["bench", "planners", "--objects", "can_soup", "--workers", "2", "--planners", "cluster", "naive",
                  "--conditions", "novel", "--errors", "pr2"]) == 0
     assert seen["call"] == ((preset("pr2"),), {"names": ["can_soup"], "poses_per_object": 4, "planners": ("cluster", "naive"),
-                                                "conditions": ("novel",), "seed": 0, "workers": 2, "scheduler": None})
+                                                "conditions": ("novel",), "seed": 0, "workers": 2, "scheduler": None,
+                                                "hard": False})
     assert json.loads(capsys.readouterr().out)["cells"]["novel/naive"]["trials"] == 1
 
 

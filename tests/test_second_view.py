@@ -73,3 +73,25 @@ def test_the_executive_takes_a_second_view_when_the_object_is_cut_by_the_image_b
     # Without a second view the station is as before: no fusion system, nothing recorded.
     plain = build_station(scenario, planner="collaborative", condition="novel")
     assert "view_fusion" not in {s.get_name() for s in plain.diagram.GetSystems()}
+
+
+def test_the_hard_set_puts_each_object_across_the_image_border():
+    from drake_grasp.experiments.hard_set import HARD_X, OUTSIDE_FRACTION, make_hard_jobs, view_edge_y
+    from drake_grasp.objects.models import get_model, test_set
+    from drake_grasp.perception.camera import head_camera_info
+    from drake_grasp.scenario import camera_pose, load_scenario
+
+    scenario = load_scenario()
+    names = sorted(test_set())
+    jobs = make_hard_jobs(names, seed=0)
+    assert [j.name for j in jobs] == names and make_hard_jobs(names, seed=0) == jobs  # deterministic
+    X_WC, info = camera_pose(scenario), head_camera_info(scenario)
+    for job in jobs:
+        d = get_model(job.name).dimensions
+        z = scenario.table.height + d[2] / 2
+        edge = view_edge_y(scenario, HARD_X, z)
+        # The image's last column, projected, passes through the border at (HARD_X, -edge, z) ...
+        p_C = np.linalg.inv(X_WC) @ [HARD_X, -edge, z, 1.0]
+        assert info.focal_x() * p_C[0] / p_C[2] + info.center_x() == pytest.approx(info.width() - 1, abs=1e-6)
+        # ... and the object's centre lies beyond it by the stated share of its half-width.
+        assert job.x == HARD_X and job.y == pytest.approx(-(edge + OUTSIDE_FRACTION * max(d[:2]) / 2))

@@ -16,8 +16,10 @@ import time
 from pathlib import Path
 
 DEFAULT_X, DEFAULT_Y, DEFAULT_YAW = 0.65, 0.0, 0.0
-PLANNERS = ("collaborative", "naive", "cluster", "database", "collaborative+primitives")
-DETECTION_PLANNERS = ("collaborative", "naive", "database", "collaborative+primitives")
+PLANNERS = ("collaborative", "naive", "cluster", "database", "collaborative+primitives", "collaborative+view")
+DETECTION_PLANNERS = ("collaborative", "naive", "database", "collaborative+primitives", "collaborative+view")
+#: The paper's four planners: the default rows of bench planners.
+PAPER_PLANNERS = ("collaborative", "naive", "cluster", "database")
 #: The demo's default table: three test objects to clear.
 DEMO_SCENARIO = "three_objects.yaml"
 
@@ -419,7 +421,7 @@ def cmd_run(args) -> int:
     scenario = _scenario_from_args(args)
     condition = _condition(args)
     meshcat = _start_meshcat(args)
-    if args.second_view and args.planner not in ("collaborative", "collaborative+primitives"):
+    if args.second_view and args.planner not in ("collaborative", "collaborative+primitives", "collaborative+view"):
         raise CliError("--second-view follows the collaborative planner's diagnosis: use a collaborative planner")
     report = run_scenario(scenario, planner=args.planner, condition=condition, meshcat=meshcat,
                           record=meshcat is not None, clear_table=args.clear, max_attempts=args.max_attempts,
@@ -616,7 +618,7 @@ def bench_planners(args) -> int:
 
     result = reality.table_one(_error_model(args), names=args.objects, poses_per_object=args.poses,
                                planners=tuple(args.planners), conditions=tuple(args.conditions), seed=args.seed,
-                               workers=args.workers, scheduler=args.scheduler)
+                               workers=args.workers, scheduler=args.scheduler, hard=args.hard)
     result["summary"] = _table_summary(result)
     print(reality.table_markdown(result, args.planners, args.conditions), file=sys.stderr)
     return _bench_done(result, args)
@@ -925,9 +927,11 @@ def build_parser() -> argparse.ArgumentParser:
         if "errors" in options:
             _add_errors(p)
         if "planners" in options:
-            p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PLANNERS))
+            p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PAPER_PLANNERS))
             p.add_argument("--conditions", nargs="+", choices=("database", "novel", "oracle"),
                            default=["database", "novel"])
+            p.add_argument("--hard", action="store_true",
+                           help="the hard set: each object cut by the first view's image border (one pose each)")
         _add_json(p)
         p.set_defaults(func=func)
 

@@ -31,7 +31,7 @@ from drake_grasp.recognition.recognizer import SceneDetections
 #: Which detections each planner trusts for the planning scene: none, always the top one, or the top one
 #: when it outweighs the cluster in the combination (Eq. 5, 6).
 TRUST = {"cluster": "none", "given": "none", "database": "top", "naive": "top", "collaborative": "outweighs",
-         "collaborative+primitives": "outweighs"}  # primitives never enter the planning scene, the cluster does
+         "collaborative+primitives": "outweighs", "collaborative+view": "outweighs"}  # primitives never enter the planning scene, the cluster does
 TABLE_THICKNESS = 0.05
 #: Surface samples of a trusted model for the gripper check.
 MODEL_SURFACE_POINTS = 1500

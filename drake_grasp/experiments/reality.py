@@ -100,6 +100,7 @@ def run_reality_trial(job, *, cells: Sequence[tuple[str, str]]) -> dict:
             "success": bool(report.success), "reason": report.reason, "n_grasps": report.plan.get("n_grasps", 0),
             "tried": attempt.tried if attempt else 0, "top_detection": top[0].get("model"),
             "executed_confidence": attempt.grasp["confidence"] if attempt else None,
+            "second_views": report.second_views,  # collaborative+view: why a second view, and what it found
             "wall_s": round(time.perf_counter() - t0, 2)}
     return {"key": job.key, "object": job.name, "pose": [job.x, job.y, job.yaw], "seed": job.seed,
             "errors": drawn, "results": results}
@@ -190,8 +191,9 @@ def calibrate_world(scales: Sequence[float] = (0.5, 1.0, 1.5, 2.0, 3.0), *, base
 def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None = None, poses_per_object: int = 4,
               planners: Sequence[str] = TABLE_PLANNERS, conditions: Sequence[str] = TABLE_CONDITIONS, seed: int = 0,
               workers: int = 1, scheduler: str | None = None, work_dir=None, out_dir=None,
-              progress: bool = True) -> dict:
-    """Table I through the station under an error model (default: the ``pr2`` preset).
+              progress: bool = True, hard: bool = False) -> dict:
+    """Table I through the station under an error model (default: the ``pr2`` preset); with ``hard``, on
+    the hard set (:mod:`drake_grasp.experiments.hard_set`, one scene per object) instead of random poses.
 
     Writes ``table_one.md``, ``table_one.json`` and ``table_one.png`` to ``out_dir`` (default the work
     folder) and returns the JSON's content: per cell the successes, rate and Wilson interval, per condition
@@ -205,11 +207,17 @@ def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None =
     cells = [(c, p) for c in conditions for p in planners]
     work = _work_dir(work_dir, "reality_table")
     tag = "-".join(f"{c}.{p}" for c, p in cells)
-    jobs = make_reality_jobs(names, poses_per_object, errors, seed=seed, salt="table1", tag="table1")
-    rows = _run(jobs, cells, work / f"table1-seed{seed}-{tag}-x{reality_key(errors)}.jsonl", workers, scheduler,
-                progress, "Table I")
+    if hard:
+        from drake_grasp.experiments.hard_set import make_hard_jobs
+
+        jobs = [dc.replace(j, errors=errors) for j in make_hard_jobs(names, seed)]
+    else:
+        jobs = make_reality_jobs(names, poses_per_object, errors, seed=seed, salt="table1", tag="table1")
+    rows = _run(jobs, cells, work / f"table1{'-hard' if hard else ''}-seed{seed}-{tag}-x{reality_key(errors)}.jsonl",
+                workers, scheduler, progress, "Table I")
     cell_names = [f"{c}/{p}" for c, p in cells]
-    result = {"errors": dc.asdict(errors), "models": names, "poses_per_object": poses_per_object,
+    result = {"errors": dc.asdict(errors), "models": names, "poses_per_object": 1 if hard else poses_per_object,
+              "hard": bool(hard),
               "cells": summarize(rows, cell_names), "mcnemar": {}, "rows": rows}
     if "collaborative" in planners and "naive" in planners:
         for c in conditions:

@@ -31,9 +31,10 @@ from drake_grasp.planning.collaborative import NAIVE_THRESHOLD, combine_plans
 
 #: The planner kinds a station can use. "collaborative+primitives" adds the primitive-shape
 #: representation (:mod:`drake_grasp.planning.primitive`) to the collaborative planner's.
-PLANNERS = ("collaborative", "naive", "cluster", "database", "collaborative+primitives")
-#: Planners that combine representations with the collaborative combiner.
-COLLABORATIVE_PLANNERS = ("collaborative", "collaborative+primitives")
+PLANNERS = ("collaborative", "naive", "cluster", "database", "collaborative+primitives", "collaborative+view")
+#: Planners that combine representations with the collaborative combiner ("collaborative+view" is the
+#: collaborative planner in a station that takes a second view when nothing is trusted).
+COLLABORATIVE_PLANNERS = ("collaborative", "collaborative+primitives", "collaborative+view")
 
 
 @dc.dataclass(frozen=True, eq=False)
