@@ -265,8 +265,9 @@ class GraspExecutive(LeafSystem):
     -----
     With ``second_view`` (beyond the paper): when a look's best feasible grasp is not trusted (below
     :data:`~drake_grasp.planning.diagnosis.TRUST_THRESHOLD`, or nothing feasible) and its object needs another
-    view (:func:`~drake_grasp.planning.diagnosis.diagnose`; ``camera_pose``, the believed X_WC, and
-    ``intrinsics`` give the image-border check), the executive sets ``view_request`` to the object's centre
+    view (:func:`~drake_grasp.planning.diagnosis.diagnose`), or when the image border cuts that object
+    whatever the confidence (``camera_pose``, the believed X_WC, and ``intrinsics`` give the check), the
+    executive sets ``view_request`` to the object's centre
     and looks again at the next update, through the
     :class:`~drake_grasp.perception.second_view.ViewFusion` the station puts before the segmenter; that
     look's outcome goes on, and ``status.second_views`` records both. One second view per look.
@@ -351,8 +352,9 @@ class GraspExecutive(LeafSystem):
         return dc.replace(status, mode="executing", attempts=status.attempts + (attempt,), looks=looks)
 
     def _needs_view(self, context, choice: GraspChoice):
-        """(target (3,), diagnosis dict) when the look's best feasible grasp is not trusted and the object it is
-        for (or, with nothing feasible, the first object) needs another view; else None."""
+        """(target (3,), diagnosis dict) when the object of the look's best feasible grasp (or, with nothing
+        feasible, the first object) needs another view: its grasp is not trusted and the diagnosis asks for a
+        view, or the image border cuts it whatever its confidence; else None."""
         from drake_grasp.perception.segmentation import Cluster, principal_box
         from drake_grasp.planning.collaborative import CollaborativePlan
         from drake_grasp.planning.diagnosis import NEEDS_VIEW, diagnose, touches_image_border
@@ -360,10 +362,10 @@ class GraspExecutive(LeafSystem):
         world, per_object = choice.world, tuple(getattr(choice.plan, "per_object", ()) or ())
         if world is None or world.table is None or not world.objects:
             return None
+        trusted = False
         if choice.result.plan is not None:
             k = choice.result.index
-            if choice.grasps.confidence[k] >= self._trust:
-                return None
+            trusted = choice.grasps.confidence[k] >= self._trust
             candidates = [int(choice.grasps.object_id[k])]
         else:
             candidates = range(len(world.objects))
@@ -373,8 +375,13 @@ class GraspExecutive(LeafSystem):
                 continue
             points = np.asarray(world.objects[i].points, float)
             X_WB, extents = principal_box(points, world.table.normal, world.table.offset)
-            d = diagnose(per_object[i], Cluster(points, points.mean(axis=0), X_WB, extents),
-                         touches_border=touches_image_border(points, X_WC, self._intrinsics), threshold=self._trust)
+            border = touches_image_border(points, X_WC, self._intrinsics)
+            # A confident plan on an object the image cuts is not trusted either: its confidences were
+            # computed on the part in view (the hard set showed such grasps missing).
+            d = diagnose(per_object[i], Cluster(points, points.mean(axis=0), X_WB, extents), touches_border=border,
+                         threshold=float("inf") if (trusted and border) else self._trust)
+            if trusted and not border:
+                return None
             if d.kind == NEEDS_VIEW:
                 target = X_WB[:3, 3] + [0.0, 0.0, extents[2] / 2]
                 return tuple(float(v) for v in target), {"object": i, **d.to_dict()}
