@@ -16,7 +16,7 @@ from pydrake.systems.primitives import ConstantVectorSource
 from drake_grasp.execution import robot
 from drake_grasp.execution.control import add_desired_state_input, add_gravity_compensation, polyline_samples
 
-DESIGN_JOINTS = {  # name: (axis, limits or None, effort)
+PUBLISHED_JOINTS = {  # name: (axis, limits or None, effort)
     "r_shoulder_pan_joint": ((0, 0, 1), (-2.2854, 0.7146), 30),
     "r_shoulder_lift_joint": ((0, 1, 0), (-0.5236, 1.3963), 30),
     "r_upper_arm_roll_joint": ((1, 0, 0), (-3.9, 0.8), 30),
@@ -25,7 +25,7 @@ DESIGN_JOINTS = {  # name: (axis, limits or None, effort)
     "r_wrist_flex_joint": ((0, 1, 0), (-2.18, 0.0), 10),
     "r_wrist_roll_joint": ((1, 0, 0), None, 10),
 }
-DESIGN_MASSES = {
+PUBLISHED_MASSES = {
     "r_shoulder_pan_link": 25.8, "r_shoulder_lift_link": 2.75, "r_upper_arm_roll_link": 6.02,
     "r_elbow_flex_link": 1.90, "r_forearm_roll_link": 2.58, "r_wrist_flex_link": 0.61,
     "r_gripper_palm_link": 0.58, "r_gripper_l_finger_link": 0.214, "r_gripper_r_finger_link": 0.214,
@@ -60,8 +60,8 @@ def test_committed_sdf_matches_generator(tmp_path):
 
 def test_joints_limits_efforts_and_masses_follow_design(finalized):
     _, plant, _, pr2 = finalized
-    assert tuple(robot.ARM_JOINTS) == tuple(DESIGN_JOINTS)
-    for name, (axis, limits, effort) in DESIGN_JOINTS.items():
+    assert tuple(robot.ARM_JOINTS) == tuple(PUBLISHED_JOINTS)
+    for name, (axis, limits, effort) in PUBLISHED_JOINTS.items():
         joint = pr2.joint(name)
         np.testing.assert_allclose(joint.revolute_axis(), axis)
         if limits is None:
@@ -70,7 +70,7 @@ def test_joints_limits_efforts_and_masses_follow_design(finalized):
             np.testing.assert_allclose([joint.position_lower_limits()[0], joint.position_upper_limits()[0]], limits)
         assert plant.GetJointActuatorByName(name, pr2.instance).effort_limit() == effort
     ctx = plant.CreateDefaultContext()
-    for name, mass in DESIGN_MASSES.items():
+    for name, mass in PUBLISHED_MASSES.items():
         assert plant.GetBodyByName(name, pr2.instance).get_mass(ctx) == pytest.approx(mass)
 
 

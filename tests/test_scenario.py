@@ -74,5 +74,10 @@ def test_missing_file(tmp_path):
         load_scenario(tmp_path / "nope.yaml")
 
 
-def test_validate_accepts_defaults_with_an_object():
-    validate_scenario(Scenario(objects=[ObjectPlacement(model="x")]))
+def test_validate_accepts_defaults_with_an_object_and_refuses_the_same_object_off_the_table():
+    good = Scenario(objects=[ObjectPlacement(model="x")])
+    assert validate_scenario(good) is None  # no error: the defaults put the object on the table
+    table = good.table
+    off = Scenario(objects=[ObjectPlacement(model="x", x=table.near_edge_x + table.depth + 0.01)])
+    with pytest.raises(ValueError, match="is not above the table"):
+        validate_scenario(off)
