@@ -44,9 +44,9 @@ from drake_grasp.execution.executive import ExecutionTiming, ExecutiveStatus, Gr
 from drake_grasp.execution.ik_filter import IkFeasibilityFilter, IkParams
 from drake_grasp.execution.outcome import OutcomeMonitor
 from drake_grasp.execution.world_model import TRUST, WorldModelEstimator
-from drake_grasp.perception.camera import HeadCamera, add_head_camera
+from drake_grasp.perception.camera import HeadCamera, add_head_camera, intrinsics_dict
 from drake_grasp.perception.segmentation import PointCloudSegmenter, SegmentationResult, SegmenterParams, \
-    point_cloud_to_numpy, segment_cloud
+    point_cloud_to_numpy
 from drake_grasp.planning.systems import (COLLABORATIVE_PLANNERS, PLANNERS, ClusterGraspPlanner,
                                           CollaborativeGraspPlanner, DatabaseGraspPlanner, GivenGrasps,
                                           NaiveGraspPlanner, PrimitiveFitter)
@@ -272,13 +272,10 @@ def build_station(
     arm_position = builder.AddNamedSystem("arm_position", MatrixGain(_arm_selector(plant, pr2)))
     builder.Connect(applied.robot_state_output, arm_position.get_input_port())  # [errors] measured state
     builder.Connect(arm_position.get_output_port(), ik_filter.arm_position_input_port)
-    info = camera.camera_info
     executive = builder.AddNamedSystem(
         "grasp_executive", GraspExecutive(pr2, start_time=scenario.settle_time, max_attempts=max_attempts,
                                           timing=timing, second_view=second_view,
-                                          intrinsics={"fx": info.focal_x(), "fy": info.focal_y(),
-                                                      "cx": info.center_x(), "cy": info.center_y(),
-                                                      "width": info.width(), "height": info.height()},
+                                          intrinsics=intrinsics_dict(camera.camera_info),
                                           trust_threshold=trust_threshold))
     builder.Connect(ik_filter.choice_output_port, executive.choice_input_port)
     builder.Connect(camera.pose.X_WC_output_port, executive.camera_pose_input_port)
@@ -527,24 +524,17 @@ def _diagnosis(run: StationRun, choice, i: int) -> dict | None:
     """For a collaborative plan without a trusted grasp for perceived object ``i``: whether it needs another
     view or has no good grasp (:mod:`drake_grasp.planning.diagnosis`), from what the robot saw at that
     look; None otherwise."""
-    from drake_grasp.perception.camera import head_camera_info
-    from drake_grasp.perception.segmentation import Cluster, principal_box
     from drake_grasp.planning.collaborative import CollaborativePlan
-    from drake_grasp.planning.diagnosis import diagnose, touches_image_border
+    from drake_grasp.planning.diagnosis import diagnose_perceived
 
     per_object = getattr(choice.plan, "per_object", ())
     world = choice.world
     if not (0 <= i < len(per_object)) or not isinstance(per_object[i], CollaborativePlan) or world.table is None:
         return None
-    points = np.asarray(world.objects[i].points, float)
-    X_WB, extents = principal_box(points, world.table.normal, world.table.offset)
     pose = run.station.camera.pose
     X_WC = pose.X_WC_output_port.Eval(pose.GetMyContextFromRoot(run.simulator.get_context())).GetAsMatrix4()
-    info = head_camera_info(run.station.scenario)
-    intrinsics = {"fx": info.focal_x(), "fy": info.focal_y(), "cx": info.center_x(), "cy": info.center_y(),
-                  "width": info.width(), "height": info.height()}
-    d = diagnose(per_object[i], Cluster(points, points.mean(axis=0), X_WB, extents),
-                 touches_border=touches_image_border(points, X_WC, intrinsics))
+    d, _ = diagnose_perceived(per_object[i], world.objects[i].points, world.table, X_WC,
+                              intrinsics_dict(run.station.camera.camera_info))
     return None if d.kind == "confident" else d.to_dict()  # trusted grasps that failed: the reason says why
 
 
@@ -768,26 +758,15 @@ def look_again(station: Station, context: Context, p_WT, *, raise_by: float | No
     fused = fuse_clouds(first, second)
     exclude = (sorted({o.model for o in station.scenario.objects if o.model}) if station.condition == "novel"
                else ())
-    report, plan = plan_cloud(fused, planner=station.planner_name, exclude=exclude,
-                              segmenter_params=station.segmenter.params)
-    return SecondLook(X_WC, X_WC2, first, second, fused, segment_cloud(fused, station.segmenter.params), report, plan)
+    report, plan, segmentation = _plan_cloud(fused, planner=station.planner_name, exclude=exclude,
+                                             segmenter_params=station.segmenter.params)
+    return SecondLook(X_WC, X_WC2, first, second, fused, segmentation, report, plan)
 
 
-def plan_cloud(points: np.ndarray, *, planner: str = "collaborative", exclude=(), top_detections: int = 10,
+def _plan_cloud(points: np.ndarray, *, planner: str = "collaborative", exclude=(), top_detections: int = 10,
                segmenter_params: SegmenterParams = SegmenterParams(), max_grasps: int = 20,
                cluster_calibration: ScoreCalibration | None = None, recognition_database=None):
-    """Segment a user's world-frame cloud and plan with the station's planner systems (no robot, no physics).
-
-    Parameters
-    ----------
-    points : (N, 3) world frame, metres, z up (non-finite points are ignored).
-    planner : "collaborative", "naive", "cluster" or "database" (the oracle needs a known world).
-    exclude : model names left out of the recognizer's database (the novel-object condition).
-
-    Returns
-    -------
-    (PlanReport, ScenePlan)
-    """
+    """:func:`plan_cloud`, also returning the segmentation: (PlanReport, ScenePlan, SegmentationResult)."""
     from pydrake.common.value import AbstractValue
     from pydrake.perception import BaseField, Fields, PointCloud
     from pydrake.systems.primitives import ConstantValueSource
@@ -825,4 +804,25 @@ def plan_cloud(points: np.ndarray, *, planner: str = "collaborative", exclude=()
     report = PlanReport(planner, "novel" if exclude else "database", int(len(plan.grasps)), rows,
                         _object_rows(segmentation, detections, plan), plan.reason, segmentation_summary(segmentation),
                         {"segment_s": round(t1 - t0, 4), "recognize_s": round(t2 - t1, 4), "plan_s": round(t3 - t2, 4)})
+    return report, plan, segmentation
+
+
+def plan_cloud(points: np.ndarray, *, planner: str = "collaborative", exclude=(), top_detections: int = 10,
+               segmenter_params: SegmenterParams = SegmenterParams(), max_grasps: int = 20,
+               cluster_calibration: ScoreCalibration | None = None, recognition_database=None):
+    """Segment a user's world-frame cloud and plan with the station's planner systems (no robot, no physics).
+
+    Parameters
+    ----------
+    points : (N, 3) world frame, metres, z up (non-finite points are ignored).
+    planner : "collaborative", "naive", "cluster" or "database" (the oracle needs a known world).
+    exclude : model names left out of the recognizer's database (the novel-object condition).
+
+    Returns
+    -------
+    (PlanReport, ScenePlan)
+    """
+    report, plan, _ = _plan_cloud(points, planner=planner, exclude=exclude, top_detections=top_detections,
+                                  segmenter_params=segmenter_params, max_grasps=max_grasps,
+                                  cluster_calibration=cluster_calibration, recognition_database=recognition_database)
     return report, plan

@@ -355,17 +355,17 @@ class GraspExecutive(LeafSystem):
         """(target (3,), diagnosis dict) when the object of the look's best feasible grasp (or, with nothing
         feasible, the first object) needs another view: its grasp is not trusted and the diagnosis asks for a
         view, or the image border cuts it whatever its confidence; else None."""
-        from drake_grasp.perception.segmentation import Cluster, principal_box
         from drake_grasp.planning.collaborative import CollaborativePlan
-        from drake_grasp.planning.diagnosis import NEEDS_VIEW, diagnose, touches_image_border
+        from drake_grasp.planning.diagnosis import NEEDS_VIEW, diagnose_perceived
 
         world, per_object = choice.world, tuple(getattr(choice.plan, "per_object", ()) or ())
         if world is None or world.table is None or not world.objects:
             return None
-        trusted = False
+        threshold = self._trust
         if choice.result.plan is not None:
             k = choice.result.index
-            trusted = choice.grasps.confidence[k] >= self._trust
+            if choice.grasps.confidence[k] >= self._trust:
+                threshold = 0.0  # trusted: only a cut object gets a second view (distrust_cut below)
             candidates = [int(choice.grasps.object_id[k])]
         else:
             candidates = range(len(world.objects))
@@ -373,17 +373,12 @@ class GraspExecutive(LeafSystem):
         for i in candidates:
             if not (0 <= i < len(per_object)) or not isinstance(per_object[i], CollaborativePlan):
                 continue
-            points = np.asarray(world.objects[i].points, float)
-            X_WB, extents = principal_box(points, world.table.normal, world.table.offset)
-            border = touches_image_border(points, X_WC, self._intrinsics)
             # A confident plan on an object the image cuts is not trusted either: its confidences were
             # computed on the part in view (the hard set showed such grasps missing).
-            d = diagnose(per_object[i], Cluster(points, points.mean(axis=0), X_WB, extents), touches_border=border,
-                         threshold=float("inf") if (trusted and border) else self._trust)
-            if trusted and not border:
-                return None
+            d, cluster = diagnose_perceived(per_object[i], world.objects[i].points, world.table, X_WC,
+                                            self._intrinsics, threshold=threshold, distrust_cut=True)
             if d.kind == NEEDS_VIEW:
-                target = X_WB[:3, 3] + [0.0, 0.0, extents[2] / 2]
+                target = cluster.X_WB[:3, 3] + [0.0, 0.0, cluster.extents[2] / 2]
                 return tuple(float(v) for v in target), {"object": i, **d.to_dict()}
         return None
 

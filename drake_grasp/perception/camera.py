@@ -78,6 +78,12 @@ class CameraPose(LeafSystem):
         output.set_value(X_WB @ self._X_BC)
 
 
+def intrinsics_dict(info: CameraInfo) -> dict:
+    """A camera's fx, fy, cx, cy, width and height, as the user-facing intrinsics files hold them."""
+    return {"fx": info.focal_x(), "fy": info.focal_y(), "cx": info.center_x(), "cy": info.center_y(),
+            "width": info.width(), "height": info.height()}
+
+
 def head_mounting(scenario: Scenario, X_WP: RigidTransform) -> RigidTransform:
     """X_PC: the camera frame in its parent body P (at X_WP) that points the head at ``look_at``."""
     return X_WP.inverse() @ RigidTransform(camera_pose(scenario))

@@ -979,7 +979,7 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     slab_is_region = edge_window >= z_reach
 
     def collisions(ids, PT_):
-        """(palm count, finger count) of the grasps ``ids`` against the points PT_ (3, n)."""
+        """(len(ids),) whether any point of PT_ (3, n) is inside the palm or a finger of grasps ``ids``."""
         Z = axes[2][ids] @ PT_
         Z -= offsets[ids, 2][:, None]
         Y = axes[1][ids] @ PT_

@@ -118,3 +118,20 @@ def diagnose(plan, cluster, *, touches_border: bool = False, threshold: float = 
     who = "the representations agree" if len(plan.weights) > 1 else "the cluster alone"
     return Diagnosis(NO_GOOD_GRASP, (f"{who}: no grasp reaches {threshold}"
                                      + (f" (best {best:.2f})" if len(plan.grasps) else ""),), best)
+
+
+def diagnose_perceived(plan, points, table, X_WC, intrinsics: dict, *, threshold: float = TRUST_THRESHOLD,
+                       distrust_cut: bool = False):
+    """:func:`diagnose` for a perceived object given by its points (N, 3) on the table plane, seen by a camera
+    at the believed pose ``X_WC`` (4, 4) with ``intrinsics`` (fx, fy, cx, cy, width, height).
+
+    With ``distrust_cut``, an object the image border cuts is never "confident": a confidence computed on
+    its visible part alone is not trusted. Returns (Diagnosis, the object as a Cluster)."""
+    from drake_grasp.perception.segmentation import Cluster, principal_box
+
+    points = np.asarray(points, float)
+    X_WB, extents = principal_box(points, table.normal, table.offset)
+    cut = touches_image_border(points, X_WC, intrinsics)
+    cluster = Cluster(points, points.mean(axis=0), X_WB, extents)
+    return diagnose(plan, cluster, touches_border=cut,
+                    threshold=float("inf") if (cut and distrust_cut) else threshold), cluster
