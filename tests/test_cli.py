@@ -230,16 +230,19 @@ def test_calibrate_cluster_and_grasps_reach_their_runners(monkeypatch, capsys):
                                  {"parameters": {}, "n_grasps": 1, "success_rate": 1.0, "success_rate_q0": None}))
     assert main(["calibrate", "cluster", "--scenes-per-object", "1", "--executions-per-scene", "2",
                  "--workers", "2", "--seed", "5", "--analyse-only"]) == 0
-    assert seen["cluster"] == {"scenes_per_object": 1, "seed": 5, "workers": 2, "scheduler": None,
-                               "executions_per_scene": 2, "analyse_only": True}
-    assert main(["calibrate", "grasps", "--grasps", "400", "--scheduler", "tcp://h:1"]) == 0
-    assert seen["grasps"] == {"n_grasps": 400, "workers": 1, "scheduler": "tcp://h:1", "seed": 0,
-                              "executor": "floating", "errors": None}
-    assert main(["calibrate", "grasps", "--executor", "station", "--errors", "pr2"]) == 0
     from drake_grasp.errors import preset
 
-    assert seen["grasps"]["executor"] == "station" and seen["grasps"]["errors"] == preset("pr2")
-    assert main(["calibrate", "grasps", "--errors", "pr2"]) == 2  # the floating gripper has no error model
+    # The calibrations are made in the world the experiments measure in: the pr2 error model by default.
+    assert seen["cluster"] == {"scenes_per_object": 1, "seed": 5, "workers": 2, "scheduler": None,
+                               "executions_per_scene": 2, "analyse_only": True, "errors": preset("pr2")}
+    assert main(["calibrate", "cluster", "--errors", "exact"]) == 0
+    assert seen["cluster"]["errors"] == preset("exact")
+    assert main(["calibrate", "grasps", "--grasps", "400", "--scheduler", "tcp://h:1"]) == 0
+    assert seen["grasps"] == {"n_grasps": 400, "workers": 1, "scheduler": "tcp://h:1", "seed": 0,
+                              "executor": "station", "errors": preset("pr2")}
+    assert main(["calibrate", "grasps", "--executor", "floating", "--errors", "exact"]) == 0
+    assert seen["grasps"]["executor"] == "floating" and seen["grasps"]["errors"] is None
+    assert main(["calibrate", "grasps", "--executor", "floating"]) == 2  # the floating gripper has no error model
 
 
 def test_calibrate_grasps_refuses_too_few(capsys):
@@ -316,7 +319,7 @@ def test_bench_planners_reaches_its_runner(monkeypatch, capsys):
                  "--conditions", "novel", "--errors", "pr2"]) == 0
     assert seen["call"] == ((preset("pr2"),), {"names": ["can_soup"], "poses_per_object": 4, "planners": ("cluster", "naive"),
                                                 "conditions": ("novel",), "seed": 0, "workers": 2, "scheduler": None,
-                                                "hard": False})
+                                                "hard": False, "out_dir": None})
     assert json.loads(capsys.readouterr().out)["cells"]["novel/naive"]["trials"] == 1
 
 

@@ -1,6 +1,7 @@
 """Cluster-score calibration: fitting, binning, plotting, job bookkeeping; one slow physics check."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -82,6 +83,36 @@ def test_jobs_are_stable_and_the_test_set_is_refused(tmp_path):
     assert all(0.58 <= j.x <= 0.75 and abs(j.y) <= 0.15 for j in a)
     with pytest.raises(ValueError, match="test-set"):
         cc.run_cluster_calibration(names=["can_soup"], work_dir=tmp_path, out_dir=tmp_path)
+
+
+def test_the_calibration_scenes_carry_the_error_model(tmp_path, monkeypatch):
+    """With an error model every scene draws its errors (perception and execution see them) and the rows go
+    to a file of their own; the exact world keeps the plain keys and file."""
+    from drake_grasp.errors import preset
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def capture(jobs, results_path, function, **kw):
+        seen["jobs"], seen["path"] = list(jobs), Path(results_path)
+        raise Stop
+
+    monkeypatch.setattr(cc, "run_jobs", capture)
+    for errors in (None, preset("exact"), preset("pr2")):
+        with pytest.raises(Stop):
+            cc.run_cluster_calibration(names=["can_soda"], scenes_per_object=2, errors=errors, work_dir=tmp_path,
+                                       out_dir=tmp_path)
+        scenarios = [job.scenario() for job in seen["jobs"]]
+        if errors is None or errors == preset("exact"):
+            assert all(s.errors == preset("exact") for s in scenarios)
+            assert all(job.key.count("/") == 2 for job in seen["jobs"]) and seen["path"].name.endswith("-e3.jsonl")
+            plain = seen["path"]
+        else:
+            assert all(s.errors == errors for s in scenarios)
+            assert all(job.key.endswith(cc._errors_tag(errors)) for job in seen["jobs"])
+            assert seen["path"] != plain and cc._errors_tag(errors) in seen["path"].name
 
 
 def _fake_job(job, scale=1.0):

@@ -102,6 +102,22 @@ def test_naive_planner_trusts_the_top_detection(mug):
     assert len(_naive_plan([]).grasps) == 0
 
 
+def test_naive_grasp_counts_are_what_the_naive_planner_returns(mug):
+    """Table I's per-model report counts exactly the grasps the naive planner returns for that top detection."""
+    from drake_grasp.curves import GraspCalibration
+    from drake_grasp.experiments.reality import naive_grasp_counts
+
+    _, _, X_WO, _ = mug
+    graded = GraspCalibration(0.97, 0.01, 0.005, "graded, for the test")
+    counts = naive_grasp_counts(["bottle_wine", "mug_tall"], calibration=graded)
+    for name, count in counts.items():
+        plan = _naive_plan([oracle_detection(name, X_WO)], calibration=graded)
+        assert count["naive"] == len(plan.grasps) > 0
+        assert count["max_probability"] == pytest.approx(float(plan.grasps.confidence[0]), abs=1e-4)
+    low = naive_grasp_counts(["bottle_wine"], calibration=GraspCalibration(0.85, 0.01, 0.005, "ceiling below 0.9"))
+    assert low["bottle_wine"]["naive"] == 0 and low["bottle_wine"]["grasps"] == counts["bottle_wine"]["grasps"]
+
+
 def test_planner_systems_read_each_others_ports(mug):
     """Segmenter -> ClusterGraspPlanner + DatabaseGraspPlanner -> CollaborativeGraspPlanner: the combiner uses
     the cluster planner's plan and the detections' representations from their ports (the same objects, not

@@ -361,7 +361,6 @@ def test_the_same_seed_gives_the_same_outcome(exact_run):
 
 def test_reality_statistics_and_jobs():
     from drake_grasp.experiments import reality
-    from drake_grasp.experiments.trials import make_jobs
 
     low, high = reality.wilson_interval(21, 25)
     assert (low, high) == (pytest.approx(0.6535, abs=1e-4), pytest.approx(0.9360, abs=1e-4))
@@ -371,13 +370,15 @@ def test_reality_statistics_and_jobs():
     assert reality.mcnemar_exact([True, False], [True, False])["p_value"] == 1.0
     with pytest.raises(ValueError):
         reality.mcnemar_exact([True], [])
-    # Jobs: the trials' scenes (same poses and seeds as make_jobs), each with the error model.
-    jobs = reality.make_reality_jobs(["can_soup", "mug_tall"], 2, PR2, seed=3, salt="x", tag="pr2")
-    plain = make_jobs(["can_soup", "mug_tall"], 2, 3, salt="x")
-    assert [(j.name, j.x, j.y, j.yaw, j.seed) for j in jobs] == [(j.name, j.x, j.y, j.yaw, j.seed) for j in plain]
-    assert len({j.key for j in jobs}) == 4 and jobs[0].key.endswith("/pr2")
+    # Jobs: random scenes, each with the error model; more poses per object extend fewer (cells reused).
+    jobs = reality.make_reality_jobs(["can_soup", "mug_tall"], 4, PR2, seed=3, salt="x", tag="pr2")
+    fewer = reality.make_reality_jobs(["can_soup", "mug_tall"], 2, PR2, seed=3, salt="x", tag="pr2")
+    assert fewer == jobs[:2] + jobs[4:6] and len({j.key for j in jobs}) == 8 and jobs[0].key.endswith("/pr2")
+    assert len({(j.x, j.y, j.yaw, j.seed) for j in jobs}) == 8
+    assert all(0.58 <= j.x <= 0.75 and abs(j.y) <= 0.15 for j in jobs)
+    assert reality.make_reality_jobs(["can_soup"], 1, PR2, seed=3, salt="y")[0].seed != jobs[0].seed  # salted
     scenario = jobs[1].scenario()
-    assert scenario.errors == PR2 and scenario.seed == plain[1].seed and scenario.objects[0].model == "can_soup"
+    assert scenario.errors == PR2 and scenario.seed == jobs[1].seed and scenario.objects[0].model == "can_soup"
     assert reality.reality_key(PR2) != reality.reality_key(E.scaled(PR2, 2.0))
     # Summaries and Table I's Markdown from rows.
     rows = [{"key": f"k{i}", "object": "o", "results": {
@@ -414,6 +415,36 @@ def test_a_robustness_sweep_runs_and_resumes(tmp_path, monkeypatch):
     def must_not_run(*args, **kwargs):
         raise AssertionError("the resumed sweep ran a trial again")
 
-    monkeypatch.setattr(reality, "run_reality_trial", must_not_run)
+    monkeypatch.setattr(reality, "run_reality_cell", must_not_run)
     again = reality.robustness_sweep((5.0,), **options)
     assert again["levels"] == first["levels"]
+
+
+def test_table_one_runs_cell_by_cell_and_an_extended_table_reuses_the_cells(tmp_path, monkeypatch):
+    """Each (scene, planner) cell is its own job: adding a planner runs only the new cells, and the paired
+    rows keep every cell of a scene together (the McNemar pairing)."""
+    from drake_grasp.experiments import reality
+
+    calls = []
+
+    def fake_cell(job):
+        calls.append(job.key)
+        success = (job.planner == "collaborative") or (job.scene.seed % 3 == 0)
+        return {"key": job.key, "scene": job.scene.key, "cell": job.cell, "errors": {"seed": job.scene.seed},
+                "result": {"success": success, "reason": "" if success else "missed"}}
+
+    monkeypatch.setattr(reality, "run_reality_cell", fake_cell)
+    options = dict(names=["can_soup", "mug_tall"], poses_per_object=2, conditions=("database",),
+                   work_dir=tmp_path, out_dir=tmp_path, progress=False)
+    first = reality.table_one(PR2, planners=("naive",), **options)
+    assert len(calls) == 4 and first["cells"]["database/naive"]["trials"] == 4
+    calls.clear()
+    both = reality.table_one(PR2, planners=("collaborative", "naive"), **options)
+    assert len(calls) == 4 and all(k.endswith("|database/collaborative") for k in calls)  # the new cells only
+    assert both["cells"]["database/naive"] == first["cells"]["database/naive"]
+    for row in both["rows"]:
+        assert set(row["results"]) == {"database/collaborative", "database/naive"}
+        assert row["errors"] == {"seed": row["seed"]}  # each scene's cells are its own
+    test = both["mcnemar"]["database"]
+    assert test["only_b"] == 0 and test["only_a"] == 4 - both["cells"]["database/naive"]["successes"]
+    assert "| naive | " in (tmp_path / "table_one.md").read_text()

@@ -114,3 +114,25 @@ def test_station_executor_runs_grasps_with_the_arm(tmp_path):
         assert set(r) >= {"feasible", "success", "reason", "lift_height", "quality"}
         assert r["errors"]["camera_offset_mm"] == 0.0 and not r["errors"]["friction"]  # the exact world
     assert any(r["feasible"] for r in rows)
+
+
+def test_the_station_object_faces_its_grasp_to_the_arm():
+    """The station calibration turns each object so the grasp's approach points away from the right
+    shoulder (within the jitter); a top grasp gets any yaw; the same grasp id always gets the same yaw."""
+    away = np.arctan2(gc.STATION_POSE[1] - gc.SHOULDER_XY[1], gc.STATION_POSE[0] - gc.SHOULDER_XY[0])
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        heading = rng.uniform(-np.pi, np.pi)
+        tilt = rng.uniform(0.0, np.radians(60.0))  # approach below horizontal, as side grasps are
+        X = np.eye(4)
+        X[:3, 0] = [np.cos(heading) * np.cos(tilt), np.sin(heading) * np.cos(tilt), -np.sin(tilt)]
+        seed = int(rng.integers(1 << 31))
+        yaw = gc.station_yaw(X, seed)
+        assert yaw == gc.station_yaw(X, seed)
+        world_heading = heading + yaw
+        off = np.arctan2(np.sin(world_heading - away), np.cos(world_heading - away))
+        assert abs(off) <= gc.YAW_JITTER + 1e-9
+    top = np.eye(4)
+    top[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # approach straight down
+    yaws = {round(gc.station_yaw(top, s), 6) for s in range(20)}
+    assert len(yaws) == 20 and max(abs(y) for y in yaws) > gc.YAW_JITTER  # not tied to the arm

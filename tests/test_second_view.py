@@ -83,8 +83,8 @@ def test_the_hard_set_puts_each_object_across_the_image_border():
 
     scenario = load_scenario()
     names = sorted(test_set())
-    jobs = make_hard_jobs(names, seed=0)
-    assert [j.name for j in jobs] == names and make_hard_jobs(names, seed=0) == jobs  # deterministic
+    jobs = make_hard_jobs(names, seed=0, kinds=("border",))
+    assert [j.name for j in jobs] == names and make_hard_jobs(names, seed=0, kinds=("border",)) == jobs
     X_WC, info = camera_pose(scenario), head_camera_info(scenario)
     for job in jobs:
         d = get_model(job.name).dimensions
@@ -95,3 +95,33 @@ def test_the_hard_set_puts_each_object_across_the_image_border():
         assert info.focal_x() * p_C[0] / p_C[2] + info.center_x() == pytest.approx(info.width() - 1, abs=1e-6)
         # ... and the object's centre lies beyond it by the stated share of its half-width.
         assert job.x == HARD_X and job.y == pytest.approx(-(edge + OUTSIDE_FRACTION * max(d[:2]) / 2))
+
+
+def test_the_hard_set_hides_handles_and_shows_objects_edge_on():
+    """Handled models get a scene with the handle pointing away from the camera and one with it pointing at
+    the camera; boxes get one with the long side along the line of sight; round models only the border."""
+    from drake_grasp.experiments.hard_set import YAW_JITTER, make_hard_jobs
+    from drake_grasp.scenario import camera_pose, load_scenario
+
+    p_WC = camera_pose(load_scenario())[:3, 3]
+    names = ["mug_tall", "box_cracker", "can_soup"]
+    jobs = make_hard_jobs(names, seed=0)
+    kinds = [(j.name, j.tag.rstrip("0123456789.+-")) for j in jobs]
+    assert kinds == [("mug_tall", "hard"), ("mug_tall", "hidden_handle"), ("mug_tall", "edge_on"),
+                     ("box_cracker", "hard"), ("box_cracker", "edge_on"), ("can_soup", "hard")]
+    assert len({j.key for j in jobs}) == len(jobs) and make_hard_jobs(names, seed=0) == jobs
+
+    def off_view(job, flip=False):  # angle between the object's +x and the camera's line of sight (rad)
+        view = np.arctan2(job.y - p_WC[1], job.x - p_WC[0])
+        d = job.yaw + (np.pi if flip else 0.0) - view
+        return abs(np.arctan2(np.sin(d), np.cos(d)))
+
+    by_kind = {(j.name, k): j for j, (_, k) in zip(jobs, kinds)}
+    assert off_view(by_kind["mug_tall", "hidden_handle"]) <= YAW_JITTER + 1e-9  # handle behind the body
+    assert off_view(by_kind["mug_tall", "edge_on"], flip=True) <= YAW_JITTER + 1e-9  # handle at the camera
+    box = by_kind["box_cracker", "edge_on"]
+    assert min(off_view(box), off_view(box, flip=True)) <= YAW_JITTER + 1e-9  # long side along the view
+    assert all(0.5 < j.x < 0.8 and abs(j.y) < 0.2 for j in jobs if not j.tag.startswith("hard"))
+    with pytest.raises(ValueError, match="unknown hard-set kinds"):
+        make_hard_jobs(names, kinds=("upside_down",))
+    assert [j.tag[:4] for j in make_hard_jobs(names, kinds=("border",))] == ["hard"] * 3

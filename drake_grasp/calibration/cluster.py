@@ -378,6 +378,17 @@ def plot_calibration(result: dict, path) -> None:
 # The calibration run
 
 
+def _errors_tag(errors) -> str:
+    """A short name of a non-exact error model for file names and job keys ("" for exact or None)."""
+    from drake_grasp.experiments.reality import reality_key
+    from drake_grasp.scenario import ErrorModel
+
+    if errors is None or dc.replace(errors, seed=0) == ErrorModel():
+        return ""
+
+    return reality_key(errors)
+
+
 def default_work_dir() -> Path:
     return paths.cache_dir() / "cluster_calibration"
 
@@ -386,7 +397,7 @@ def run_cluster_calibration(
     *, scenes_per_object: int = 2, names: Sequence[str] | None = None, seed: int = 0, workers: int = 1,
     scheduler: str | None = None, out_dir: Path | None = None, work_dir: Path | None = None,
     executions_per_scene: int = 3, max_tries_per_scene: int = 8, min_executions: int = 300,
-    n_bins: int = N_BINS, progress: bool = True, analyse_only: bool = False,
+    n_bins: int = N_BINS, progress: bool = True, analyse_only: bool = False, errors=None,
 ) -> dict:
     """Execute cluster grasps on the training models in physics and fit score -> P(success).
 
@@ -406,6 +417,8 @@ def run_cluster_calibration(
     n_bins : score intervals in the plot.
     analyse_only : fit and write from the scenes already in ``work_dir`` without running more (e.g. to
         write a curve from a run that was stopped).
+    errors : the world's :class:`~drake_grasp.scenario.ErrorModel` (default: exact). Each scene draws its
+        own errors from its seed; perception and execution both see them, the planner is never told.
 
     Scenes run in a seeded random order, so a partial run is a representative sample.
 
@@ -425,8 +438,12 @@ def run_cluster_calibration(
         raise ValueError("scenes_per_object and executions_per_scene must be at least 1")
     work = Path(work_dir) if work_dir is not None else default_work_dir()
     key = planner_key()
-    results_path = work / f"rows-seed{seed}-{key}-x{execution_key()}-e{executions_per_scene}.jsonl"
+    errors_tag = _errors_tag(errors)
+    results_path = work / (f"rows-seed{seed}-{key}-x{execution_key()}-e{executions_per_scene}"
+                           + (f"-{errors_tag}" if errors_tag else "") + ".jsonl")
     jobs = make_jobs(names, scenes_per_object, seed)
+    if errors_tag:
+        jobs = [dc.replace(job, errors=errors, tag=errors_tag) for job in jobs]
     jobs = [jobs[i] for i in np.random.default_rng(seed).permutation(len(jobs))]
     start = time.perf_counter()
     if analyse_only:
@@ -447,7 +464,7 @@ def run_cluster_calibration(
         "command": "drake-grasp calibrate cluster",
         "arguments": {"scenes_per_object": scenes_per_object, "seed": seed, "executions_per_scene":
                       executions_per_scene, "max_tries_per_scene": max_tries_per_scene, "n_bins": n_bins,
-                      "objects": names},
+                      "objects": names, "errors": dc.asdict(errors) if errors is not None else None},
         "procedure": (
             "each scene: default scenario with one training model at a random pose (bench_scene.random_poses), "
             "settled, rendered by the head camera with stereo noise, segmented; cluster grasps planned on the "

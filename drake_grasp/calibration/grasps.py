@@ -43,7 +43,7 @@ from drake_grasp import paths
 from drake_grasp.curves import GraspCalibration, grasp_calibration_path as calibration_path
 from drake_grasp.execution import robot as pr2_model
 
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2  # 2: the station's object faces its grasp to the arm (station_yaw)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -390,11 +390,35 @@ def _execute(item: dict, params: FloatingGripperParams) -> dict:
 
 #: Where the station places a calibration object (in front of the right arm, as the floating gripper does).
 STATION_POSE = (0.65, -0.05)
+#: The right shoulder's pan axis on the table plane (robot base = world; ``robot`` module's PR2 geometry).
+SHOULDER_XY = (-0.05, -0.188)
+#: Random turn of the object about the yaw that faces its grasp to the arm (rad): the approaches vary
+#: over the arm's comfortable range instead of all coming straight from the shoulder.
+YAW_JITTER = np.radians(35.0)
+
+
+def station_yaw(X_OG, seed: int) -> float:
+    """The object's yaw at :data:`STATION_POSE` for one calibration grasp: turned so that the grasp's
+    approach (``+x_G``), seen from above, points away from the right shoulder -- as an experimenter places
+    an object so that the grasp under test is one the arm can make -- plus a jitter drawn from ``seed``
+    within +-:data:`YAW_JITTER`. A top grasp (approach within 15 degrees of vertical) gets a uniform yaw.
+
+    A uniform yaw leaves over half the grasps unreachable (approached from behind the object), so the
+    executions would be the reachable half only, biased towards easy side grasps.
+    """
+    rng = np.random.default_rng(seed)
+    approach = np.asarray(X_OG, float).reshape(4, 4)[:3, 0]
+    horizontal = float(np.hypot(approach[0], approach[1]))
+    if horizontal < np.sin(np.radians(15.0)):
+        return float(rng.uniform(-np.pi, np.pi))
+    away = np.arctan2(STATION_POSE[1] - SHOULDER_XY[1], STATION_POSE[0] - SHOULDER_XY[0])
+    yaw = away - np.arctan2(approach[1], approach[0]) + rng.uniform(-YAW_JITTER, YAW_JITTER)
+    return float(np.arctan2(np.sin(yaw), np.cos(yaw)))
 
 
 def _execute_in_station(item: dict, errors: dict | None = None) -> dict:
-    """Run one calibration grasp with the PR2 arm through the station: the model at :data:`STATION_POSE` with
-    a yaw drawn from the grasp's id, the grasp given in the world, under the error model ``errors`` (a
+    """Run one calibration grasp with the PR2 arm through the station: the model at :data:`STATION_POSE`
+    turned by :func:`station_yaw`, the grasp given in the world, under the error model ``errors`` (a
     :class:`~drake_grasp.scenario.ErrorModel` as a dict; exact when None). A grasp the arm cannot reach is
     recorded as ``feasible: False`` and left out of the fit."""
     import zlib
@@ -404,7 +428,7 @@ def _execute_in_station(item: dict, errors: dict | None = None) -> dict:
     from drake_grasp.station import execute_grasps
 
     seed = zlib.crc32(item["id"].encode())
-    yaw = float(np.random.default_rng(seed).uniform(-np.pi, np.pi))
+    yaw = station_yaw(item["X_OG"], seed)
     scenario = load_scenario()
     scenario.objects = [ObjectPlacement(model=item["model"], x=STATION_POSE[0], y=STATION_POSE[1], yaw=yaw)]
     scenario.seed = int(seed % (2**31 - 1))

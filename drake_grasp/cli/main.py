@@ -155,12 +155,14 @@ def _add_meshcat(p, what: str) -> None:
     p.add_argument("--html", metavar="FILE.html", help="with --meshcat: save a self-contained page")
 
 
-def _add_errors(p) -> None:
+def _add_errors(p, default: str | None = None) -> None:
     from drake_grasp.errors import PRESETS
 
-    p.add_argument("--errors", choices=sorted(PRESETS),
+    where = (f"default {default}, the world the experiments are measured in" if default
+             else "default: the scenario's, else exact")
+    p.add_argument("--errors", choices=sorted(PRESETS), default=default,
                    help="the world's error model: exact (none) or pr2 (camera calibration, encoder offsets, object "
-                        "friction and mass; see drake_grasp.errors); default: the scenario's, else exact")
+                        f"friction and mass; see drake_grasp.errors); {where}")
 
 
 def _add_planner(p) -> None:
@@ -493,7 +495,7 @@ def cmd_calibrate_cluster(args) -> int:
 
     out = run_cluster_calibration(scenes_per_object=args.scenes_per_object, seed=args.seed, workers=args.workers,
                                   scheduler=args.scheduler, executions_per_scene=args.executions_per_scene,
-                                  analyse_only=args.analyse_only)
+                                  analyse_only=args.analyse_only, errors=_error_model(args))
     _emit(_jsonable(out), args.json or "-")
     return 0
 
@@ -513,9 +515,9 @@ def cmd_calibrate_grasps(args) -> int:
 
     if args.grasps < 20:
         raise CliError("--grasps must be at least 20 (ten quality bins need a few grasps each)")
-    if args.executor == "floating" and args.errors:
+    if args.executor == "floating" and args.errors != "exact":
         raise CliError("--errors applies to the station's executions: give --executor station")
-    errors = _error_model(args) if args.errors else None
+    errors = _error_model(args) if args.executor == "station" else None
     out = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler, seed=args.seed,
                                 executor=args.executor, errors=errors)
     _emit({k: out[k] for k in ("parameters", "n_grasps", "success_rate", "success_rate_q0")}, args.json or "-")
@@ -618,7 +620,7 @@ def bench_planners(args) -> int:
 
     result = reality.table_one(_error_model(args), names=args.objects, poses_per_object=args.poses,
                                planners=tuple(args.planners), conditions=tuple(args.conditions), seed=args.seed,
-                               workers=args.workers, scheduler=args.scheduler, hard=args.hard)
+                               workers=args.workers, scheduler=args.scheduler, hard=args.hard, out_dir=args.out)
     result["summary"] = _table_summary(result)
     print(reality.table_markdown(result, args.planners, args.conditions), file=sys.stderr)
     return _bench_done(result, args)
@@ -627,7 +629,7 @@ def bench_planners(args) -> int:
 def bench_world(args) -> int:
     from drake_grasp.experiments import reality
 
-    result = reality.calibrate_world(base=_error_model(args) if args.errors else None, poses_per_object=args.poses,
+    result = reality.calibrate_world(base=_error_model(args), poses_per_object=args.poses,
                                      seed=args.seed, workers=args.workers, scheduler=args.scheduler)
     return _bench_done(result, args)
 
@@ -635,9 +637,9 @@ def bench_world(args) -> int:
 def bench_robustness(args) -> int:
     from drake_grasp.experiments import reality
 
-    result = reality.robustness_sweep(base=_error_model(args) if args.errors else None, names=args.objects,
+    result = reality.robustness_sweep(base=_error_model(args), names=args.objects,
                                       poses_per_object=args.poses, seed=args.seed, workers=args.workers,
-                                      scheduler=args.scheduler)
+                                      scheduler=args.scheduler, out_dir=args.out)
     return _bench_done(result, args)
 
 
@@ -873,13 +875,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes-per-object", type=int, default=2, help="random poses per training model (default 2)")
     p.add_argument("--executions-per-scene", type=int, default=3, help="grasps executed per scene (default 3)")
     p.add_argument("--analyse-only", action="store_true", help="refit from the executions already made")
+    _add_errors(p, default="pr2")
     p.set_defaults(func=cmd_calibrate_cluster)
-    p = cal.add_parser("grasps", help="database grasp quality -> P(success) (Fig. 5), floating-gripper executions")
-    p.add_argument("--grasps", type=int, default=440, help="executions (default 440; the paper: 490)")
-    p.add_argument("--executor", choices=("floating", "station"), default="floating",
-                   help="floating (default): a free-floating PR2 gripper, exact; station: the PR2 arm through the "
-                        "station, as on the real robot (unreachable grasps recorded apart)")
-    _add_errors(p)
+    p = cal.add_parser("grasps", help="database grasp quality -> P(success) (Fig. 5), PR2 executions in the error "
+                       "model's world")
+    p.add_argument("--grasps", type=int, default=700,
+                   help="grasps sampled (default 700: about 70 %% are reachable by the arm, so the executions reach "
+                        "the paper's 490)")
+    p.add_argument("--executor", choices=("floating", "station"), default="station",
+                   help="station (default): the PR2 arm through the station, as on the real robot (unreachable "
+                        "grasps recorded apart); floating: a free-floating PR2 gripper, exact")
+    _add_errors(p, default="pr2")
     p.set_defaults(func=cmd_calibrate_grasps)
     p = cal.add_parser("primitives", help="primitive fit residual -> P(adequate) (beyond the paper; renders "
                        "the training models)")
@@ -925,7 +931,10 @@ def build_parser() -> argparse.ArgumentParser:
         if "workers" in options:
             _add_workers(p)
         if "errors" in options:
-            _add_errors(p)
+            _add_errors(p, default="pr2")
+        if name in ("planners", "robustness"):
+            p.add_argument("--out", metavar="DIR", help="where the Markdown, JSON and plot go (default: the resumable "
+                           "work folder under the cache)")
         if "planners" in options:
             p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PAPER_PLANNERS))
             p.add_argument("--conditions", nargs="+", choices=("database", "novel", "oracle"),

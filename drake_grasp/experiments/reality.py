@@ -29,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 from drake_grasp.scenario import ErrorModel
 
 #: Table I's cells.
@@ -77,33 +79,70 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict:
 
 def make_reality_jobs(names: Sequence[str], poses_per_object: int, errors: ErrorModel, *, seed: int = 0,
                       salt: str = "reality", tag: str = "") -> list:
-    """The scenes of :func:`drake_grasp.experiments.trials.make_jobs` (same poses and seeds for the same
-    names, seed and salt) with an error model: different error models reuse the same scenes."""
-    from drake_grasp.experiments.trials import make_jobs
+    """Random scenes (:func:`drake_grasp.experiments.trials.random_poses`, each with its own noise and error
+    seed) with an error model; different error models reuse the same scenes.
 
-    return [dc.replace(j, errors=errors, tag=tag) for j in make_jobs(names, poses_per_object, seed, salt=salt)]
+    Pose ``i`` of a model depends only on (the model, ``seed``, ``salt``, ``i``), so a run with more poses
+    per object extends a smaller one: Table I at 1 pose is the first quarter of Table I at 4 poses, and
+    its cells are reused.
+    """
+    from drake_grasp.experiments.trials import SceneJob, random_poses
+
+    jobs = []
+    for name in names:
+        for i in range(poses_per_object):
+            digest = int.from_bytes(hashlib.sha256(f"{salt}:{name}:{seed}:{i}".encode()).digest()[:8], "little")
+            rng = np.random.default_rng([seed, digest])
+            ((x, y, yaw),) = random_poses(1, rng)
+            jobs.append(SceneJob(name, i, float(x), float(y), float(yaw), int(rng.integers(0, 2**31 - 1)),
+                                 errors=errors, tag=tag))
+    return jobs
 
 
-def run_reality_trial(job, *, cells: Sequence[tuple[str, str]]) -> dict:
-    """Every (condition, planner) cell of one scene with its drawn errors, each a full station run."""
+@dc.dataclass(frozen=True)
+class CellJob:
+    """One (condition, planner) cell of one scene: the unit of work, so a run resumes cell by cell and a
+    table extended by planners reuses every cell already run."""
+
+    scene: object  # a drake_grasp.experiments.trials.SceneJob with its error model
+    condition: str
+    planner: str
+
+    @property
+    def cell(self) -> str:
+        return f"{self.condition}/{self.planner}"
+
+    @property
+    def key(self) -> str:
+        return f"{self.scene.key}|{self.cell}"
+
+
+def run_reality_cell(job: CellJob) -> dict:
+    """One full station run of a scene with its drawn errors, by one planner in one condition."""
     from drake_grasp.station import run_scenario
 
-    results = {}
-    drawn = None
-    for condition, planner in cells:
-        t0 = time.perf_counter()
-        report = run_scenario(job.scenario(), planner=planner, condition=condition)
-        drawn = report.errors
-        attempt = report.attempts[0] if report.attempts else None
-        top = (attempt.detections[:1] if attempt else []) or [{}]
-        results[f"{condition}/{planner}"] = {
-            "success": bool(report.success), "reason": report.reason, "n_grasps": report.plan.get("n_grasps", 0),
-            "tried": attempt.tried if attempt else 0, "top_detection": top[0].get("model"),
-            "executed_confidence": attempt.grasp["confidence"] if attempt else None,
-            "second_views": report.second_views,  # collaborative+view: why a second view, and what it found
-            "wall_s": round(time.perf_counter() - t0, 2)}
-    return {"key": job.key, "object": job.name, "pose": [job.x, job.y, job.yaw], "seed": job.seed,
-            "errors": drawn, "results": results}
+    t0 = time.perf_counter()
+    report = run_scenario(job.scene.scenario(), planner=job.planner, condition=job.condition)
+    attempt = report.attempts[0] if report.attempts else None
+    top = (attempt.detections[:1] if attempt else []) or [{}]
+    return {"key": job.key, "scene": job.scene.key, "cell": job.cell, "errors": report.errors, "result": {
+        "success": bool(report.success), "reason": report.reason, "n_grasps": report.plan.get("n_grasps", 0),
+        "tried": attempt.tried if attempt else 0, "top_detection": top[0].get("model"),
+        "executed_confidence": attempt.grasp["confidence"] if attempt else None,
+        "second_views": report.second_views,  # collaborative+view: why a second view, and what it found
+        "wall_s": round(time.perf_counter() - t0, 2)}}
+
+
+def scene_rows(scenes: Sequence, cells: Sequence[tuple[str, str]], done: Sequence[dict]) -> list[dict]:
+    """The cell results of :func:`run_reality_cell` (scene-major, in ``cells`` order) gathered per scene:
+    ``key``, ``object``, ``pose``, ``seed``, the drawn ``errors`` and ``results`` by cell."""
+    rows = []
+    for i, scene in enumerate(scenes):
+        part = done[i * len(cells):(i + 1) * len(cells)]
+        rows.append({"key": scene.key, "object": scene.name, "pose": [scene.x, scene.y, scene.yaw],
+                     "seed": scene.seed, "errors": part[0]["errors"] if part else None,
+                     "results": {r["cell"]: r["result"] for r in part}})
+    return rows
 
 
 def reality_key(errors: ErrorModel) -> str:
@@ -126,11 +165,13 @@ def _work_dir(work_dir, name: str) -> Path:
     return path
 
 
-def _run(jobs, cells, results_path, workers, scheduler, progress, desc):
+def _run(scenes, cells, results_path, workers, scheduler, progress, desc):
     from drake_grasp.jobs import run_jobs
 
-    return run_jobs(run_reality_trial, jobs, results_path, kwargs={"cells": list(cells)}, workers=workers,
-                    scheduler=scheduler, progress=progress, desc=desc)
+    jobs = [CellJob(scene, condition, planner) for scene in scenes for condition, planner in cells]
+    done = run_jobs(run_reality_cell, jobs, results_path, workers=workers, scheduler=scheduler,
+                    progress=progress, desc=desc)
+    return scene_rows(scenes, cells, done)
 
 
 def summarize(rows: Sequence[dict], cells: Sequence[str]) -> dict:
@@ -144,6 +185,29 @@ def summarize(rows: Sequence[dict], cells: Sequence[str]) -> dict:
                      "failures": [{"object": r["object"], "key": r["key"], "reason": r["results"][cell]["reason"]}
                                   for r in rows if not r["results"][cell]["success"]]}
     return out
+
+
+def naive_grasp_counts(names: Sequence[str], threshold: float | None = None, calibration=None) -> dict:
+    """How many precomputed grasps the naive planner returns for each model when it is the top detection:
+    the database grasps whose success probability from their own quality (the Fig. 5 curve, no
+    perturbations) exceeds ``threshold`` (default the planner's 0.9), out of all the model's grasps.
+
+    Returns
+    -------
+    dict: model -> {``naive``, ``grasps``, ``max_probability``}.
+    """
+    from drake_grasp.curves import load_grasp_calibration
+    from drake_grasp.planning.collaborative import NAIVE_THRESHOLD
+    from drake_grasp.planning.grasp_database import load_model_grasps
+
+    calibration = calibration or load_grasp_calibration()
+    threshold = NAIVE_THRESHOLD if threshold is None else float(threshold)
+    counts = {}
+    for name in names:
+        p = calibration.probability(load_model_grasps(name).quality)
+        counts[name] = {"naive": int((p > threshold).sum()), "grasps": int(len(p)),
+                        "max_probability": round(float(p.max()), 4) if len(p) else 0.0}
+    return counts
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -206,19 +270,21 @@ def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None =
     names = list(names) if names is not None else test_set()
     cells = [(c, p) for c in conditions for p in planners]
     work = _work_dir(work_dir, "reality_table")
-    tag = "-".join(f"{c}.{p}" for c, p in cells)
     if hard:
         from drake_grasp.experiments.hard_set import make_hard_jobs
 
         jobs = [dc.replace(j, errors=errors) for j in make_hard_jobs(names, seed)]
     else:
         jobs = make_reality_jobs(names, poses_per_object, errors, seed=seed, salt="table1", tag="table1")
-    rows = _run(jobs, cells, work / f"table1{'-hard' if hard else ''}-seed{seed}-{tag}-x{reality_key(errors)}.jsonl",
+    # One file per world and scene set, whatever the planners: a table extended later reuses every cell.
+    rows = _run(jobs, cells, work / f"table1{'-hard' if hard else ''}-seed{seed}-x{reality_key(errors)}.jsonl",
                 workers, scheduler, progress, "Table I")
     cell_names = [f"{c}/{p}" for c, p in cells]
     result = {"errors": dc.asdict(errors), "models": names, "poses_per_object": 1 if hard else poses_per_object,
               "hard": bool(hard),
               "cells": summarize(rows, cell_names), "mcnemar": {}, "rows": rows}
+    if "naive" in planners:
+        result["naive_grasps"] = naive_grasp_counts(names)
     if "collaborative" in planners and "naive" in planners:
         for c in conditions:
             a = [bool(r["results"][f"{c}/collaborative"]["success"]) for r in rows]
@@ -259,6 +325,14 @@ def table_markdown(result: dict, planners: Sequence[str], conditions: Sequence[s
             lines.append("")
             lines.append(f"{c}: exact McNemar, {v} vs collaborative: {test['only_a']} trials only {v}, "
                          f"{test['only_b']} only collaborative, p = {test['p_value']:.3g}")
+    counts = result.get("naive_grasps")
+    if counts:
+        empty = sorted(m for m, c in counts.items() if c["naive"] == 0)
+        lines += ["", "Grasps the naive planner returns when a model is the top detection (success probability of "
+                  "the grasp's own quality above 0.9, of the model's database grasps):", "",
+                  "| model | naive | of | best P |", "|---|---|---|---|"]
+        lines += [f"| {m} | {c['naive']} | {c['grasps']} | {c['max_probability']:.3f} |" for m, c in counts.items()]
+        lines += ["", f"{len(empty)} of {len(counts)} models have none" + (f": {', '.join(empty)}" if empty else "")]
     return "\n".join(lines) + "\n"
 
 
