@@ -152,7 +152,7 @@ class Scenario:
     camera: CameraConfig = dc.field(default_factory=CameraConfig)
     torso_height: float = 0.25  # PR2 torso lift, within [0, 0.33]
     # 2 ms: the floating-gripper calibration's step; on the same grasps the PR2's outcomes and lift heights
-    # match those at 1 ms (README, "Physics step") and the simulation runs about 1.6x faster.
+    # match those at 1 ms (docs/reality.md, "The physics step") and the simulation runs about 1.6x faster.
     time_step: float = 0.002
     settle_time: float = 0.3  # simulated before the camera looks, so objects rest on the table
     seed: int = 0  # seeds the stereo noise and the error draws; the same seed gives the same cloud

@@ -240,9 +240,11 @@ def test_calibrate_cluster_and_grasps_reach_their_runners(monkeypatch, capsys):
     assert main(["calibrate", "grasps", "--grasps", "400", "--scheduler", "tcp://h:1"]) == 0
     assert seen["grasps"] == {"n_grasps": 400, "workers": 1, "scheduler": "tcp://h:1", "seed": 0,
                               "executor": "station", "errors": preset("pr2")}
-    assert main(["calibrate", "grasps", "--executor", "floating", "--errors", "exact"]) == 0
+    assert main(["calibrate", "grasps", "--executor", "station", "--errors", "exact"]) == 0
+    assert seen["grasps"]["errors"] == preset("exact")
+    assert main(["calibrate", "grasps", "--executor", "floating"]) == 0
     assert seen["grasps"]["executor"] == "floating" and seen["grasps"]["errors"] is None
-    assert main(["calibrate", "grasps", "--executor", "floating"]) == 2  # the floating gripper has no error model
+    assert main(["calibrate", "grasps", "--executor", "floating", "--errors", "pr2"]) == 2  # it executes exactly
 
 
 def test_calibrate_grasps_refuses_too_few(capsys):

@@ -390,7 +390,8 @@ def _execute(item: dict, params: FloatingGripperParams) -> dict:
 
 #: Where the station places a calibration object (in front of the right arm, as the floating gripper does).
 STATION_POSE = (0.65, -0.05)
-#: The right shoulder's pan axis on the table plane (robot base = world; ``robot`` module's PR2 geometry).
+#: The right shoulder's pan axis on the table plane (robot base = world): the PR2's shoulder pan joint at
+#: (-0.05, -0.188) in the base footprint (``robot.p_BT_TORSO_DOWN`` and its note).
 SHOULDER_XY = (-0.05, -0.188)
 #: Random turn of the object about the yaw that faces its grasp to the arm (rad): the approaches vary
 #: over the arm's comfortable range instead of all coming straight from the shoulder.
@@ -405,6 +406,15 @@ def station_yaw(X_OG, seed: int) -> float:
 
     A uniform yaw leaves over half the grasps unreachable (approached from behind the object), so the
     executions would be the reachable half only, biased towards easy side grasps.
+
+    Parameters
+    ----------
+    X_OG : (4, 4) or (16,) array, the grasp in the object frame.
+    seed : the jitter's seed (the calibration uses a hash of the grasp's id).
+
+    Returns
+    -------
+    float: the yaw (rad) in (-pi, pi].
     """
     rng = np.random.default_rng(seed)
     approach = np.asarray(X_OG, float).reshape(4, 4)[:3, 0]
@@ -551,15 +561,17 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
     Parameters
     ----------
     models : default :func:`~drake_grasp.objects.models.train_set` (never the test set).
-    n_grasps : executions (the paper: 490).
+    n_grasps : grasps sampled. Every one is executed by the floating gripper; through the station those the
+        arm cannot reach are recorded apart (about 30 %), so 700 give about the paper's 490 executions.
     workers : parallel simulations (a dask LocalCluster when > 1); ``scheduler`` uses an existing cluster.
     work_file : JSON lines of finished executions; an interrupted run resumes from it. Default under the
         cache directory, named after the grasp sample and the gripper parameters.
     out_dir : where ``grasps.json`` and ``grasps.png`` go (default ``models/calibration``).
     write : write the JSON and the plot.
-    executor : ``"floating"`` (the free-floating gripper, exact) or ``"station"`` (the PR2 arm through the
-        station, as the paper executed on the real robot; grasps the arm cannot reach are recorded apart and
-        left out of the fit).
+    executor : ``"floating"`` (the free-floating gripper, exact; this function's default, kept for the API)
+        or ``"station"`` (the PR2 arm through the station, the ``calibrate grasps`` command's default, in the
+        ``pr2`` errors' world; as the paper executed on the real robot, grasps the arm cannot reach are
+        recorded apart and left out of the fit).
     errors : with the station, the world's :class:`~drake_grasp.scenario.ErrorModel` (default exact).
 
     Returns
@@ -581,7 +593,8 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
         from drake_grasp.experiments.trials import execution_key
 
         errors = dc.asdict(errors) if errors is not None else None
-        identity = {"grasps": items, "station": execution_key(), "errors": errors, "version": CALIBRATION_VERSION}
+        identity = {"grasps": items, "station": execution_key(), "errors": errors, "version": CALIBRATION_VERSION,
+                    "placement": [STATION_POSE, SHOULDER_XY, float(YAW_JITTER)]}
     tag = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:12]
     work = Path(work_file) if work_file is not None else default_work_file(f"{executor}-{tag}")
     function, kwargs = (_execute, {"params": params}) if executor == "floating" else \
@@ -613,7 +626,9 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
                           "execution (perturbations are Eq. 4's part); timing and step in gripper_params")
                          if executor == "floating" else
                          ("the PR2 arm through the station (drake_grasp.station.execute_grasps): the model at "
-                          f"{STATION_POSE} with a yaw drawn from the grasp id, the grasp given in the world, IK "
+                          f"{STATION_POSE} turned by station_yaw (the grasp's approach away from the right shoulder "
+                          f"at {SHOULDER_XY}, +-{np.degrees(YAW_JITTER):.0f} degrees; top grasps any yaw), the grasp "
+                          "given in the world, IK "
                           f"filter against the perceived world, PR2 executive; errors: {errors or 'exact'}; grasps "
                           "the arm cannot reach recorded apart (n_infeasible) and not fitted"),
             "success": "object's lowest point >= 5 cm above the table and both fingers on it at the end",

@@ -512,12 +512,14 @@ def cmd_calibrate_primitives(args) -> int:
 
 def cmd_calibrate_grasps(args) -> int:
     from drake_grasp.calibration.grasps import run_grasp_calibration
+    from drake_grasp.errors import preset
 
     if args.grasps < 20:
         raise CliError("--grasps must be at least 20 (ten quality bins need a few grasps each)")
-    if args.executor == "floating" and args.errors != "exact":
-        raise CliError("--errors applies to the station's executions: give --executor station")
-    errors = _error_model(args) if args.executor == "station" else None
+    if args.executor == "floating" and args.errors not in (None, "exact"):
+        raise CliError("the floating gripper executes exactly: --errors needs --executor station")
+    # The station executes in the pr2 error model's world unless told otherwise; the floating gripper is exact.
+    errors = preset(args.errors or "pr2") if args.executor == "station" else None
     out = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler, seed=args.seed,
                                 executor=args.executor, errors=errors)
     _emit({k: out[k] for k in ("parameters", "n_grasps", "success_rate", "success_rate_q0")}, args.json or "-")
@@ -884,8 +886,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "the paper's 490)")
     p.add_argument("--executor", choices=("floating", "station"), default="station",
                    help="station (default): the PR2 arm through the station, as on the real robot (unreachable "
-                        "grasps recorded apart); floating: a free-floating PR2 gripper, exact")
-    _add_errors(p, default="pr2")
+                        "grasps recorded apart), in the pr2 error model's world unless --errors says otherwise; "
+                        "floating: a free-floating PR2 gripper, exact")
+    _add_errors(p)
     p.set_defaults(func=cmd_calibrate_grasps)
     p = cal.add_parser("primitives", help="primitive fit residual -> P(adequate) (beyond the paper; renders "
                        "the training models)")
@@ -933,14 +936,15 @@ def build_parser() -> argparse.ArgumentParser:
         if "errors" in options:
             _add_errors(p, default="pr2")
         if name in ("planners", "robustness"):
-            p.add_argument("--out", metavar="DIR", help="where the Markdown, JSON and plot go (default: the resumable "
-                           "work folder under the cache)")
+            p.add_argument("--out", metavar="DIR", help="where the result files and the plot go (default: the "
+                           "resumable work folder under the cache)")
         if "planners" in options:
             p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PAPER_PLANNERS))
             p.add_argument("--conditions", nargs="+", choices=("database", "novel", "oracle"),
                            default=["database", "novel"])
             p.add_argument("--hard", action="store_true",
-                           help="the hard set: each object cut by the first view's image border (one pose each)")
+                           help="the hard set instead of random poses: each object cut by the first view's image "
+                                "border, handles hidden and shown edge-on, boxes edge-on (36 scenes)")
         _add_json(p)
         p.set_defaults(func=func)
 

@@ -88,11 +88,13 @@ def make_hard_jobs(names: Sequence[str], seed: int = 0, kinds: Sequence[str] = H
     jobs = []
     for name in names:
         model = get_model(name)
-        digest = int.from_bytes(hashlib.sha256(f"hard:{name}:{seed}".encode()).digest()[:8], "little")
-        rng = np.random.default_rng([seed, digest])
-        border_yaw, border_seed = float(rng.uniform(-np.pi, np.pi)), int(rng.integers(0, 2**31 - 1))
         for kind in (k for k in HARD_KINDS if k in kinds and k in hard_kinds_of(model)):
+            # Each kind its own stream ("border" keeps the original one), so a scene does not depend on
+            # which other kinds are asked for.
+            text = f"hard:{name}:{seed}" + ("" if kind == "border" else f":{kind}")
+            rng = np.random.default_rng([seed, int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")])
             if kind == "border":
+                border_yaw, border_seed = float(rng.uniform(-np.pi, np.pi)), int(rng.integers(0, 2**31 - 1))
                 half_width = float(max(model.dimensions[:2])) / 2
                 z = scenario.table.height + float(model.dimensions[2]) / 2
                 y = -(view_edge_y(scenario, HARD_X, z) + OUTSIDE_FRACTION * half_width)

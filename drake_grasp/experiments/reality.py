@@ -102,9 +102,17 @@ def make_reality_jobs(names: Sequence[str], poses_per_object: int, errors: Error
 @dc.dataclass(frozen=True)
 class CellJob:
     """One (condition, planner) cell of one scene: the unit of work, so a run resumes cell by cell and a
-    table extended by planners reuses every cell already run."""
+    table extended by planners reuses every cell already run.
 
-    scene: object  # a drake_grasp.experiments.trials.SceneJob with its error model
+    Attributes
+    ----------
+    scene : drake_grasp.experiments.trials.SceneJob
+        The scene with its error model (the same for every cell of the scene: paired outcomes).
+    condition : "database", "novel" or "oracle".
+    planner : one of :data:`drake_grasp.planning.systems.PLANNERS`.
+    """
+
+    scene: object
     condition: str
     planner: str
 
@@ -145,15 +153,33 @@ def scene_rows(scenes: Sequence, cells: Sequence[tuple[str, str]], done: Sequenc
     return rows
 
 
+#: What the planners read besides their code: the calibrations and the grasp database's manifest.
+_PLANNER_DATA = ("calibration/grasps.json", "calibration/cluster.json", "calibration/recognition.json",
+                 "calibration/primitives.json", "database/manifest.json")
+#: Packages whose source decides what is perceived and planned (the station's own modules are in
+#: ``execution_key``) and how the scenes are drawn.
+_PLANNER_PACKAGES = ("perception", "recognition", "planning", "core")
+
+
 def reality_key(errors: ErrorModel) -> str:
-    """Identity of a sweep's world: how grasps are executed (``execution_key``), the error model's source
-    and the error model itself, so a result file is never reused after any of them changes."""
-    from drake_grasp import errors as error_module
+    """Identity of a sweep's world and planners: how grasps are executed (``execution_key``), the error
+    model's source and the error model itself, the planners' source and data (calibrations, database
+    manifest) and the scene generator, so a result file is never reused after any of them changes."""
+    from drake_grasp import errors as error_module, paths
+    from drake_grasp.experiments import trials
     from drake_grasp.experiments.trials import execution_key
 
     h = hashlib.sha256(execution_key().encode())
     h.update(Path(error_module.__file__).read_bytes())
+    h.update(Path(trials.__file__).read_bytes())
     h.update(json.dumps(dc.asdict(errors), sort_keys=True).encode())
+    package = Path(error_module.__file__).parent
+    for name in _PLANNER_PACKAGES:
+        for source in sorted((package / name).glob("*.py")):
+            h.update(source.read_bytes())
+    for name in _PLANNER_DATA:
+        path = paths.models_dir() / name
+        h.update(path.read_bytes() if path.is_file() else b"-")
     return h.hexdigest()[:12]
 
 
@@ -204,7 +230,10 @@ def naive_grasp_counts(names: Sequence[str], threshold: float | None = None, cal
     threshold = NAIVE_THRESHOLD if threshold is None else float(threshold)
     counts = {}
     for name in names:
-        p = calibration.probability(load_model_grasps(name).quality)
+        try:
+            p = calibration.probability(load_model_grasps(name).quality)
+        except FileNotFoundError:  # no database entry: the planner skips the model, it returns nothing
+            p = np.zeros(0)
         counts[name] = {"naive": int((p > threshold).sum()), "grasps": int(len(p)),
                         "max_probability": round(float(p.max()), 4) if len(p) else 0.0}
     return counts
@@ -257,7 +286,8 @@ def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None =
               workers: int = 1, scheduler: str | None = None, work_dir=None, out_dir=None,
               progress: bool = True, hard: bool = False) -> dict:
     """Table I through the station under an error model (default: the ``pr2`` preset); with ``hard``, on
-    the hard set (:mod:`drake_grasp.experiments.hard_set`, one scene per object) instead of random poses.
+    the hard set (:mod:`drake_grasp.experiments.hard_set`: each object cut by the image border, the handled
+    ones with the handle hidden and edge-on, the boxes edge-on) instead of random poses.
 
     Writes ``table_one.md``, ``table_one.json`` and ``table_one.png`` to ``out_dir`` (default the work
     folder) and returns the JSON's content: per cell the successes, rate and Wilson interval, per condition
@@ -280,10 +310,14 @@ def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None =
     rows = _run(jobs, cells, work / f"table1{'-hard' if hard else ''}-seed{seed}-x{reality_key(errors)}.jsonl",
                 workers, scheduler, progress, "Table I")
     cell_names = [f"{c}/{p}" for c, p in cells]
-    result = {"errors": dc.asdict(errors), "models": names, "poses_per_object": 1 if hard else poses_per_object,
+    result = {"errors": dc.asdict(errors), "models": names, "poses_per_object": None if hard else poses_per_object,
+              "scenes": len(jobs),
               "hard": bool(hard),
               "cells": summarize(rows, cell_names), "mcnemar": {}, "rows": rows}
     if "naive" in planners:
+        from drake_grasp.planning.collaborative import NAIVE_THRESHOLD
+
+        result["naive_threshold"] = NAIVE_THRESHOLD
         result["naive_grasps"] = naive_grasp_counts(names)
     if "collaborative" in planners and "naive" in planners:
         for c in conditions:
@@ -329,7 +363,8 @@ def table_markdown(result: dict, planners: Sequence[str], conditions: Sequence[s
     if counts:
         empty = sorted(m for m, c in counts.items() if c["naive"] == 0)
         lines += ["", "Grasps the naive planner returns when a model is the top detection (success probability of "
-                  "the grasp's own quality above 0.9, of the model's database grasps):", "",
+                  f"the grasp's own quality above {result.get('naive_threshold', 0.9):g}, of the model's database "
+                  "grasps):", "",
                   "| model | naive | of | best P |", "|---|---|---|---|"]
         lines += [f"| {m} | {c['naive']} | {c['grasps']} | {c['max_probability']:.3f} |" for m, c in counts.items()]
         lines += ["", f"{len(empty)} of {len(counts)} models have none" + (f": {', '.join(empty)}" if empty else "")]

@@ -793,6 +793,9 @@ def calibration_curves() -> dict:
             keep["n_objects"] = len({d["object"] for d in data.get("data", [])})
         else:
             keep["n_models"] = len(data.get("models", []))
+            execution = data.get("method", {}).get("execution", "")
+            keep["execution"] = ("the PR2 arm through the station, under the error model" if
+                                 execution.startswith("the PR2 arm") else "a free-floating PR2 gripper, exact")
         out[name] = keep
     return out
 
@@ -1030,10 +1033,9 @@ def report_markdown(result: dict) -> str:
                      f"{paper['fig3_objects']} objects, 25 score intervals).")
     if cal.get("grasps"):
         g = cal["grasps"]
-        lines.append(f"Fig. 5: {g['n_grasps']} floating-gripper executions on {g['n_models']} training models, "
+        lines.append(f"Fig. 5: {g['n_grasps']} executions on {g['n_models']} training models ({g['execution']}), "
                      f"{_pct(g['success_rate'])} lifted; parameters {g['parameters']} (the paper: "
-                     f"{paper['fig5_executions']} executions on the real PR2). The exact world makes this curve a "
-                     "step at q = 0; the graded curve under the error model is issue 15's calibration, not yet run.")
+                     f"{paper['fig5_executions']} executions on the real PR2).")
     lines += ["", "## Protocol differences", "",
               "* Simulated scenes, not recorded PR2 clouds: each object alone at a random pose, rendered by the "
               "PR2 head camera model with stereo noise; the ground truth is the simulator's settled pose (the paper "
