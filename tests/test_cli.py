@@ -239,7 +239,7 @@ def test_calibrate_cluster_and_grasps_reach_their_runners(monkeypatch, capsys):
     assert seen["cluster"]["errors"] == preset("exact")
     assert main(["calibrate", "grasps", "--grasps", "400", "--scheduler", "tcp://h:1"]) == 0
     assert seen["grasps"] == {"n_grasps": 400, "workers": 1, "scheduler": "tcp://h:1", "seed": 0,
-                              "executor": "station", "errors": preset("pr2")}
+                              "executor": "station", "errors": preset("pr2"), "min_executions": 490}
     assert main(["calibrate", "grasps", "--executor", "station", "--errors", "exact"]) == 0
     assert seen["grasps"]["errors"] == preset("exact")
     assert main(["calibrate", "grasps", "--executor", "floating"]) == 0

@@ -136,3 +136,29 @@ def test_the_station_object_faces_its_grasp_to_the_arm():
     top[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # approach straight down
     yaws = {round(gc.station_yaw(top, s), 6) for s in range(20)}
     assert len(yaws) == 20 and max(abs(y) for y in yaws) > gc.YAW_JITTER  # not tied to the arm
+
+
+def test_the_calibration_tops_up_until_enough_grasps_were_executed(tmp_path, monkeypatch):
+    """The paper's 490 counts executions: when the arm cannot reach some sampled grasps, further stratified
+    samples (grasps not drawn before) are executed until the count is reached."""
+    import zlib
+
+    def half_reachable(item, errors=None):
+        feasible = zlib.crc32(item["id"].encode()) % 2 == 0
+        return {"id": item["id"], "model": item["model"], "index": item["index"], "quality": item["quality"],
+                "robust_quality": item["robust_quality"], "feasible": feasible,
+                "success": feasible and item["quality"] > 0.01, "reason": "", "lift_height": 0.0, "held": feasible,
+                "wall_s": 0.0, "errors": {}}
+
+    monkeypatch.setattr(gc, "_execute_in_station", half_reachable)
+    models = ["can_soda", "mug_barrel", "bottle_wine"]
+    result = gc.run_grasp_calibration(models, 30, executor="station", min_executions=30, progress=False,
+                                      work_file=tmp_path / "rows.jsonl", out_dir=tmp_path)
+    rows = [json.loads(line) for line in (tmp_path / "rows.jsonl").read_text().splitlines()]
+    assert len({r["id"] for r in rows}) == len(rows) == result["n_sampled"] > 30  # each grasp once
+    assert result["n_grasps"] == sum(r["feasible"] for r in rows) >= 30
+    assert result["n_infeasible"] == result["n_sampled"] - result["n_grasps"]
+    assert "topped up" in result["method"]["grasps"]
+    plain = gc.run_grasp_calibration(models, 30, executor="station", progress=False,
+                                     work_file=tmp_path / "rows.jsonl", out_dir=tmp_path)
+    assert plain["n_sampled"] == 30 and plain["n_grasps"] < 30  # without a minimum, the sample alone

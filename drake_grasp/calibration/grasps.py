@@ -555,7 +555,7 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
                           scheduler: str | None = None, progress: bool = True, seed: int = 0,
                           params: FloatingGripperParams = CALIBRATION_GRIPPER, n_bins: int = 10,
                           work_file: Path | None = None, out_dir: Path | None = None, write: bool = True,
-                          executor: str = "floating", errors=None) -> dict:
+                          executor: str = "floating", errors=None, min_executions: int = 0) -> dict:
     """Execute database grasps of the training models in physics and fit quality -> success (Fig. 5).
 
     Parameters
@@ -573,6 +573,9 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
         ``pr2`` errors' world; as the paper executed on the real robot, grasps the arm cannot reach are
         recorded apart and left out of the fit).
     errors : with the station, the world's :class:`~drake_grasp.scenario.ErrorModel` (default exact).
+    min_executions : when fewer of the sampled grasps could be executed (the arm could not reach the rest),
+        further stratified samples (the next seeds, grasps not yet drawn) are executed until this many were
+        (at most five rounds): the paper's 490 is a count of executions, not of samples.
 
     Returns
     -------
@@ -601,6 +604,19 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
         (_execute_in_station, {"errors": errors})
     executed = run_jobs(function, items, work, key=lambda item: item["id"], key_field="id", kwargs=kwargs,
                         workers=workers, scheduler=scheduler, progress=progress, desc="grasp calibration")
+    for round_ in range(1, 6):
+        n_feasible = sum(1 for r in executed if r.get("feasible", True))
+        if n_feasible >= min_executions:
+            break
+        # Top up with a fresh stratified sample, sized by the feasible fraction so far (with a margin).
+        fraction = max(n_feasible / max(len(executed), 1), 0.2)
+        n_more = max(2 * n_bins, int(np.ceil(1.2 * (min_executions - n_feasible) / fraction)))
+        drawn = {item["id"] for item in items}
+        more = [i for i in calibration_grasps(models, n_more, n_bins, seed=seed + round_) if i["id"] not in drawn]
+        items += more
+        executed += run_jobs(function, more, work, key=lambda item: item["id"], key_field="id", kwargs=kwargs,
+                             workers=workers, scheduler=scheduler, progress=progress,
+                             desc=f"grasp calibration, top-up {round_}")
     raw = [r for r in executed if r.get("feasible", True)]
     if not raw:
         raise ValueError("none of the calibration grasps could be executed")
@@ -613,13 +629,16 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
         "parameters": {"a": cal.a, "m": cal.m, "s": cal.s},
         "n_grasps": len(raw),
         "n_infeasible": len(executed) - len(raw),
+        "n_sampled": len(executed),
         "success_rate": float(y.mean()),
         "success_rate_q0": float(y[q <= 0].mean()) if (q <= 0).any() else None,
         "models": sorted({r["model"] for r in raw}),
         "bins": binned(q, y, n_bins, seed=seed),
         "method": {
             "grasps": "offline database grasps of the training models, stratified over the nominal quality "
-                      f"({n_bins} quantile bins of q > 0, plus grasps with q = 0), seed {seed}",
+                      f"({n_bins} quantile bins of q > 0, plus grasps with q = 0), seed {seed}"
+                      + (f"; topped up with further samples (seeds {seed + 1}, ...) until at least {min_executions} "
+                         "were executed" if min_executions else ""),
             "execution": ("free-floating PR2 gripper (palm, fingers, pads and finger motor from "
                           "models/pr2/pr2_right_arm.sdf) on six PD joints; pregrasp 10 cm back, approach, close "
                           "with the grip-force limit, lift 12 cm, move 25 cm to the side, hold; exact "

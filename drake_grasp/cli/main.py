@@ -521,7 +521,7 @@ def cmd_calibrate_grasps(args) -> int:
     # The station executes in the pr2 error model's world unless told otherwise; the floating gripper is exact.
     errors = preset(args.errors or "pr2") if args.executor == "station" else None
     out = run_grasp_calibration(n_grasps=args.grasps, workers=args.workers, scheduler=args.scheduler, seed=args.seed,
-                                executor=args.executor, errors=errors)
+                                executor=args.executor, errors=errors, min_executions=args.min_executions)
     _emit({k: out[k] for k in ("parameters", "n_grasps", "success_rate", "success_rate_q0")}, args.json or "-")
     return 0
 
@@ -882,8 +882,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = cal.add_parser("grasps", help="database grasp quality -> P(success) (Fig. 5), PR2 executions in the error "
                        "model's world")
     p.add_argument("--grasps", type=int, default=700,
-                   help="grasps sampled (default 700: about 70 %% are reachable by the arm, so the executions reach "
-                        "the paper's 490)")
+                   help="grasps sampled (default 700: about 70 %% are reachable by the arm)")
+    p.add_argument("--min-executions", type=int, default=490,
+                   help="top up with further samples until this many were executed (default 490, the paper's)")
     p.add_argument("--executor", choices=("floating", "station"), default="station",
                    help="station (default): the PR2 arm through the station, as on the real robot (unreachable "
                         "grasps recorded apart), in the pr2 error model's world unless --errors says otherwise; "
