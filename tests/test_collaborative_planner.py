@@ -97,7 +97,9 @@ def test_naive_planner_trusts_the_top_detection(mug):
         assert np.all(naive.confidence > 0.9) and np.all(np.diff(naive.confidence) <= 0)
     # Not the stored Eq. 4 confidences: those select another set (the old, wrong definition).
     assert len(naive) != int((stored.confidence > 0.9).sum())
-    # The committed curve is a step at q = 0 (ceiling 0.993): every positive-quality grasp passes.
+    # The committed curve (the pr2 world's Fig. 5) stays above 0.95 for every q > 0: every positive-quality
+    # grasp passes.
+    assert load_grasp_calibration().probability(np.array([1e-12]))[0] > 0.9
     assert len(_naive_plan([wrong, right]).grasps) == int((stored.quality > 0).sum())
     assert len(_naive_plan([]).grasps) == 0
 

@@ -12,8 +12,9 @@ confidence within ``TOLERANCE`` (0.01) of the record's, the two rankings agree w
 confidences differ by more than the tolerance (top 20: a swap is allowed only between grasps whose
 recorded confidences are within ``TOLERANCE``), and a grasp present in only one of the two lists is one
 whose presence legitimately hinges on a difference below the tolerance: its confidence is within
-``TOLERANCE`` of the 0.3 threshold, of the last grasp kept when the list is full, or of a near-duplicate
-that took its place in the greedy merge.
+``TOLERANCE`` of the 0.3 threshold or of the last grasp kept when the list is full, or one whose place a
+near-duplicate at least about as confident took in the greedy merge (within twice the tolerance, or more
+confident: merges chain).
 
 Run as a script it prints the largest differences per object.
 """
@@ -118,7 +119,10 @@ def compare(got, want) -> dict:
         if full_other and conf <= other_c[-1] + TOLERANCE:
             return True  # at the end of a full list
         dup = _near_duplicates(X_one[None], other_X)[0]
-        return bool(np.any(dup & (np.abs(other_c - conf) <= 2 * TOLERANCE)))  # merged the other way round
+        # The greedy merge keeps the most confident of near-duplicates: the other list kept a near-duplicate
+        # at least about as confident instead (directly, or at the end of a chain of merges that a
+        # difference below the tolerance sent another way).
+        return bool(np.any(dup & (other_c >= conf - 2 * TOLERANCE)))
 
     for i in np.flatnonzero(~hit):
         if not explained(c[i], X[i], Xr, cr, full_want):

@@ -84,8 +84,9 @@ def test_rebuilding_a_committed_model_reproduces_its_file(tmp_path):
     """The committed database is generated data: `drake-grasp db build` remakes it.
 
     Byte for byte on the machine that built it; another BLAS or numpy build may move float32 values by
-    a few ulps, so the test asks for the same grasps (counts, sources, widths, confidences exactly;
-    poses and qualities within 1e-6) and the same manifest entry apart from the file's hash.
+    a few ulps, so the test asks for the same grasps (counts, sources and widths exactly; poses, qualities
+    and confidences within 1e-6: a confidence is the graded Fig. 5 curve of the qualities, so an ulp of
+    quality can move it by an ulp) and the same manifest entry apart from the file's hash.
     """
     name = "can_soup"
     gdb.build_database([name], workers=0, out_dir=tmp_path, progress=False)
@@ -95,7 +96,7 @@ def test_rebuilding_a_committed_model_reproduces_its_file(tmp_path):
         for key in old.files:
             a, b = new[key], old[key]
             assert a.shape == b.shape and a.dtype == b.dtype, key
-            if a.dtype.kind == "f" and key not in ("width", "confidence"):
+            if a.dtype.kind == "f" and key != "width":
                 np.testing.assert_allclose(a, b, rtol=0, atol=1e-6, err_msg=key)
             else:
                 np.testing.assert_array_equal(a, b, err_msg=key)
