@@ -13,6 +13,7 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from dask_cluster import scheduler_address as _scheduler_address
 from dask_cluster import start_process as _start
@@ -281,5 +282,11 @@ def test_the_grasp_calibration_reads_its_committed_executions_back_through_the_r
     result = gc.run_grasp_calibration(n_grasps=len(raw), work_file=work, write=False, progress=False)
     assert result["raw"] == raw and result["models"] == committed["models"]
     assert result["n_grasps"] == committed["n_grasps"] and result["success_rate"] == committed["success_rate"]
-    for name, value in committed["parameters"].items():
-        assert result["parameters"][name] == pytest.approx(value, rel=1e-3)
+    # The curve, not its parameters: with 98 % of the executions lifted the logistic's midpoint and scale
+    # are poorly identified (the JSON's qualities, rounded to 1e-6, move the midpoint by 2 %), while the
+    # probabilities it gives move by less than 1e-3.
+    from drake_grasp.curves import GraspCalibration
+
+    q = np.linspace(1e-6, max(r["quality"] for r in raw), 500)
+    refit = GraspCalibration(**result["parameters"]).probability(q)
+    np.testing.assert_allclose(refit, GraspCalibration(**committed["parameters"]).probability(q), rtol=0, atol=1e-3)
