@@ -58,6 +58,21 @@ def test_committed_sdf_matches_generator(tmp_path):
         assert (tmp_path / name).read_text() == (robot.model_dir() / name).read_text(), name
 
 
+def test_model_digest_follows_the_model_not_its_comments(tmp_path, monkeypatch):
+    """Physics results are keyed by the digest: a changed comment keeps it, a changed value changes it."""
+    base, arm = tmp_path / "base.sdf", tmp_path / "arm.sdf"
+    base.write_bytes(robot.base_sdf_path().read_bytes())
+    arm.write_bytes(robot.arm_sdf_path().read_bytes())
+    monkeypatch.setattr(robot, "base_sdf_path", lambda: base)
+    monkeypatch.setattr(robot, "arm_sdf_path", lambda: arm)
+    committed = robot.model_digest()
+    text = arm.read_text()
+    arm.write_text(text.replace("<!-- Generated", "<!-- A reworded\n header. Generated", 1))
+    assert robot.model_digest() == committed
+    arm.write_text(text.replace("<mass>", "<mass>1", 1))  # a heavier first link
+    assert robot.model_digest() != committed
+
+
 def test_joints_limits_efforts_and_masses_follow_design(finalized):
     _, plant, _, pr2 = finalized
     assert tuple(robot.ARM_JOINTS) == tuple(PUBLISHED_JOINTS)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses as dc
 import hashlib
+import re
 from pathlib import Path
 
 import numpy as np
@@ -100,10 +101,11 @@ def base_sdf_path() -> Path:
 
 def model_digest() -> str:
     """Short hash of the PR2 model files: results of physics runs (calibrations) are keyed by it, so a
-    change of the robot's geometry or contact model never reuses executions made with the old one."""
+    change of the robot's geometry or contact model never reuses executions made with the old one. XML
+    comments are left out: they change no physics."""
     h = hashlib.sha256()
     for path in (base_sdf_path(), arm_sdf_path()):
-        h.update(path.read_bytes())
+        h.update(re.sub(rb"<!--.*?-->", b"", path.read_bytes(), flags=re.DOTALL))
     return h.hexdigest()[:12]
 
 
