@@ -66,6 +66,8 @@ the real PR2); see :mod:`drake_grasp.experiments.reality`.
 from __future__ import annotations
 
 import dataclasses as dc
+import hashlib
+import json
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -85,6 +87,13 @@ PRESETS = {
     "pr2": ErrorModel(camera_translation_sd=0.003, camera_rotation_sd=math.radians(0.25), joint_offset_sd=0.003,
                       friction_range=[0.3, 0.9], mass_scale_range=[0.75, 1.5]),
 }
+
+
+def error_model_key(errors: ErrorModel) -> str:
+    """Short hash of an error model and of this module's source (how its draws are made and applied)."""
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    h.update(json.dumps(dc.asdict(errors), sort_keys=True).encode())
+    return h.hexdigest()[:12]
 
 
 def preset(name: str, **overrides) -> ErrorModel:

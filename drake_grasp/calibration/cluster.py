@@ -379,14 +379,14 @@ def plot_calibration(result: dict, path) -> None:
 
 
 def _errors_tag(errors) -> str:
-    """A short name of a non-exact error model for file names and job keys ("" for exact or None)."""
-    from drake_grasp.experiments.reality import reality_key
+    """A short name of a non-exact error model for file names and job keys ("" for exact or None); the
+    planner and the execution have their own keys in the file name."""
+    from drake_grasp.errors import error_model_key
     from drake_grasp.scenario import ErrorModel
 
     if errors is None or dc.replace(errors, seed=0) == ErrorModel():
         return ""
-
-    return reality_key(errors)
+    return error_model_key(errors)
 
 
 def default_work_dir() -> Path:

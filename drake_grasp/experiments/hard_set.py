@@ -20,7 +20,6 @@ from the seed; each scene's kind and pose enter its key, so results of other har
 
 from __future__ import annotations
 
-import hashlib
 from typing import Sequence
 
 import numpy as np
@@ -77,7 +76,7 @@ def away_from_camera_yaw(scenario, x: float, y: float) -> float:
 
 def make_hard_jobs(names: Sequence[str], seed: int = 0, kinds: Sequence[str] = HARD_KINDS) -> list[SceneJob]:
     """The hard scenes of each model (see the module notes), model by model, in :data:`HARD_KINDS` order."""
-    from drake_grasp.experiments.trials import make_jobs
+    from drake_grasp.experiments.trials import make_jobs, named_rng
     from drake_grasp.objects.models import get_model
     from drake_grasp.scenario import load_scenario
 
@@ -91,14 +90,13 @@ def make_hard_jobs(names: Sequence[str], seed: int = 0, kinds: Sequence[str] = H
         for kind in (k for k in HARD_KINDS if k in kinds and k in hard_kinds_of(model)):
             # Each kind its own stream ("border" keeps the original one), so a scene does not depend on
             # which other kinds are asked for.
-            text = f"hard:{name}:{seed}" + ("" if kind == "border" else f":{kind}")
-            rng = np.random.default_rng([seed, int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")])
+            rng = named_rng(seed, f"hard:{name}:{seed}" + ("" if kind == "border" else f":{kind}"))
             if kind == "border":
-                border_yaw, border_seed = float(rng.uniform(-np.pi, np.pi)), int(rng.integers(0, 2**31 - 1))
                 half_width = float(max(model.dimensions[:2])) / 2
                 z = scenario.table.height + float(model.dimensions[2]) / 2
                 y = -(view_edge_y(scenario, HARD_X, z) + OUTSIDE_FRACTION * half_width)
-                jobs.append(SceneJob(name, 0, HARD_X, float(y), border_yaw, border_seed, tag=f"hard{y:+.4f}"))
+                jobs.append(SceneJob(name, 0, HARD_X, float(y), float(rng.uniform(-np.pi, np.pi)),
+                                     int(rng.integers(0, 2**31 - 1)), tag=f"hard{y:+.4f}"))
                 continue
             (place,) = make_jobs([name], 1, seed, salt=f"hard-{kind}")
             # The long horizontal axis of every non-round model is its x axis, the handle's side: hidden, the

@@ -86,13 +86,12 @@ def make_reality_jobs(names: Sequence[str], poses_per_object: int, errors: Error
     per object extends a smaller one: Table I at 1 pose is the first quarter of Table I at 4 poses, and
     its cells are reused.
     """
-    from drake_grasp.experiments.trials import SceneJob, random_poses
+    from drake_grasp.experiments.trials import SceneJob, named_rng, random_poses
 
     jobs = []
     for name in names:
         for i in range(poses_per_object):
-            digest = int.from_bytes(hashlib.sha256(f"{salt}:{name}:{seed}:{i}".encode()).digest()[:8], "little")
-            rng = np.random.default_rng([seed, digest])
+            rng = named_rng(seed, f"{salt}:{name}:{seed}:{i}")
             ((x, y, yaw),) = random_poses(1, rng)
             jobs.append(SceneJob(name, i, float(x), float(y), float(yaw), int(rng.integers(0, 2**31 - 1)),
                                  errors=errors, tag=tag))
@@ -170,9 +169,8 @@ def reality_key(errors: ErrorModel) -> str:
     from drake_grasp.experiments.trials import execution_key
 
     h = hashlib.sha256(execution_key().encode())
-    h.update(Path(error_module.__file__).read_bytes())
+    h.update(error_module.error_model_key(errors).encode())
     h.update(Path(trials.__file__).read_bytes())
-    h.update(json.dumps(dc.asdict(errors), sort_keys=True).encode())
     package = Path(error_module.__file__).parent
     for name in _PLANNER_PACKAGES:
         for source in sorted((package / name).glob("*.py")):

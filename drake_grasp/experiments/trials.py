@@ -54,6 +54,11 @@ class SceneJob:
         return scenario
 
 
+def named_rng(seed: int, text: str) -> np.random.Generator:
+    """A random stream of its own for a named draw (a model's poses, one hard scene), from the run's seed."""
+    return np.random.default_rng([seed, int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")])
+
+
 def make_jobs(names: Sequence[str], scenes_per_object: int, seed: int = 0, salt: str = "cluster") -> list[SceneJob]:
     """Random poses (:func:`random_poses`) for each model, each with its own noise seed.
 
@@ -63,9 +68,7 @@ def make_jobs(names: Sequence[str], scenes_per_object: int, seed: int = 0, salt:
     """
     jobs = []
     for name in names:
-        text = f"{salt}:{name}:{seed}" if salt else f"{name}:{seed}"
-        digest = int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
-        rng = np.random.default_rng([seed, digest])
+        rng = named_rng(seed, f"{salt}:{name}:{seed}" if salt else f"{name}:{seed}")
         poses = random_poses(scenes_per_object, rng)
         noise = rng.integers(0, 2**31 - 1, scenes_per_object)
         for i, ((x, y, yaw), s) in enumerate(zip(poses, noise)):
