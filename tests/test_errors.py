@@ -397,6 +397,18 @@ def test_reality_statistics_and_jobs():
     text = reality.table_markdown(result, ["collaborative", "naive"], ["database"])
     assert ("collaborative+primitives vs collaborative: 1 trials only collaborative+primitives, 0 only "
             "collaborative, p = 1") in text
+    # The failures, by category and per object (from the rows).
+    assert reality.failure_category("no feasible grasp: no proposals: object wider than the gripper opening") == "too wide"
+    assert reality.failure_category("no feasible grasp: no grasp of box_large above 0.9 (success ...)") == "no naive grasp"
+    assert reality.failure_category("no feasible grasp: no feasible grasp (20 checked: 19x out of reach)") == "none feasible"
+    assert reality.failure_category("something new") == "something new"
+    rows[0]["object"] = "p"
+    rows[0]["results"]["database/naive"] = {"success": False, "reason": "collision"}
+    result["rows"] = rows
+    result["cells"] = reality.summarize(rows, ["database/collaborative", "database/naive"])
+    text = reality.table_markdown(result, ["collaborative", "naive"], ["database"])
+    assert "| database/naive | 5 | 4 missed, 1 collision |" in text and "| database/collaborative | 1 | 1 dropped |" in text
+    assert "| o | 1/9 dropped | 4/9 missed |" in text and "| p |  | 1/1 collision |" in text
 
 
 @pytest.mark.slow  # one PR2 execution in physics (~20 s)

@@ -211,6 +211,54 @@ def summarize(rows: Sequence[dict], cells: Sequence[str]) -> dict:
     return out
 
 
+#: Failure categories of a trial's reason (first match wins), for the tables' failure summaries.
+FAILURE_CATEGORIES = (("wider than the gripper", "too wide"), ("above 0.9", "no naive grasp"),
+                      ("has no grasps", "no database grasp"), ("no feasible grasp", "none feasible"),
+                      ("missed", "missed"), ("dropped", "dropped"), ("collision", "collision"))
+
+
+def failure_category(reason: str) -> str:
+    """A short name for a failed trial's ``reason``: ``too wide`` (no direction fits the opening), ``no naive
+    grasp`` / ``no database grasp`` (the top detection offers none), ``none feasible`` (the IK filter rejected
+    every grasp tried), ``missed`` / ``dropped`` (physics), ``collision``; else the reason itself."""
+    text = str(reason)
+    for needle, name in FAILURE_CATEGORIES:
+        if needle in text:
+            return name
+    return text or "unknown"
+
+
+def failure_summary(result: dict, cells: Sequence[str]) -> list[str]:
+    """Markdown lines: per cell the failures by category, then per object the failed trials of each cell
+    (``k/n`` and their categories); objects that never failed are left out."""
+    lines = ["", "Failures by category:", "", "| cell | failed | by category |", "|---|---|---|"]
+    for cell in cells:
+        fails = result["cells"][cell]["failures"]
+        counts: dict[str, int] = {}
+        for f in fails:
+            counts[failure_category(f["reason"])] = counts.get(failure_category(f["reason"]), 0) + 1
+        text = ", ".join(f"{n} {c}" for c, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+        lines.append(f"| {cell} | {len(fails)} | {text or '-'} |")
+    trials: dict[str, int] = {}
+    for r in result["rows"]:
+        trials[r["object"]] = trials.get(r["object"], 0) + 1
+    failed = {cell: {} for cell in cells}
+    for cell in cells:
+        for f in result["cells"][cell]["failures"]:
+            failed[cell].setdefault(f["object"], []).append(failure_category(f["reason"]))
+    objects = sorted({o for per in failed.values() for o in per})
+    if objects:
+        lines += ["", "Failed trials per object (of its trials, with their categories):", "",
+                  "| object | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
+        for o in objects:
+            entries = []
+            for cell in cells:
+                cats = failed[cell].get(o, [])
+                entries.append(f"{len(cats)}/{trials[o]} {', '.join(sorted(set(cats)))}" if cats else "")
+            lines.append(f"| {o} | " + " | ".join(entries) + " |")
+    return lines
+
+
 def naive_grasp_counts(names: Sequence[str], threshold: float | None = None, calibration=None) -> dict:
     """How many precomputed grasps the naive planner returns for each model when it is the top detection:
     the database grasps whose success probability from their own quality (the Fig. 5 curve, no
@@ -357,6 +405,8 @@ def table_markdown(result: dict, planners: Sequence[str], conditions: Sequence[s
             lines.append("")
             lines.append(f"{c}: exact McNemar, {v} vs collaborative: {test['only_a']} trials only {v}, "
                          f"{test['only_b']} only collaborative, p = {test['p_value']:.3g}")
+    if result.get("rows"):
+        lines += failure_summary(result, [f"{c}/{p}" for c in conditions for p in planners])
     counts = result.get("naive_grasps")
     if counts:
         empty = sorted(m for m, c in counts.items() if c["naive"] == 0)
