@@ -26,6 +26,7 @@ import hashlib
 import json
 import math
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
@@ -234,14 +235,10 @@ def failure_summary(result: dict, cells: Sequence[str]) -> list[str]:
     lines = ["", "Failures by category:", "", "| cell | failed | by category |", "|---|---|---|"]
     for cell in cells:
         fails = result["cells"][cell]["failures"]
-        counts: dict[str, int] = {}
-        for f in fails:
-            counts[failure_category(f["reason"])] = counts.get(failure_category(f["reason"]), 0) + 1
+        counts = Counter(failure_category(f["reason"]) for f in fails)
         text = ", ".join(f"{n} {c}" for c, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
         lines.append(f"| {cell} | {len(fails)} | {text or '-'} |")
-    trials: dict[str, int] = {}
-    for r in result["rows"]:
-        trials[r["object"]] = trials.get(r["object"], 0) + 1
+    trials = Counter(r["object"] for r in result["rows"])
     failed = {cell: {} for cell in cells}
     for cell in cells:
         for f in result["cells"][cell]["failures"]:
