@@ -409,6 +409,34 @@ def test_reality_statistics_and_jobs():
     text = reality.table_markdown(result, ["collaborative", "naive"], ["database"])
     assert "| database/naive | 5 | 4 missed, 1 collision |" in text and "| database/collaborative | 1 | 1 dropped |" in text
     assert "| o | 1/9 dropped | 4/9 missed |" in text and "| p |  | 1/1 collision |" in text
+    assert "bootstrap over the objects" in text  # summarize's object-level intervals, shown
+
+
+def test_object_bootstrap_and_paired_level_tests():
+    from drake_grasp.experiments import reality
+
+    # Trials grouped by object: an object that always fails widens the interval beyond Wilson's.
+    objects = [f"o{i // 4}" for i in range(100)]
+    outcomes = [i // 4 != 0 for i in range(100)]  # o0 fails its 4 trials, the 24 others succeed
+    low, high = reality.object_bootstrap_interval(objects, outcomes, seed=1)
+    assert low < 0.96 == pytest.approx(sum(outcomes) / 100) and high == 1.0
+    assert reality.object_bootstrap_interval(objects, outcomes, seed=1) == (low, high)  # seeded
+    spread = [(i % 4 != 0) for i in range(100)]  # one failure per object: no object-level spread
+    assert reality.object_bootstrap_interval(objects, spread) == (pytest.approx(0.75), pytest.approx(0.75))
+    assert reality.object_bootstrap_interval([], []) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        reality.object_bootstrap_interval(["a"], [])
+    rows = [{"key": str(i), "object": o, "results": {"database/naive": {"success": ok, "reason": "" if ok else "missed"}}}
+            for i, (o, ok) in enumerate(zip(objects, outcomes))]
+    cell = reality.summarize(rows, ["database/naive"])["database/naive"]
+    assert cell["object_bootstrap95"][0] < cell["wilson95"][0] + 0.05 and cell["object_bootstrap95"][1] == 1.0
+    # Levels of a sweep pair trial by trial.
+    worse = [dict(r, results={"database/naive": {"success": r["results"]["database/naive"]["success"] and i % 10,
+                                                 "reason": ""}}) for i, r in enumerate(rows)]
+    tests = reality.level_tests({"0": rows, "15": worse}, ["database/naive"])
+    assert tests["15"]["database/naive"] == {"only_a": 9, "only_b": 0, "p_value": pytest.approx(2 / 2 ** 9)}
+    with pytest.raises(ValueError, match="does not pair"):
+        reality.level_tests({"0": rows, "5": rows[::-1]}, ["database/naive"])
 
 
 @pytest.mark.slow  # one PR2 execution in physics (~20 s)

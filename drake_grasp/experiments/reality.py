@@ -199,14 +199,51 @@ def _run(scenes, cells, results_path, workers, scheduler, progress, desc):
     return scene_rows(scenes, cells, done)
 
 
+def object_bootstrap_interval(objects: Sequence[str], outcomes: Sequence[bool], *, resamples: int = 4000,
+                              seed: int = 0, level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of a success rate whose trials are grouped by object: the objects are
+    resampled with replacement (all trials of a drawn object together), so trials of one object, which
+    succeed or fail together more often than independent trials, widen the interval as they should.
+
+    Parameters
+    ----------
+    objects : (n,) the object of each trial.
+    outcomes : (n,) success of each trial.
+
+    Returns
+    -------
+    (low, high); (0, 1) without trials.
+    """
+    if len(objects) != len(outcomes):
+        raise ValueError(f"objects and outcomes need equal lengths, got {len(objects)} and {len(outcomes)}")
+    if not len(objects):
+        return 0.0, 1.0
+    names = sorted(set(objects))
+    index = {o: i for i, o in enumerate(names)}
+    wins = np.zeros(len(names))
+    trials = np.zeros(len(names))
+    for o, ok in zip(objects, outcomes):
+        trials[index[o]] += 1
+        wins[index[o]] += bool(ok)
+    draws = np.random.default_rng(seed).integers(0, len(names), size=(resamples, len(names)))
+    rates = wins[draws].sum(axis=1) / trials[draws].sum(axis=1)
+    tail = 100 * (1 - level) / 2
+    low, high = np.percentile(rates, [tail, 100 - tail])
+    return float(low), float(high)
+
+
 def summarize(rows: Sequence[dict], cells: Sequence[str]) -> dict:
-    """Per cell: successes, trials, rate and Wilson 95 % interval; the failures with their reasons."""
+    """Per cell: successes, trials, rate, Wilson 95 % interval (trials independent) and object-bootstrap
+    95 % interval (trials grouped by object, :func:`object_bootstrap_interval`); the failures with their
+    reasons."""
     out = {}
     for cell in cells:
         outcomes = [bool(r["results"][cell]["success"]) for r in rows]
         k, n = sum(outcomes), len(outcomes)
         low, high = wilson_interval(k, n)
+        by_object = object_bootstrap_interval([r["object"] for r in rows], outcomes)
         out[cell] = {"successes": k, "trials": n, "rate": k / n if n else 0.0, "wilson95": [low, high],
+                     "object_bootstrap95": list(by_object),
                      "failures": [{"object": r["object"], "key": r["key"], "reason": r["results"][cell]["reason"]}
                                   for r in rows if not r["results"][cell]["success"]]}
     return out
@@ -367,6 +404,13 @@ def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None =
             a = [bool(r["results"][f"{c}/collaborative"]["success"]) for r in rows]
             b = [bool(r["results"][f"{c}/naive"]["success"]) for r in rows]
             result["mcnemar"][c] = mcnemar_exact(a, b)
+    # The collaborative planner against each single representation too (the cluster alone may tie it).
+    baselines = [p for p in planners if p in ("cluster", "database")]
+    if "collaborative" in planners and baselines:
+        result["mcnemar_baselines"] = {
+            c: {p: mcnemar_exact([bool(r["results"][f"{c}/collaborative"]["success"]) for r in rows],
+                                 [bool(r["results"][f"{c}/{p}"]["success"]) for r in rows])
+                for p in baselines} for c in conditions}
     # Beyond the paper: each extended collaborative planner against the plain one, on the same trials.
     variants = [p for p in planners if p.startswith("collaborative+")]
     if "collaborative" in planners and variants:
@@ -393,10 +437,26 @@ def table_markdown(result: dict, planners: Sequence[str], conditions: Sequence[s
             low, high = s["wilson95"]
             cells.append(f"{s['successes']}/{s['trials']} ({100 * s['rate']:.0f} %, {100 * low:.0f}-{100 * high:.0f})")
         lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    if all("object_bootstrap95" in result["cells"][f"{c}/{p}"] for p in planners for c in conditions):
+        lines += ["", "The same rates with 95 % intervals from a bootstrap over the objects (a model's poses "
+                  "resampled together):", "", "| planner | " + " | ".join(conditions) + " |",
+                  "|---|" + "---|" * len(conditions)]
+        for p in planners:
+            cells = []
+            for c in conditions:
+                s = result["cells"][f"{c}/{p}"]
+                low, high = s["object_bootstrap95"]
+                cells.append(f"{100 * s['rate']:.0f} % ({100 * low:.0f}-{100 * high:.0f})")
+            lines.append(f"| {p} | " + " | ".join(cells) + " |")
     for c, test in result.get("mcnemar", {}).items():
         lines.append("")
         lines.append(f"{c}: exact McNemar, collaborative vs naive: {test['only_a']} trials only collaborative, "
                      f"{test['only_b']} only naive, p = {test['p_value']:.3g}")
+    for c, tests in result.get("mcnemar_baselines", {}).items():
+        for p, test in tests.items():
+            lines.append("")
+            lines.append(f"{c}: exact McNemar, collaborative vs {p}: {test['only_a']} trials only collaborative, "
+                         f"{test['only_b']} only {p}, p = {test['p_value']:.3g}")
     for c, tests in result.get("mcnemar_variants", {}).items():
         for v, test in tests.items():
             lines.append("")
@@ -463,7 +523,7 @@ def robustness_sweep(translations_mm: Sequence[float] = (0.0, 5.0, 10.0, 15.0), 
     names = list(names) if names is not None else test_set()
     cells = [(condition, p) for p in planners]
     work = _work_dir(work_dir, "reality_robustness")
-    levels = {}
+    levels, level_rows = {}, {}
     for t in translations_mm:
         model = dc.replace(base, camera_translation_sd=t / 1000.0, friction_range=list(base.friction_range),
                            mass_scale_range=list(base.mass_scale_range))
@@ -472,13 +532,33 @@ def robustness_sweep(translations_mm: Sequence[float] = (0.0, 5.0, 10.0, 15.0), 
         rows = _run(jobs, cells, work / f"robustness-seed{seed}-{tag}-x{reality_key(model)}.jsonl", workers,
                     scheduler, progress, f"robustness {t:g} mm")
         levels[f"{t:g}"] = summarize(rows, [f"{condition}/{p}" for p in planners])
+        level_rows[f"{t:g}"] = rows
     result = {"base_errors": dc.asdict(base), "condition": condition, "models": names,
-              "poses_per_object": poses_per_object, "translations_mm": list(translations_mm), "levels": levels}
+              "poses_per_object": poses_per_object, "translations_mm": list(translations_mm), "levels": levels,
+              "mcnemar_vs_first": level_tests(level_rows, [f"{condition}/{p}" for p in planners])}
     out = Path(out_dir) if out_dir is not None else work
     out.mkdir(parents=True, exist_ok=True)
     (out / "robustness.json").write_text(json.dumps(result, indent=1))
     _sweep_plot(result, planners, out / "robustness.png")
     return result
+
+
+def level_tests(level_rows: dict, cells: Sequence[str]) -> dict:
+    """Exact McNemar tests of each level against the first, per cell, on the paired trials: the levels
+    share scenes, seeds and error directions (the i-th row of every level is the same trial, only the
+    error's size differs)."""
+    names = list(level_rows)
+    if not names:
+        return {}
+    first = level_rows[names[0]]
+    out = {}
+    for level in names[1:]:
+        rows = level_rows[level]
+        if [r["object"] for r in rows] != [r["object"] for r in first]:
+            raise ValueError(f"level {level} does not pair with level {names[0]}: different trials")
+        out[level] = {cell: mcnemar_exact([bool(r["results"][cell]["success"]) for r in first],
+                                          [bool(r["results"][cell]["success"]) for r in rows]) for cell in cells}
+    return out
 
 
 def _sweep_plot(result: dict, planners, path: Path) -> None:
