@@ -6,14 +6,20 @@ The original executed 490 GraspIt!-planned grasps on the real PR2 and mapped Gra
 * grasps come from the offline database (:mod:`drake_grasp.planning.grasp_database`, planned on the fly if a
   model is not built yet) of the **training** models only (the test set stays unseen), stratified over
   the nominal quality so every part of the range is measured;
-* each is executed by a **free-floating PR2 gripper**: the palm and finger bodies, their contact geometry
-  (compliant hydroelastic pads) and the coupled finger motor are taken verbatim from
-  ``models/pr2/pr2_right_arm.sdf``; six PD-controlled joints (three prismatic, three revolute about the
-  grasp frame) replace the arm. The hand starts at the pregrasp (10 cm back along -x_G), approaches,
-  closes with the grip-force limit, lifts 12 cm, moves 25 cm to the side and holds, like
-  :class:`drake_grasp.execution.executive.GraspExecutive` (faster, at a 2 ms step: :data:`CALIBRATION_GRIPPER`); the outcome is judged like
-  :mod:`drake_grasp.execution.run` (object's lowest point >= 5 cm above the table and both fingers on it).
-  Execution is exact (no pose error): the execution errors are Eq. 4's business;
+* each is executed, as ``drake-grasp calibrate grasps`` does by default (``executor="station"``,
+  ``errors="pr2"``; the committed curve), by the **PR2 arm through the station** in the error model's world (:mod:`drake_grasp.errors`): the object is placed at a known pose,
+  turned so the approach points away from the right shoulder (:func:`station_yaw`), the grasp is commanded
+  at that true pose (the experimenter's placement, so the camera error changes only the perceived scene,
+  while the encoder offsets, friction and mass draws apply), the IK filter decides feasibility (infeasible
+  grasps are recorded apart, never fitted) and the executive runs it. ``executor="floating"`` uses a
+  **free-floating PR2 gripper** instead: the palm and finger bodies, their contact geometry (compliant
+  hydroelastic pads) and the coupled finger motor are taken verbatim from ``models/pr2/pr2_right_arm.sdf``;
+  six PD-controlled joints (three prismatic, three revolute about the grasp frame) replace the arm. The
+  hand starts at the pregrasp (10 cm back along -x_G), approaches, closes with the grip-force limit, lifts
+  12 cm, moves 25 cm to the side and holds, like :class:`drake_grasp.execution.executive.GraspExecutive`
+  (faster, at a 2 ms step: :data:`CALIBRATION_GRIPPER`), with exact execution. Either way the outcome is
+  judged like :mod:`drake_grasp.execution.run` (object's lowest point >= 5 cm above the table and both
+  fingers on it), and Eq. 4's perturbations stay the model of the execution error on top of the curve;
 * results are appended one JSON line per grasp to a work file, so an interrupted run resumes;
 * the quality axis is binned, the success fraction per bin gets a 95% bootstrap interval, and the logistic
   ``P(q) = a / (1 + exp(-(q - m) / s))`` over q > 0 is fitted by maximum likelihood; ``P(q <= 0) = 0`` by
