@@ -426,28 +426,29 @@ def table_one(errors: ErrorModel | None = None, *, names: Sequence[str] | None =
     return result
 
 
+def _rate_table(result: dict, planners, conditions, cell_text) -> list[str]:
+    """Markdown rows of a planner x condition table whose entries are ``cell_text(cell summary)``."""
+    lines = ["| planner | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
+    for p in planners:
+        lines.append(f"| {p} | " + " | ".join(cell_text(result["cells"][f"{c}/{p}"]) for c in conditions) + " |")
+    return lines
+
+
 def table_markdown(result: dict, planners: Sequence[str], conditions: Sequence[str]) -> str:
     """Table I as Markdown: one row per planner, one column per condition (successes/trials, rate, interval),
     then the McNemar tests."""
-    lines = ["| planner | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
-    for p in planners:
-        cells = []
-        for c in conditions:
-            s = result["cells"][f"{c}/{p}"]
-            low, high = s["wilson95"]
-            cells.append(f"{s['successes']}/{s['trials']} ({100 * s['rate']:.0f} %, {100 * low:.0f}-{100 * high:.0f})")
-        lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    def wilson(s):
+        low, high = s["wilson95"]
+        return f"{s['successes']}/{s['trials']} ({100 * s['rate']:.0f} %, {100 * low:.0f}-{100 * high:.0f})"
+
+    def by_object(s):
+        low, high = s["object_bootstrap95"]
+        return f"{100 * s['rate']:.0f} % ({100 * low:.0f}-{100 * high:.0f})"
+
+    lines = _rate_table(result, planners, conditions, wilson)
     if all("object_bootstrap95" in result["cells"][f"{c}/{p}"] for p in planners for c in conditions):
         lines += ["", "The same rates with 95 % intervals from a bootstrap over the objects (a model's poses "
-                  "resampled together):", "", "| planner | " + " | ".join(conditions) + " |",
-                  "|---|" + "---|" * len(conditions)]
-        for p in planners:
-            cells = []
-            for c in conditions:
-                s = result["cells"][f"{c}/{p}"]
-                low, high = s["object_bootstrap95"]
-                cells.append(f"{100 * s['rate']:.0f} % ({100 * low:.0f}-{100 * high:.0f})")
-            lines.append(f"| {p} | " + " | ".join(cells) + " |")
+                  "resampled together):", ""] + _rate_table(result, planners, conditions, by_object)
     for c, test in result.get("mcnemar", {}).items():
         lines.append("")
         lines.append(f"{c}: exact McNemar, collaborative vs naive: {test['only_a']} trials only collaborative, "
