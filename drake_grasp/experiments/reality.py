@@ -496,7 +496,10 @@ def _bar_plot(result: dict, planners, conditions, path: Path) -> None:
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("grasped (Wilson 95 % interval)")
     ax.set_title("Table I through the station, with execution errors")
-    ax.legend(fontsize=8, loc="lower right")
+    n = result["cells"][f"{conditions[0]}/{planners[0]}"]["trials"]
+    ax.set_xlabel(f"condition ({n} trials per bar)")
+    # Below the axes: inside, the legend would cover bars that all reach high.
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(len(planners), 4))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
