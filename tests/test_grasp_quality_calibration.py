@@ -31,6 +31,27 @@ def test_fit_recovers_a_known_curve():
     assert np.max(np.abs(fit.probability(grid) - truth.probability(grid))) < 0.06
 
 
+def test_curve_band_and_flatness_test():
+    rng = np.random.default_rng(2)
+    graded = curves.GraspCalibration(0.95, 0.03, 0.01)
+    q = rng.uniform(0.001, 0.1, 400)
+    y = rng.uniform(size=q.size) < graded.probability(q)
+    fit = gc.fit_curve(q, y)
+    test = gc.flatness_test(q, y, fit)
+    assert test["n"] == 400 and test["p_value"] < 1e-6 and test["log_loss_fit"] < test["log_loss_constant"]
+    grid = np.array([0.01, 0.03, 0.06])
+    low, high = gc.curve_band(q, y, grid, resamples=60, seed=3)
+    assert np.all(low <= fit.probability(grid) + 1e-9) and np.all(fit.probability(grid) <= high + 1e-9)
+    assert np.all(low <= graded.probability(grid) + 0.05) and np.all(graded.probability(grid) <= high + 0.05)
+    assert np.array_equal(gc.curve_band(q, y, grid, resamples=60, seed=3)[0], low)  # seeded
+    # A constant world: the curve cannot beat a constant by much.
+    flat_y = rng.uniform(size=q.size) < 0.9
+    flat = gc.flatness_test(q, flat_y, gc.fit_curve(q, flat_y))
+    assert flat["p_value"] > 0.01 and flat["deviance"] >= 0
+    with pytest.raises(ValueError, match="q > 0"):
+        gc.flatness_test(np.zeros(3), np.ones(3, bool), fit)
+
+
 def test_bins_have_bootstrap_intervals():
     rng = np.random.default_rng(1)
     q = np.r_[np.zeros(20), rng.uniform(0.01, 0.1, 200)]

@@ -470,9 +470,10 @@ def default_work_file(tag: str) -> Path:
     return path / f"{tag}.jsonl"
 
 
-def fit_curve(quality, success) -> GraspCalibration:
+def fit_curve(quality, success, start: GraspCalibration | None = None) -> GraspCalibration:
     """Maximum-likelihood fit of the logistic ``P(q) = a / (1 + exp(-(q - m) / s))`` to the outcomes of the
-    grasps with q > 0 (bounded: ``a`` in [0.05, 0.999], ``m`` in [-0.2, 0.3], ``s`` in [1e-4, 0.2])."""
+    grasps with q > 0 (bounded: ``a`` in [0.05, 0.999], ``m`` in [-0.2, 0.3], ``s`` in [1e-4, 0.2]), from
+    nine starting points, or from ``start`` alone (a refit near a known fit, e.g. of a bootstrap resample)."""
     from scipy.optimize import minimize
 
     q = np.asarray(quality, float)
@@ -482,17 +483,22 @@ def fit_curve(quality, success) -> GraspCalibration:
 
     def nll(theta):
         a, mid, s = theta[0], theta[1], np.exp(theta[2])
-        p = np.clip(a / (1.0 + np.exp(-(q - mid) / s)), 1e-9, 1 - 1e-9)
+        with np.errstate(over="ignore"):  # exp -> inf far below the midpoint: P -> 0, as it should
+            p = np.clip(a / (1.0 + np.exp(-(q - mid) / s)), 1e-9, 1 - 1e-9)
         return -np.sum(y * np.log(p) + (1 - y) * np.log(1 - p))
 
     bounds = [(0.05, 0.999), (-0.2, 0.3), (np.log(1e-4), np.log(0.2))]
+    if start is not None:
+        starts = [[float(np.clip(start.a, 0.05, 0.999)), float(np.clip(start.m, -0.2, 0.3)),
+                   float(np.log(np.clip(start.s, 1e-4, 0.2)))]]
+    else:
+        starts = [[min(0.99, max(0.1, y.mean())), float(np.clip(m0, -0.2, 0.3)), np.log(s0)]
+                  for m0 in np.quantile(q, [0.1, 0.5]).tolist() + [-0.02] for s0 in (0.003, 0.01, 0.03)]
     best = None
-    for m0 in np.quantile(q, [0.1, 0.5]).tolist() + [-0.02]:
-        for s0 in (0.003, 0.01, 0.03):
-            x0 = [min(0.99, max(0.1, y.mean())), float(np.clip(m0, -0.2, 0.3)), np.log(s0)]
-            r = minimize(nll, x0, method="L-BFGS-B", bounds=bounds)
-            if best is None or r.fun < best.fun:
-                best = r
+    for x0 in starts:
+        r = minimize(nll, x0, method="L-BFGS-B", bounds=bounds)
+        if best is None or r.fun < best.fun:
+            best = r
     return GraspCalibration(float(best.x[0]), float(best.x[1]), float(np.exp(best.x[2])), "fit")
 
 
@@ -518,8 +524,51 @@ def binned(quality, success, n_bins: int = 10, n_boot: int = 2000, seed: int = 0
     return rows
 
 
+def curve_band(quality, success, q_grid, *, resamples: int = 200, seed: int = 0,
+               level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Pointwise bootstrap band of the fitted curve: the executions are resampled with replacement, the
+    logistic refitted (:func:`fit_curve`, started at the fit to all executions) on each resample, and the
+    band is the central ``level`` of the refitted curves at each of ``q_grid`` (shape (G,)). Returns
+    (low, high), each (G,)."""
+    q = np.asarray(quality, float)
+    y = np.asarray(success, bool)
+    grid = np.asarray(q_grid, float)
+    rng = np.random.default_rng(seed)
+    full = fit_curve(q, y)
+    curves_ = np.empty((resamples, len(grid)))
+    for i in range(resamples):
+        pick = rng.integers(0, len(q), len(q))
+        curves_[i] = fit_curve(q[pick], y[pick], start=full).probability(grid)
+    tail = 100 * (1 - level) / 2
+    low, high = np.percentile(curves_, [tail, 100 - tail], axis=0)
+    return low, high
+
+
+def flatness_test(quality, success, calibration: GraspCalibration) -> dict:
+    """Likelihood-ratio test of the fitted curve against a constant success rate, on the executions with
+    q > 0 (where the curve is fitted): ``deviance`` = 2 (log L_fit - log L_const), chi-square with 2 degrees
+    of freedom (the curve's 3 parameters against the constant's 1), its ``p_value``, and both log losses."""
+    from scipy.stats import chi2
+
+    q = np.asarray(quality, float)
+    y = np.asarray(success, bool)
+    keep = q > 0
+    q, y = q[keep], y[keep]
+    if not len(q):
+        raise ValueError("no execution with q > 0 to test")
+    p_fit = np.clip(calibration.probability(q), 1e-12, 1 - 1e-12)
+    rate = float(np.clip(y.mean(), 1e-12, 1 - 1e-12))
+    ll_fit = float(np.sum(np.where(y, np.log(p_fit), np.log1p(-p_fit))))
+    ll_const = float(np.sum(np.where(y, np.log(rate), np.log1p(-rate))))
+    deviance = max(0.0, 2.0 * (ll_fit - ll_const))
+    return {"n": int(len(q)), "log_loss_fit": -ll_fit / len(q), "log_loss_constant": -ll_const / len(q),
+            "deviance": deviance, "p_value": float(chi2.sf(deviance, 2))}
+
+
 def plot_calibration(result: dict, path: Path) -> None:
-    """Fig. 5-style plot: binned success rates with 95% bootstrap bars and the fitted curve."""
+    """Fig. 5-style plot: binned success rates with 95% bootstrap bars, the fitted curve with a refit
+    bootstrap band (:func:`curve_band`) and its likelihood-ratio test against a constant
+    (:func:`flatness_test`), both from ``result["raw"]`` when present."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -543,8 +592,16 @@ def plot_calibration(result: dict, path: Path) -> None:
     q_max = max(b["q_high"] for b in bins)
     qq = np.linspace(0, max(q_max, 1e-3) * 1.05, 300)[1:]
     sign = "-" if p["m"] >= 0 else "+"
-    ax.plot(qq, cal.probability(qq), "k-",
-            label=f"fit: P = {p['a']:.3f} / (1 + exp(-(q {sign} {abs(p['m']):.4f}) / {p['s']:.4f})), q > 0")
+    fit_label = f"fit: P = {p['a']:.3f} / (1 + exp(-(q {sign} {abs(p['m']):.4f}) / {p['s']:.4f})), q > 0"
+    raw = [r for r in result.get("raw", []) if r.get("feasible", True)]
+    if raw:
+        q_raw = np.array([r["quality"] for r in raw])
+        y_raw = np.array([bool(r["success"]) for r in raw])
+        low, high = curve_band(q_raw, y_raw, qq)
+        ax.fill_between(qq, low, high, color="0.8", label="fit: 95% bootstrap band (refitted)")
+        flat = flatness_test(q_raw, y_raw, cal)
+        fit_label += f"; against a constant: p = {flat['p_value']:.2g}"
+    ax.plot(qq, cal.probability(qq), "k-", label=fit_label)
     ax.plot([0], [0], "ks", label="model: P(0) = 0 by definition")
     ax.set_xlabel("grasp quality q (Ferrari-Canny epsilon with penalties)")
     ax.set_ylabel("success rate")
