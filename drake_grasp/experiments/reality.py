@@ -573,11 +573,13 @@ def _sweep_plot(result: dict, planners, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     t = result["translations_mm"]
-    for p in planners:
+    spread = 0.04 * (max(t) - min(t) if len(t) > 1 else 1.0)  # side by side: the intervals overlap
+    for i, p in enumerate(planners):
         cell = f"{result['condition']}/{p}"
         stats = [result["levels"][f"{x:g}"][cell] for x in t]
         rates = [s["rate"] for s in stats]
-        ax.errorbar(t, rates, yerr=[[r - s["wilson95"][0] for r, s in zip(rates, stats)],
+        x_shown = [x + (i - (len(planners) - 1) / 2) * spread for x in t]
+        ax.errorbar(x_shown, rates, yerr=[[r - s["wilson95"][0] for r, s in zip(rates, stats)],
                                     [s["wilson95"][1] - r for r, s in zip(rates, stats)]],
                     marker="o", capsize=3, label=p)
     ax.set_xlabel("camera calibration error, translation (mm, standard deviation per axis)")
