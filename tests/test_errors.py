@@ -419,24 +419,36 @@ def test_object_bootstrap_and_paired_level_tests():
     objects = [f"o{i // 4}" for i in range(100)]
     outcomes = [i // 4 != 0 for i in range(100)]  # o0 fails its 4 trials, the 24 others succeed
     low, high = reality.object_bootstrap_interval(objects, outcomes, seed=1)
-    assert low < 0.96 == pytest.approx(sum(outcomes) / 100) and high == 1.0
+    assert low < reality.wilson_interval(96, 100)[0] and high == 1.0
     assert reality.object_bootstrap_interval(objects, outcomes, seed=1) == (low, high)  # seeded
     spread = [(i % 4 != 0) for i in range(100)]  # one failure per object: no object-level spread
     assert reality.object_bootstrap_interval(objects, spread) == (pytest.approx(0.75), pytest.approx(0.75))
     assert reality.object_bootstrap_interval([], []) == (0.0, 1.0)
     with pytest.raises(ValueError):
         reality.object_bootstrap_interval(["a"], [])
-    rows = [{"key": str(i), "object": o, "results": {"database/naive": {"success": ok, "reason": "" if ok else "missed"}}}
+    # The ratio bootstrap underneath: whole groups drawn, resamples without a denominator left out.
+    assert reality.grouped_ratio_bootstrap([0], [0], ["a"]) == (pytest.approx(float("nan"), nan_ok=True),) * 2
+    low_r, high_r = reality.grouped_ratio_bootstrap([1, 0, 2], [1, 1, 0], ["a", "b", "b"], resamples=400)
+    assert (low_r, high_r) == (1.0, 2.0)  # "a" twice: 2 / 2; "b" twice: 4 / 2; one of each: 3 / 2
+    with pytest.raises(ValueError, match="one numerator"):
+        reality.grouped_ratio_bootstrap([1], [1, 1], ["a"])
+    rows = [{"key": f"{o}/{i % 4}/{i}/t0mm", "object": o,
+             "results": {"database/naive": {"success": ok, "reason": "" if ok else "missed"}}}
             for i, (o, ok) in enumerate(zip(objects, outcomes))]
     cell = reality.summarize(rows, ["database/naive"])["database/naive"]
-    assert cell["object_bootstrap95"][0] < cell["wilson95"][0] + 0.05 and cell["object_bootstrap95"][1] == 1.0
+    assert cell["object_bootstrap95"] == list(reality.object_bootstrap_interval(objects, outcomes))
+    assert cell["object_bootstrap95"][0] < cell["wilson95"][0]
     # Levels of a sweep pair trial by trial.
-    worse = [dict(r, results={"database/naive": {"success": r["results"]["database/naive"]["success"] and i % 10,
-                                                 "reason": ""}}) for i, r in enumerate(rows)]
+    worse = [dict(r, key=r["key"].replace("t0mm", "t15mm"),
+                  results={"database/naive": {"success": r["results"]["database/naive"]["success"] and i % 10,
+                                              "reason": ""}}) for i, r in enumerate(rows)]
     tests = reality.level_tests({"0": rows, "15": worse}, ["database/naive"])
     assert tests["15"]["database/naive"] == {"only_a": 9, "only_b": 0, "p_value": pytest.approx(2 / 2 ** 9)}
     with pytest.raises(ValueError, match="does not pair"):
         reality.level_tests({"0": rows, "5": rows[::-1]}, ["database/naive"])
+    other_poses = [dict(r, key=f"{r['object']}/{(i + 1) % 4}/{i}/t5mm") for i, r in enumerate(rows)]
+    with pytest.raises(ValueError, match="does not pair"):  # same objects, other trials
+        reality.level_tests({"0": rows, "5": other_poses}, ["database/naive"])
 
 
 @pytest.mark.slow  # one PR2 execution in physics (~20 s)

@@ -199,37 +199,59 @@ def _run(scenes, cells, results_path, workers, scheduler, progress, desc):
     return scene_rows(scenes, cells, done)
 
 
+def grouped_ratio_bootstrap(numerators, denominators, groups, *, resamples: int = 2000, seed: int = 0,
+                            level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of sum(numerators) / sum(denominators) when the items come in groups
+    (an object's trials or grasps): whole groups are resampled with replacement, so items of one group,
+    which agree more often than independent items, widen the interval as they should.
+
+    Parameters
+    ----------
+    numerators, denominators : (n,) each item's contribution to the ratio's numerator and denominator.
+    groups : (n,) the group of each item.
+
+    Returns
+    -------
+    (low, high) over the resamples whose denominator is positive; (nan, nan) if none is.
+    """
+    num = np.asarray(numerators, float).reshape(-1)
+    den = np.asarray(denominators, float).reshape(-1)
+    groups = np.asarray(groups).reshape(-1)
+    if not (len(num) == len(den) == len(groups)):
+        raise ValueError(f"one numerator, denominator and group per item, got {len(num)}, {len(den)} and "
+                         f"{len(groups)}")
+    labels, index = np.unique(groups, return_inverse=True)
+    if not len(labels):
+        return float("nan"), float("nan")
+    num_g = np.bincount(index, weights=num, minlength=len(labels))
+    den_g = np.bincount(index, weights=den, minlength=len(labels))
+    draw = np.random.default_rng(seed).integers(0, len(labels), size=(resamples, len(labels)))
+    top, bottom = num_g[draw].sum(axis=1), den_g[draw].sum(axis=1)
+    ok = bottom > 0
+    if not ok.any():
+        return float("nan"), float("nan")
+    tail = 100 * (1 - level) / 2
+    low, high = np.percentile(top[ok] / bottom[ok], [tail, 100 - tail])
+    return float(low), float(high)
+
+
 def object_bootstrap_interval(objects: Sequence[str], outcomes: Sequence[bool], *, resamples: int = 4000,
                               seed: int = 0, level: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap interval of a success rate whose trials are grouped by object: the objects are
-    resampled with replacement (all trials of a drawn object together), so trials of one object, which
-    succeed or fail together more often than independent trials, widen the interval as they should.
+    """Percentile bootstrap interval of a success rate whose trials are grouped by object
+    (:func:`grouped_ratio_bootstrap` with one success and one trial per trial); (0, 1) without trials.
 
     Parameters
     ----------
     objects : (n,) the object of each trial.
     outcomes : (n,) success of each trial.
-
-    Returns
-    -------
-    (low, high); (0, 1) without trials.
     """
     if len(objects) != len(outcomes):
         raise ValueError(f"objects and outcomes need equal lengths, got {len(objects)} and {len(outcomes)}")
     if not len(objects):
         return 0.0, 1.0
-    names = sorted(set(objects))
-    index = {o: i for i, o in enumerate(names)}
-    wins = np.zeros(len(names))
-    trials = np.zeros(len(names))
-    for o, ok in zip(objects, outcomes):
-        trials[index[o]] += 1
-        wins[index[o]] += bool(ok)
-    draws = np.random.default_rng(seed).integers(0, len(names), size=(resamples, len(names)))
-    rates = wins[draws].sum(axis=1) / trials[draws].sum(axis=1)
-    tail = 100 * (1 - level) / 2
-    low, high = np.percentile(rates, [tail, 100 - tail])
-    return float(low), float(high)
+    wins = np.asarray(outcomes, bool).astype(float)
+    return grouped_ratio_bootstrap(wins, np.ones_like(wins), list(objects), resamples=resamples, seed=seed,
+                                   level=level)
 
 
 def summarize(rows: Sequence[dict], cells: Sequence[str]) -> dict:
@@ -270,16 +292,15 @@ def failure_summary(result: dict, cells: Sequence[str]) -> list[str]:
     """Markdown lines: per cell the failures by category, then per object the failed trials of each cell
     (``k/n`` and their categories); objects that never failed are left out."""
     lines = ["", "Failures by category:", "", "| cell | failed | by category |", "|---|---|---|"]
+    failed = {cell: {} for cell in cells}  # cell -> object -> categories of its failed trials
     for cell in cells:
-        fails = result["cells"][cell]["failures"]
-        counts = Counter(failure_category(f["reason"]) for f in fails)
+        fails = [(f["object"], failure_category(f["reason"])) for f in result["cells"][cell]["failures"]]
+        for obj, category in fails:
+            failed[cell].setdefault(obj, []).append(category)
+        counts = Counter(category for _, category in fails)
         text = ", ".join(f"{n} {c}" for c, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
         lines.append(f"| {cell} | {len(fails)} | {text or '-'} |")
     trials = Counter(r["object"] for r in result["rows"])
-    failed = {cell: {} for cell in cells}
-    for cell in cells:
-        for f in result["cells"][cell]["failures"]:
-            failed[cell].setdefault(f["object"], []).append(failure_category(f["reason"]))
     objects = sorted({o for per in failed.values() for o in per})
     if objects:
         lines += ["", "Failed trials per object (of its trials, with their categories):", "",
@@ -547,6 +568,12 @@ def robustness_sweep(translations_mm: Sequence[float] = (0.0, 5.0, 10.0, 15.0), 
     return result
 
 
+def _untagged(scene_key: str) -> str:
+    """A scene's key without its run tag (``model/pose/seed/tag`` -> ``model/pose/seed``): the same trial
+    at every level of a sweep."""
+    return scene_key.rsplit("/", 1)[0]
+
+
 def level_tests(level_rows: dict, cells: Sequence[str]) -> dict:
     """Exact McNemar tests of each level against the first, per cell, on the paired trials: the levels
     share scenes, seeds and error directions (the i-th row of every level is the same trial, only the
@@ -558,7 +585,7 @@ def level_tests(level_rows: dict, cells: Sequence[str]) -> dict:
     out = {}
     for level in names[1:]:
         rows = level_rows[level]
-        if [r["object"] for r in rows] != [r["object"] for r in first]:
+        if [_untagged(r["key"]) for r in rows] != [_untagged(r["key"]) for r in first]:
             raise ValueError(f"level {level} does not pair with level {names[0]}: different trials")
         out[level] = {cell: mcnemar_exact([bool(r["results"][cell]["success"]) for r in first],
                                           [bool(r["results"][cell]["success"]) for r in rows]) for cell in cells}

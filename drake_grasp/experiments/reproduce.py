@@ -276,21 +276,16 @@ def bootstrap_over_objects(confidence, truth, groups, *, n_boot: int = 2000, see
         raise ValueError(f"groups needs one entry per grasp, got {groups.shape[0]} for {c.shape[0]}")
     if n_boot < 1:
         raise ValueError(f"n_boot must be >= 1, got {n_boot}")
-    labels, index = np.unique(groups, return_inverse=True)
+    from drake_grasp.experiments.reality import grouped_ratio_bootstrap
+
     confident = c >= min_confidence
-    n_conf = np.bincount(index, weights=confident, minlength=len(labels))
-    n_good = np.bincount(index, weights=confident & (g >= min_truth), minlength=len(labels))
-    value = float(n_good.sum() / n_conf.sum()) if n_conf.sum() else float("nan")
+    good = confident & (g >= min_truth)
+    value = float(good.sum() / confident.sum()) if confident.sum() else float("nan")
     low = high = float("nan")
-    if len(labels) and n_conf.sum():
-        rng = np.random.default_rng(seed)
-        draw = rng.integers(0, len(labels), size=(n_boot, len(labels)))
-        num, den = n_good[draw].sum(axis=1), n_conf[draw].sum(axis=1)
-        ok = den > 0
-        if ok.any():
-            ratios = num[ok] / den[ok]
-            low, high = (float(v) for v in np.percentile(ratios, [2.5, 97.5]))
-    return {"value": value, "low": low, "high": high, "n": int(confident.sum()), "n_groups": int(len(labels))}
+    if confident.any():
+        low, high = grouped_ratio_bootstrap(good, confident, groups, resamples=n_boot, seed=seed)
+    return {"value": value, "low": low, "high": high, "n": int(confident.sum()),
+            "n_groups": int(len(np.unique(groups)))}
 
 
 def agreement(probability, lifted, *, threshold: float = 0.5) -> dict:
