@@ -449,6 +449,20 @@ def test_object_bootstrap_and_paired_level_tests():
     other_poses = [dict(r, key=f"{r['object']}/{(i + 1) % 4}/{i}/t5mm") for i, r in enumerate(rows)]
     with pytest.raises(ValueError, match="does not pair"):  # same objects, other trials
         reality.level_tests({"0": rows, "5": other_poses}, ["database/naive"])
+    # Planners at one level pair by their failed trials' keys, equal to the test on the rows' outcomes.
+    both = [dict(r, results={"database/naive": r["results"]["database/naive"],
+                             "database/collaborative": {"success": i % 7 != 3, "reason": "" if i % 7 != 3 else "missed"}})
+            for i, r in enumerate(rows)]
+    summary = reality.summarize(both, ["database/collaborative", "database/naive"])
+    between = reality.planner_tests(summary, "database/collaborative")
+    expected = reality.mcnemar_exact([bool(r["results"]["database/collaborative"]["success"]) for r in both],
+                                     [bool(r["results"]["database/naive"]["success"]) for r in both])
+    assert between == {"database/naive": expected} and expected["only_a"] == 3 and expected["only_b"] == 13
+    with pytest.raises(ValueError, match="no cell"):
+        reality.planner_tests(summary, "database/cluster")
+    with pytest.raises(ValueError, match="not the same trials"):
+        reality.planner_tests({**summary, "database/naive": reality.summarize(both[:50], ["database/naive"])[
+            "database/naive"]}, "database/collaborative")
 
 
 @pytest.mark.slow  # one PR2 execution in physics (~20 s)

@@ -561,6 +561,9 @@ def robustness_sweep(translations_mm: Sequence[float] = (0.0, 5.0, 10.0, 15.0), 
     result = {"base_errors": dc.asdict(base), "condition": condition, "models": names,
               "poses_per_object": poses_per_object, "translations_mm": list(translations_mm), "levels": levels,
               "mcnemar_vs_first": level_tests(level_rows, [f"{condition}/{p}" for p in planners])}
+    if "collaborative" in planners:
+        result["mcnemar_between"] = {level: planner_tests(cells, f"{condition}/collaborative")
+                                     for level, cells in levels.items()}
     out = Path(out_dir) if out_dir is not None else work
     out.mkdir(parents=True, exist_ok=True)
     (out / "robustness.json").write_text(json.dumps(result, indent=1))
@@ -589,6 +592,32 @@ def level_tests(level_rows: dict, cells: Sequence[str]) -> dict:
             raise ValueError(f"level {level} does not pair with level {names[0]}: different trials")
         out[level] = {cell: mcnemar_exact([bool(r["results"][cell]["success"]) for r in first],
                                           [bool(r["results"][cell]["success"]) for r in rows]) for cell in cells}
+    return out
+
+
+def planner_tests(cells: dict, reference: str) -> dict:
+    """Exact McNemar tests of the ``reference`` cell against every other cell of one :func:`summarize` result.
+
+    The cells of one summary share their trials (each row holds every cell's result), so a trial is
+    discordant exactly when its key is among one cell's failures only; the failure lists are complete, which
+    lets a committed summary be tested without its rows.
+
+    Returns
+    -------
+    dict: cell -> :func:`mcnemar_exact` of (reference, cell): ``only_a`` the trials only the reference won.
+    """
+    if reference not in cells:
+        raise ValueError(f"no cell {reference!r} to test against (cells: {', '.join(cells)})")
+    failed = {cell: {f["key"] for f in summary["failures"]} for cell, summary in cells.items()}
+    out = {}
+    for cell, summary in cells.items():
+        if cell == reference:
+            continue
+        if summary["trials"] != cells[reference]["trials"]:
+            raise ValueError(f"{cell} has {summary['trials']} trials, {reference} {cells[reference]['trials']}: "
+                             "not the same trials")
+        only_ref, only_cell = len(failed[cell] - failed[reference]), len(failed[reference] - failed[cell])
+        out[cell] = mcnemar_exact([True] * only_ref + [False] * only_cell, [False] * only_ref + [True] * only_cell)
     return out
 
 
