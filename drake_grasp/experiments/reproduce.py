@@ -834,6 +834,7 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
     from drake_grasp.objects.models import get_model, test_set
 
     start = time.perf_counter()
+    machine = _machine()  # the commit the run starts from (the checkout may move on while it runs)
     out = Path(out_dir)
     work = out / "work"
     work.mkdir(parents=True, exist_ok=True)
@@ -874,7 +875,7 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
     files += ["scenes.json", "physics.json", "latency.json", "grasps.csv"]
     result = {"config": dc.asdict(config) | {"objects": names}, "summary": summary, "table_one": table,
               "calibration": curves, "paper": PAPER, "n_scenes": len(scene_rows), "n_physics": len(physics_rows),
-              "wall_s": round(time.perf_counter() - start, 1), "machine": _machine(), "command": command,
+              "wall_s": round(time.perf_counter() - start, 1), "machine": machine | {"load1": _machine()["load1"]}, "command": command,
               "files": files + ["results.json", "report.md"]}
     (out / "results.json").write_text(json.dumps(result, indent=1, default=_plain) + "\n")
     (out / "report.md").write_text(report_markdown(result))
