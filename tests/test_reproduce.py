@@ -1,6 +1,7 @@
 """drake-grasp reproduce (issue 12): the ground truth, the Fig. 8/9 statistics, and the quick run end to end."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -287,6 +288,19 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys):
                                                      table_one=str(table)), progress=False)
     assert {p.name: p.read_text() for p in (out / "work").glob("*.jsonl")} == work
     assert json.dumps(again["summary"], default=R._plain, sort_keys=True) == json.dumps(s, sort_keys=True)
+
+    # --replot redraws the figures and the report from the saved data alone: nothing runs again.
+    report_before = (out / "report.md").read_text()
+    for name in EXPECTED_FILES:
+        if name.endswith(".png"):
+            (out / name).unlink()
+    (out / "report.md").write_text("")
+    shutil.rmtree(out / "work")
+    assert main(["reproduce", "--out", str(out), "--replot"]) == 0
+    assert (out / "report.md").read_text() == report_before
+    assert all((out / name).is_file() for name in EXPECTED_FILES) and not (out / "work").exists()
+    assert main(["reproduce", "--out", str(tmp_path / "nothing"), "--replot"]) == 2
+    assert "holds no finished reproduce run" in capsys.readouterr().err
 
 
 def test_reproduce_cli_errors(tmp_path, capsys):

@@ -730,8 +730,12 @@ def cmd_demo(args) -> int:
 
 def cmd_reproduce(args) -> int:
     """The paper's figures and tables from our own data, into --out (resumable)."""
-    from drake_grasp.experiments.reproduce import ReproduceConfig, reproduce
+    from drake_grasp.experiments.reproduce import ReproduceConfig, render, reproduce
 
+    if args.replot:
+        result = render(args.out)
+        _log(f"redrew {len(result['files'])} files in {args.out} from its saved data; see {Path(args.out) / 'report.md'}")
+        return 0
     options = {k: v for k, v in (("poses", args.poses), ("physics_per_condition", args.physics),
                                  ("errors", args.errors), ("table_one", args.table_one)) if v is not None}
     if args.explicit_planner:
@@ -963,6 +967,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "with report.md (resumable; long without --quick)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (its work/ subfolder makes reruns resume)")
     p.add_argument("--quick", action="store_true", help="a few objects at one pose (minutes, not hours)")
+    p.add_argument("--replot", action="store_true", help="only redraw DIR's figures and report.md from the data a "
+                   "finished run saved there (nothing is run again)")
     p.add_argument("--objects", nargs="+", metavar="NAME", help="test objects (default: the test set; --quick: three)")
     p.add_argument("--poses", type=int, help="random poses per object (default 2; --quick: 1)")
     p.add_argument("--physics", type=int, metavar="N", help="grasps per condition executed in physics "

@@ -782,7 +782,7 @@ def calibration_curves() -> dict:
             out[name] = None
             continue
         keep = {k: data[k] for k in ("kind", "parameters", "bins", "n_grasps", "success_rate", "success_rate_q0",
-                                     "formula") if k in data}
+                                     "formula", "band95", "flatness") if k in data}
         if name == "recognition":
             keep["n_clouds"] = len(data.get("data", []))
             keep["n_objects"] = len({d["object"] for d in data.get("data", [])})
@@ -828,7 +828,6 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
         What ``results.json`` holds: the configuration, the summary (Fig. 7-9, agreement, runtimes), Table I,
         the calibration curves, the files written, the wall time and the machine.
     """
-    from drake_grasp.experiments import reproduce_plots as plots
     from drake_grasp.experiments.trials import make_jobs
     from drake_grasp.jobs import run_jobs
     from drake_grasp.objects.models import get_model, test_set
@@ -867,19 +866,54 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
     table = load_table_one(table_path) if table_path is not None else None
     curves = calibration_curves()
 
-    files = plots.write_all(out, scene_rows, physics_rows, summary, table, curves)
     (out / "scenes.json").write_text(json.dumps(scene_rows) + "\n")
     (out / "physics.json").write_text(json.dumps(physics_rows, indent=0) + "\n")
     (out / "latency.json").write_text(json.dumps(latency_rows, indent=0) + "\n")
     _write_grasps_csv(out / "grasps.csv", scene_rows)
-    files += ["scenes.json", "physics.json", "latency.json", "grasps.csv"]
     result = {"config": dc.asdict(config) | {"objects": names}, "summary": summary, "table_one": table,
               "calibration": curves, "paper": PAPER, "n_scenes": len(scene_rows), "n_physics": len(physics_rows),
-              "wall_s": round(time.perf_counter() - start, 1), "machine": machine | {"load1": _machine()["load1"]}, "command": command,
-              "files": files + ["results.json", "report.md"]}
+              "wall_s": round(time.perf_counter() - start, 1), "machine": machine | {"load1": _machine()["load1"]},
+              "command": command}
+    return _write_report(out, result, scene_rows, physics_rows)
+
+
+#: The data files a run writes beside its figures (``render`` reads them back).
+DATA_FILES = ["scenes.json", "physics.json", "latency.json", "grasps.csv"]
+
+
+def _write_report(out: Path, result: dict, scene_rows, physics_rows) -> dict:
+    """Every figure, then ``results.json`` (with the files' list) and ``report.md``."""
+    from drake_grasp.experiments import reproduce_plots as plots
+
+    files = plots.write_all(out, scene_rows, physics_rows, result["summary"], result["table_one"],
+                            result["calibration"])
+    result = result | {"files": files + DATA_FILES + ["results.json", "report.md"]}
     (out / "results.json").write_text(json.dumps(result, indent=1, default=_plain) + "\n")
     (out / "report.md").write_text(report_markdown(result))
     return result
+
+
+def render(out_dir) -> dict:
+    """Redraw a finished run's figures and ``report.md`` from the data it saved (nothing is planned, executed
+    or timed again): the summary, Table I and the run's facts from ``results.json``, the grasps from
+    ``scenes.json`` and ``physics.json``, and the calibration curves as committed now. For a report whose
+    text or figures changed after a long run.
+
+    Raises
+    ------
+    FileNotFoundError
+        ``out_dir`` holds no finished run.
+    """
+    out = Path(out_dir)
+    try:
+        result = json.loads((out / "results.json").read_text())
+        scene_rows = json.loads((out / "scenes.json").read_text())
+        physics_rows = json.loads((out / "physics.json").read_text())
+    except FileNotFoundError as error:
+        raise FileNotFoundError(f"{out} holds no finished reproduce run ({Path(error.filename).name} is missing)") \
+            from None
+    result["calibration"] = calibration_curves()
+    return _write_report(out, result, scene_rows, physics_rows)
 
 
 def _write_grasps_csv(path: Path, scene_rows) -> None:
@@ -906,6 +940,24 @@ def _pct(v) -> str:
 
 def _ms(v) -> str:
     return "n/a" if v is None else (f"{v:.2f} s" if v >= 1 else f"{1e3 * v:.0f} ms")
+
+
+def _fig5_consequences(fig5: dict | None) -> str:
+    """What the committed Fig. 5 curve makes of the ground truth and of the naive planner's 0.9 threshold."""
+    from drake_grasp.curves import GraspCalibration
+    from drake_grasp.planning.collaborative import NAIVE_THRESHOLD
+
+    if not fig5:
+        return "No Fig. 5 curve is committed; the provisional curve maps the qualities."
+    cal = GraspCalibration(**fig5["parameters"])
+    low, high = float(cal.probability(np.array([1e-9]))[0]), float(cal.a)
+    text = (f"Our Fig. 5 curve rises only from {low:.3f} (q -> 0) to {high:.3f}, so the ground truth is close to "
+            "that times the weight of the perturbations the metric accepts (q > 0); the paper's fell to zero for "
+            "poor grasps.")
+    if low > NAIVE_THRESHOLD:
+        text += (f" The naive planner keeps the top detection's grasps whose Fig. 5 probability exceeds "
+                 f"{NAIVE_THRESHOLD}: with this curve that is every grasp of positive quality.")
+    return text
 
 
 def report_markdown(result: dict) -> str:
@@ -1039,16 +1091,13 @@ def report_markdown(result: dict) -> str:
               "* Ground truth (Eq. 4) is our explicit metric (Ferrari-Canny with pad-coverage and centring "
               "penalties, ray-cast finger closing) with the paper's seven-point perturbation model (+-1 cm along "
               "the grasp's axes, weights 3/9 and 1/9), mapped by our Fig. 5 curve; the paper used GraspIt!'s "
-              "energy metric. Our Fig. 5 curve is still the exact world's step, so the ground truth is close to "
-              "0.993 times the fraction of perturbations the metric accepts.",
-              "* The naive planner keeps the top detection's grasps whose Fig. 5 probability exceeds 0.9; with the "
-              "step curve that is every grasp of positive quality.",
+              "energy metric. " + _fig5_consequences(cal.get("grasps")),
               f"* The physics ground truth executes a stratified sample of the returned grasps (both planners "
               f"together, {cfg['physics_per_condition']} per condition) with the free-floating PR2 gripper under "
               f"one draw each of the `{cfg['errors']}` error preset: the camera calibration error moves the grasp "
               "as it would move the perceived object, the friction and the mass are drawn; the arm's encoder "
-              "offsets have no counterpart on a floating gripper. The preset is not yet calibrated on the naive "
-              "baseline (issue 15).",
+              "offsets have no counterpart on a floating gripper. The `pr2` preset is the world Table I runs in, "
+              "its difficulty calibrated on the naive planner over the training models.",
               "* The cluster representation is always evaluated explicitly in our planner (as in the paper's "
               "simulated tests); there is no regression over cluster grasps, so the paper's +2.3 s is compared "
               "with our cluster evaluation's share of the plan.",

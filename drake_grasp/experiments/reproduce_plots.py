@@ -251,7 +251,12 @@ def fig5(grasps: dict, path: Path) -> None:
     p = grasps["parameters"]
     cal = GraspCalibration(p["a"], p["m"], p["s"])
     q = np.linspace(0, max(x.max(), 1e-3) * 1.05, 400)
-    ax.plot(q, cal.probability(q), "k-", label="fitted curve (0 at q <= 0)")
+    if grasps.get("band95"):  # the calibration's refit bootstrap band, as committed
+        band = grasps["band95"]
+        ax.fill_between(band["quality"], band["low"], band["high"], color="0.85", label="fit: 95 % refit band")
+    flat = grasps.get("flatness")
+    ax.plot(q, cal.probability(q), "k-", label="fitted curve (0 at q <= 0)" +
+            (f"; against a constant: p = {flat['p_value']:.2g}" if flat else ""))
     ax.set_xlabel("grasp quality q")
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.05)
