@@ -146,6 +146,28 @@ def test_agreement_by_hand():
         R.agreement([0.5], [2])
 
 
+def test_physics_fig9_weights_each_execution_by_its_stratum():
+    cell = "novel/naive"
+    # Returned: 8 grasps of ground truth 0.1 (stratum 0) and 2 of 0.9 (stratum 3), all confident.
+    scenes = [{"object": "a", "cells": {cell: {"n": 5, "confidence": [0.95] * 5, "ground_truth": [0.1] * 4 + [0.9]}}},
+              {"object": "b", "cells": {cell: {"n": 5, "confidence": [0.95] * 4 + [0.5],
+                                               "ground_truth": [0.1] * 4 + [0.9]}}}]
+    # Executed: two of stratum 0 (one lifted) and both of stratum 3 (lifted, one of them not confident).
+    physics = [{"cell": cell, "model": "a", "ground_truth": 0.1, "confidence": 0.95, "success": True},
+               {"cell": cell, "model": "b", "ground_truth": 0.1, "confidence": 0.95, "success": False},
+               {"cell": cell, "model": "a", "ground_truth": 0.9, "confidence": 0.95, "success": True},
+               {"cell": cell, "model": "b", "ground_truth": 0.9, "confidence": 0.5, "success": True},
+               {"cell": "novel/collaborative", "model": "a", "ground_truth": 0.9, "confidence": 0.9, "success": False}]
+    d = R.physics_fig9(scenes, physics, cell, n_boot=200)
+    # Weights 8/2 = 4 (stratum 0) and 2/2 = 1 (stratum 3); confident: 4 lifted + 4 not + 1 lifted.
+    assert d["value"] == pytest.approx(5 / 9) and d["unweighted"] == pytest.approx(2 / 3)
+    assert (d["n"], d["n_executed"], d["n_groups"]) == (3, 4, 2)
+    assert d["low"] <= d["value"] <= d["high"]
+    assert (d["low"], d["high"]) == (0.0, 1.0)  # object a twice: 10 / 10; b twice: 0 / 8
+    none = R.physics_fig9(scenes, [], cell)
+    assert none["n"] == 0 and np.isnan(none["value"])
+
+
 def test_perturbation_mask_and_stats():
     q = np.array([[0.1, 0.1, 0.1, 0.0, 0.0, 0.1, 0.1], [0.1] * 7, [0.0, 0.1, 0, 0, 0.1, 0, 0]])
     masks = R.perturbation_mask(q)

@@ -288,6 +288,47 @@ def bootstrap_over_objects(confidence, truth, groups, *, n_boot: int = 2000, see
             "n_groups": int(len(np.unique(groups)))}
 
 
+def physics_fig9(scene_rows, physics_rows, cell: str, *, n_boot: int = 2000, seed: int = 0,
+                 min_confidence: float = FIG9_CONFIDENCE) -> dict:
+    """Fig. 9 by the stricter ground truth: the fraction of a cell's returned grasps with confidence
+    >= ``min_confidence`` that lift in physics, estimated from the executed sample.
+
+    The sample is stratified over the Eq. 4 ground truth (:data:`STRATA`), so an executed grasp of
+    stratum b stands for N_b / n_b returned grasps (N_b returned, n_b executed in that stratum): the
+    estimate is the weighted lifted fraction of the executed confident grasps, with a percentile
+    bootstrap over objects (:func:`~drake_grasp.experiments.reality.grouped_ratio_bootstrap`; the weights
+    are held at the full sample's).
+
+    Returns
+    -------
+    dict
+        ``value`` (NaN without an executed confident grasp), ``low``, ``high``, ``n`` (executed confident
+        grasps), ``n_executed``, ``n_groups`` (their objects), ``unweighted`` (their plain lifted fraction).
+    """
+    from drake_grasp.experiments.reality import grouped_ratio_bootstrap
+
+    returned = pooled(scene_rows, cell)
+    population = np.bincount(_stratum(returned["ground_truth"]), minlength=len(STRATA) - 1)
+    rows = [r for r in physics_rows if r["cell"] == cell]
+    nan = float("nan")
+    out = {"value": nan, "low": nan, "high": nan, "n": 0, "n_executed": len(rows), "n_groups": 0, "unweighted": nan}
+    if not rows:
+        return out
+    stratum = _stratum([r["ground_truth"] for r in rows])
+    executed = np.bincount(stratum, minlength=len(STRATA) - 1)
+    weight = population[stratum] / executed[stratum]
+    confident = np.array([r["confidence"] >= min_confidence for r in rows])
+    lifted = np.array([bool(r["success"]) for r in rows])
+    objects = np.array([r["model"] for r in rows])
+    if not confident.any():
+        return out
+    num, den = weight * (lifted & confident), weight * confident
+    low, high = grouped_ratio_bootstrap(num, den, objects, resamples=n_boot, seed=seed)
+    return out | {"value": float(num.sum() / den.sum()), "low": low, "high": high, "n": int(confident.sum()),
+                  "n_groups": int(len(np.unique(objects[confident]))),
+                  "unweighted": float(lifted[confident].mean())}
+
+
 def agreement(probability, lifted, *, threshold: float = 0.5) -> dict:
     """How well ground-truth probabilities predict physics outcomes.
 
@@ -335,8 +376,16 @@ def agreement(probability, lifted, *, threshold: float = 0.5) -> dict:
     }
 
 
-def stratified_sample(values, n: int, *, bins: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0 + 1e-9),
-                      seed: int = 0) -> np.ndarray:
+#: Ground-truth strata of the physics sample (:func:`stratified_sample`, :func:`physics_fig9`).
+STRATA = (0.0, 0.25, 0.5, 0.75, 1.0 + 1e-9)
+
+
+def _stratum(values, bins: Sequence[float] = STRATA) -> np.ndarray:
+    return np.clip(np.searchsorted(np.asarray(bins, float), np.asarray(values, float), side="right") - 1,
+                   0, len(bins) - 2)
+
+
+def stratified_sample(values, n: int, *, bins: Sequence[float] = STRATA, seed: int = 0) -> np.ndarray:
     """Indices of ``n`` items drawn without replacement, spread over the bins of ``values`` (N,): the
     bins take turns (round robin, a random member each time), so rare ground-truth ranges are sampled
     too. Returns (min(n, N),) sorted indices; deterministic for a seed."""
@@ -344,7 +393,7 @@ def stratified_sample(values, n: int, *, bins: Sequence[float] = (0.0, 0.25, 0.5
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     rng = np.random.default_rng(seed)
-    which = np.clip(np.searchsorted(np.asarray(bins, float), v, side="right") - 1, 0, len(bins) - 2)
+    which = _stratum(v, bins)
     pools = [list(rng.permutation(np.flatnonzero(which == b))) for b in range(len(bins) - 1)]
     picked: list[int] = []
     while len(picked) < min(n, len(v)):
@@ -678,8 +727,10 @@ def summarize(scene_rows, physics_rows, latency_rows, *, n_boot: int = 2000, see
                                                    for c in CONDITIONS]:
         agree[label] = agreement([r["ground_truth"] for r in rows], [bool(r["success"]) for r in rows])
     runtime = runtime_summary(latency_rows)
+    fig9_physics = {cell: physics_fig9(scene_rows, physics_rows, cell, n_boot=n_boot, seed=seed) for cell in CELLS}
     return {"fig7": fig7, "fig8": {"thresholds": thresholds.tolist(), "levels": list(FIG8_LEVELS), "cells": fig8},
             "fig9": {"min_confidence": FIG9_CONFIDENCE, "min_ground_truth": FIG9_GROUND_TRUTH, "cells": fig9},
+            "fig9_physics": {"min_confidence": FIG9_CONFIDENCE, "cells": fig9_physics},
             "agreement": agree, "runtime": runtime}
 
 
@@ -895,8 +946,8 @@ def _write_report(out: Path, result: dict, scene_rows, physics_rows) -> dict:
 
 def render(out_dir) -> dict:
     """Redraw a finished run's figures and ``report.md`` from the data it saved (nothing is planned, executed
-    or timed again): the summary, Table I and the run's facts from ``results.json``, the grasps from
-    ``scenes.json`` and ``physics.json``, and the calibration curves as committed now. For a report whose
+    or timed again): Table I and the run's facts from ``results.json``, the statistics recomputed from
+    ``scenes.json``, ``physics.json`` and ``latency.json``, and the calibration curves as committed now. For a report whose
     text or figures changed after a long run.
 
     Raises
@@ -912,6 +963,12 @@ def render(out_dir) -> dict:
     except FileNotFoundError as error:
         raise FileNotFoundError(f"{out} holds no finished reproduce run ({Path(error.filename).name} is missing)") \
             from None
+    try:
+        latency_rows = json.loads((out / "latency.json").read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{out} holds no finished reproduce run (latency.json is missing)") from None
+    cfg = result["config"]
+    result["summary"] = summarize(scene_rows, physics_rows, latency_rows, n_boot=cfg["n_boot"], seed=cfg["seed"])
     result["calibration"] = calibration_curves()
     return _write_report(out, result, scene_rows, physics_rows)
 
@@ -1009,6 +1066,18 @@ def report_markdown(result: dict) -> str:
               "evaluation throughout gives quite similar results to regression. The figure's bar heights are not "
               "stated in the text. The issue's aim: at least 0.90 for the collaborative planner in both "
               "conditions.", "",
+              "### Fig. 9 by the physics ground truth", "",
+              "The fraction of returned grasps with confidence >= 0.6 that lift when executed (the free-floating "
+              "gripper under the error model), estimated from the stratified physics sample: each executed grasp "
+              "weighted by the returned grasps of its ground-truth stratum it stands for; 95 % bootstrap over "
+              "objects.", "",
+              "| condition | planner | lifted (weighted) | 95 % bootstrap over objects | executed confident grasps | "
+              "unweighted | objects |", "|---|---|---|---|---|---|---|"]
+    for cell, d in s.get("fig9_physics", {}).get("cells", {}).items():
+        condition, planner = cell.split("/")
+        lines.append(f"| {condition} | {planner} | {_pct(d['value'])} | {_pct(d['low'])}-{_pct(d['high'])} | "
+                     f"{d['n']} of {d['n_executed']} | {_pct(d['unweighted'])} | {d['n_groups']} |")
+    lines += ["",
               "### What limits the ground truth", "",
               "Fraction of returned grasps the metric accepts on the true model, for the grasp itself and each "
               "+-1 cm perturbation of Eq. 4 (x approach, y closing, z across the fingers), and the fraction whose "

@@ -94,27 +94,47 @@ def fig8(summary: dict, path: Path) -> None:
 
 
 def fig9(summary: dict, path: Path) -> None:
-    """Fig. 9's metric for the four conditions with bootstrap intervals over objects."""
+    """Fig. 9's metric for the four conditions with bootstrap intervals over objects; beside each bar, when the
+    run executed grasps, the same confident grasps judged by physics (lifted, hatched)."""
     plt = _plt()
     f9 = summary["fig9"]
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    physics = summary.get("fig9_physics", {}).get("cells", {})
+    fig, ax = plt.subplots(figsize=(7.2, 4.4))
     labels, x = [], 0
+
+    def bar(pos, d, colour, hatch, n_text):
+        v = d["value"] if np.isfinite(d["value"]) else 0.0
+        lo = d["low"] if np.isfinite(d["low"]) else v
+        hi = d["high"] if np.isfinite(d["high"]) else v
+        ax.bar(pos, v, 0.38, color=colour, hatch=hatch, edgecolor="white" if hatch else None,
+               yerr=[[max(0.0, v - lo)], [max(0.0, hi - v)]], capsize=3)
+        ax.text(pos, 0.02, n_text, ha="center", fontsize=6, color="white" if v > 0.1 else "black")
+
     for condition in CONDITIONS:
         for planner in _planners(f9["cells"]):
-            d = f9["cells"].get(f"{condition}/{planner}")
+            cell = f"{condition}/{planner}"
+            d = f9["cells"].get(cell)
             if d is None:
                 continue
-            v = d["value"] if np.isfinite(d["value"]) else 0.0
-            lo = d["low"] if np.isfinite(d["low"]) else v
-            hi = d["high"] if np.isfinite(d["high"]) else v
-            ax.bar(x, v, 0.7, color=COLOURS.get(planner, "tab:gray"), yerr=[[max(0.0, v - lo)], [max(0.0, hi - v)]], capsize=4)
-            ax.text(x, 0.02, f"n={d['n']}", ha="center", fontsize=7, color="white" if v > 0.1 else "black")
+            colour = COLOURS.get(planner, "tab:gray")
+            with_physics = cell in physics and physics[cell]["n"] > 0
+            bar(x - 0.2 if with_physics else x, d, colour, None, f"n={d['n']}")
+            if with_physics:
+                bar(x + 0.2, physics[cell], colour, "//", f"n={physics[cell]['n']}")
             labels.append(f"{condition}\n{planner.replace('_', chr(10))}")
             x += 1
     ax.set_xticks(range(len(labels)), labels, fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.axhline(0.9, color="0.5", lw=0.8, ls=":")
-    ax.set_ylabel(f"ground truth >= {f9['min_ground_truth']:g} among confidence >= {f9['min_confidence']:g}")
+    ax.set_ylabel(f"among confidence >= {f9['min_confidence']:g}: good grasps")
+    if physics:
+        from matplotlib.patches import Patch
+
+        ax.legend(handles=[Patch(facecolor="0.5", label=f"Eq. 4 ground truth >= {f9['min_ground_truth']:g}"),
+                           Patch(facecolor="0.5", hatch="//", edgecolor="white",
+                                 label="lifted in physics (weighted sample)")], fontsize=7, loc="upper center",
+                  ncol=2)
+        ax.set_ylim(0, 1.18)
     ax.set_title("Fig. 9 (95 % bootstrap intervals over objects)")
     ax.grid(alpha=0.3, axis="y")
     _save(fig, path)
