@@ -290,3 +290,8 @@ def test_the_grasp_calibration_reads_its_committed_executions_back_through_the_r
     q = np.linspace(1e-6, max(r["quality"] for r in raw), 500)
     refit = GraspCalibration(**result["parameters"]).probability(q)
     np.testing.assert_allclose(refit, GraspCalibration(**committed["parameters"]).probability(q), rtol=0, atol=1e-3)
+    # The stored band and flatness test come from the stored rows: the band (refits of resamples) is the
+    # committed one exactly, the test (of the refitted curve) within the refit's movement.
+    assert result["band95"] == committed["band95"]
+    assert result["flatness"]["n"] == committed["flatness"]["n"]
+    assert result["flatness"]["p_value"] == pytest.approx(committed["flatness"]["p_value"], abs=0.02)

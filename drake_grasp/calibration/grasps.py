@@ -39,6 +39,7 @@ import dataclasses as dc
 import functools
 import hashlib
 import json
+import math
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -565,6 +566,34 @@ def flatness_test(quality, success, calibration: GraspCalibration) -> dict:
             "deviance": deviance, "p_value": float(chi2.sf(deviance, 2))}
 
 
+#: Qualities at which the stored band is evaluated (``band95`` in ``grasps.json``), as fractions of the
+#: largest executed quality.
+BAND_GRID = 40
+
+
+def fit_checks(raw: list[dict], calibration: GraspCalibration, *, resamples: int = 200, seed: int = 0) -> dict:
+    """What ``grasps.json`` stores beside the fit: the refit bootstrap band (:func:`curve_band`) on
+    :data:`BAND_GRID` qualities in (0, max q] and the likelihood-ratio test against a constant
+    (:func:`flatness_test`), both from the executed rows ``raw`` (``quality``, ``success``; rows with
+    ``feasible`` false are left out) as stored, so the file's own rows reproduce them."""
+    rows = [r for r in raw if r.get("feasible", True)]
+    q = np.array([r["quality"] for r in rows], float)
+    y = np.array([bool(r["success"]) for r in rows])
+    grid = np.linspace(0.0, max(float(q.max()), 1e-3), BAND_GRID + 1)[1:]
+    low, high = curve_band(q, y, grid, resamples=resamples, seed=seed)
+    return {"band95": {"quality": [_stored(v) for v in grid], "low": [_stored(v) for v in low],
+                       "high": [_stored(v) for v in high], "resamples": resamples, "seed": seed},
+            "flatness": {k: (_stored(v) if isinstance(v, float) else v)
+                         for k, v in flatness_test(q, y, calibration).items()}}
+
+
+def _stored(v: float) -> float:
+    """A float as stored: at least 6 decimals and 7 significant digits (epsilons of 1e-5 keep theirs)."""
+    if v == 0 or not math.isfinite(v):
+        return v
+    return round(v, max(6, 6 - math.floor(math.log10(abs(v)))))
+
+
 def plot_calibration(result: dict, path: Path) -> None:
     """Fig. 5-style plot: binned success rates with 95% bootstrap bars, the fitted curve with a refit
     bootstrap band (:func:`curve_band`) and its likelihood-ratio test against a constant
@@ -593,14 +622,14 @@ def plot_calibration(result: dict, path: Path) -> None:
     qq = np.linspace(0, max(q_max, 1e-3) * 1.05, 300)[1:]
     sign = "-" if p["m"] >= 0 else "+"
     fit_label = f"fit: P = {p['a']:.3f} / (1 + exp(-(q {sign} {abs(p['m']):.4f}) / {p['s']:.4f})), q > 0"
-    raw = [r for r in result.get("raw", []) if r.get("feasible", True)]
-    if raw:
-        q_raw = np.array([r["quality"] for r in raw])
-        y_raw = np.array([bool(r["success"]) for r in raw])
-        low, high = curve_band(q_raw, y_raw, qq)
-        ax.fill_between(qq, low, high, color="0.8", label="fit: 95% bootstrap band (refitted)")
-        flat = flatness_test(q_raw, y_raw, cal)
-        fit_label += f"; against a constant: p = {flat['p_value']:.2g}"
+    checks = {k: result[k] for k in ("band95", "flatness") if k in result}
+    if len(checks) < 2 and any(r.get("feasible", True) for r in result.get("raw", [])):
+        checks = fit_checks(result["raw"], cal)
+    if checks:
+        band = checks["band95"]
+        ax.fill_between(band["quality"], band["low"], band["high"], color="0.8",
+                        label="fit: 95% bootstrap band (refitted)")
+        fit_label += f"; against a constant: p = {checks['flatness']['p_value']:.2g}"
     ax.plot(qq, cal.probability(qq), "k-", label=fit_label)
     ax.plot([0], [0], "ks", label="model: P(0) = 0 by definition")
     ax.set_xlabel("grasp quality q (Ferrari-Canny epsilon with penalties)")
@@ -720,8 +749,9 @@ def run_grasp_calibration(models: list[str] | None = None, n_grasps: int = 440, 
             "quality_params_digest": QualityParams().digest(),
             "robot_model_digest": pr2_model.model_digest(),
         },
-        "raw": [{k: (round(v, 6) if isinstance(v, float) else v) for k, v in r.items()} for r in raw],
+        "raw": [{k: (_stored(v) if isinstance(v, float) else v) for k, v in r.items()} for r in raw],
     }
+    result |= fit_checks(result["raw"], cal)
     if write:
         out = Path(out_dir) if out_dir is not None else calibration_path().parent
         out.mkdir(parents=True, exist_ok=True)
