@@ -58,9 +58,10 @@ Together the gripper misses its planned pose by about 5 mm per axis: the paper's
   class; real containers are full, half full or empty, and heavier or lighter materials (glass against
   plastic) change the mass by such factors. Every test object stays far below the arm's 1.8 kg payload.
 
-The preset is the starting point of the world-difficulty calibration of issue 15 (scale the geometric
-errors with :func:`scaled` until the naive planner on the training models succeeds about as often as on
-the real PR2); see :mod:`drake_grasp.experiments.reality`.
+The world's difficulty was then calibrated on the naive planner over the training models (the geometric
+errors scaled by 1, 2 and 3 with :func:`scaled`, :func:`drake_grasp.experiments.reality.calibrate_world`):
+scale 1 succeeded as often as the naive planner did on the real PR2 (84 %), so the preset is kept as
+it is.
 """
 
 from __future__ import annotations
