@@ -60,8 +60,8 @@ Together the gripper misses its planned pose by about 5 mm per axis: the paper's
 
 The world's difficulty was then calibrated on the naive planner over the training models (the geometric
 errors scaled by 1, 2 and 3 with :func:`scaled`, :func:`drake_grasp.experiments.reality.calibrate_world`):
-scale 1 gave 53 of 62 (85 %; 81 % rechecked in the final world) against the real PR2's 84 %, so the preset is kept as
-it is.
+scale 1 gave 53 of 62 (85 %; 81 % rechecked in the final world) against the real PR2's 84 %, so the
+preset is kept as it is.
 """
 
 from __future__ import annotations
