@@ -307,9 +307,11 @@ def combine(proposals: Sequence[GraspSet], evaluators: Sequence[Evaluator], weig
 
 
 def _evaluate(evaluators, r: int, X: np.ndarray) -> np.ndarray:
-    """evaluators[r](X), checked: shape (len(X),), finite."""
+    """evaluators[r](X), checked: shape (len(X),), finite. X are pooled poses (validated by their
+    GraspSets), passed with ``checked=True`` to an evaluator that sets ``accepts_checked``."""
     n = len(X)
-    c = np.asarray(evaluators[r](X), dtype=np.float64)
+    ev = evaluators[r]
+    c = np.asarray(ev(X, checked=True) if getattr(ev, "accepts_checked", False) else ev(X), dtype=np.float64)
     if c.shape != (n,):
         raise ValueError(f"evaluators[{r}] returned shape {c.shape}, expected ({n},)")
     if not np.all(np.isfinite(c)):
@@ -360,7 +362,9 @@ def _bounds(evaluator, X: np.ndarray, tight: bool = False):
     ``upper_bound(X, tight=True)`` of an evaluator with ``tight_bound = True`` (a costlier one)."""
     f = getattr(evaluator, "upper_bound", None)
     if callable(f):
-        b = np.asarray(f(X, tight=True) if tight else f(X), dtype=np.float64)
+        # X are pooled poses (validated by their GraspSets): see _evaluate.
+        kw = {"checked": True} if getattr(evaluator, "accepts_checked", False) else {}
+        b = np.asarray(f(X, tight=True, **kw) if tight else f(X, **kw), dtype=np.float64)
         if b.shape != (len(X),) or np.any(np.isnan(b)):
             raise ValueError(f"upper_bound returned shape {b.shape} or NaN, expected ({len(X)},) values")
         return b
@@ -428,9 +432,18 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
     known[:, ~active] = True
     wa = np.where(active, w, 0.0)
     floor = float(min_confidence)
+    # terms[g, r]: the known value w/o weight where known (0 for the inactive columns), else the
+    # bound; kept up to date in place by run and tighten (the same matrix as
+    # np.where(known, np.nan_to_num(comps), bound), never rebuilt). up(g) = terms[g] @ wa, cached
+    # until terms change.
+    terms = np.where(known, 0.0, bound)
+    cache = [None]
 
     def up():
-        return np.where(known, np.nan_to_num(comps), bound) @ wa
+        if cache[0] is None:
+            cache[0] = terms @ wa
+            cache[0].flags.writeable = False  # shared between calls
+        return cache[0]
 
     def run(r, idx):
         if not len(idx):
@@ -440,12 +453,16 @@ def _lazy_consensus(pool: GraspSet, evaluators, w, active, min_confidence, merge
             raise _BoundViolated
         comps[idx, r] = c
         known[idx, r] = True
+        terms[idx, r] = c
+        cache[0] = None
 
     def tighten(r, idx):
         idx = idx[~tightened[idx, r] & ~known[idx, r]]
         if len(idx):
             bound[idx, r] = np.minimum(bound[idx, r], _bounds(evaluators[r], X[idx], tight=True))
             tightened[idx, r] = True
+            terms[idx, r] = bound[idx, r]
+            cache[0] = None
 
     def greedy(cands):
         """Pool indices the greedy merge keeps among the fully known ``cands`` (pool order)."""

@@ -282,7 +282,10 @@ class GraspRegressor:
     def match_known(self, X_query) -> np.ndarray:
         """(N,) index of the known grasp each query equals (every pose entry within
         :attr:`MATCH_TOL`), -1 where none."""
-        Xq = as_poses(X_query, "X_query")
+        return self._match_known(as_poses(X_query, "X_query"))
+
+    def _match_known(self, Xq: np.ndarray) -> np.ndarray:
+        """:meth:`match_known` of validated queries Xq (N, 4, 4)."""
         n, M = len(Xq), len(self)
         out = np.full(n, -1, dtype=np.intp)
         if n == 0 or M == 0:
@@ -305,19 +308,22 @@ class GraspRegressor:
             out[todo[same]] = j[same]
         return out
 
-    def upper_bound(self, X_query, tight: bool = False) -> np.ndarray:
+    def upper_bound(self, X_query, tight: bool = False, *, checked: bool = False) -> np.ndarray:
         """(N,) upper bounds of the regression at the queries: the cached value where a query is a
         known grasp (:meth:`known_values`); elsewhere, for a symmetric model with ``tight``, the
         second term of Eq. 3 over every known grasp, max_h c_h sup_delta N(g, R(delta) h) (closed
-        form, no integral: :meth:`_sup_bound`), else :attr:`max_confidence`."""
-        Xq = as_poses(X_query, "X_query")
+        form, no integral: :meth:`_sup_bound`), else :attr:`max_confidence`.
+
+        ``checked=True``: X_query is already a float64 (N, 4, 4) array of rigid transforms (a
+        caller that validated it, e.g. once per plan); the check is skipped."""
+        Xq = X_query if checked else as_poses(X_query, "X_query")
         n = len(Xq)
         out = np.full(n, self.max_confidence)
         if n == 0 or len(self) == 0:
             return out
         rest = np.arange(n)
         if self.reuse_known and self.max_neighbors is None:
-            j = self.match_known(Xq)
+            j = self._match_known(Xq)
             hit = j >= 0
             if hit.any():
                 out[hit] = self.known_values()[j[hit]]
@@ -402,7 +408,7 @@ class GraspRegressor:
 
     # -- evaluation --------------------------------------------------------------------------
     def __call__(self, X_query, method: str = "truncated", return_bound: bool = False,
-                 tolerance: float = 0.0):
+                 tolerance: float = 0.0, *, checked: bool = False):
         """Regressed confidence of each query grasp.
 
         Parameters
@@ -420,6 +426,9 @@ class GraspRegressor:
             midpoint, within ``tolerance`` of the computed value, without quadrature (see
             :meth:`_sym_solve`). 0: every value computed. Queries equal to a known grasp take its
             cached value (:meth:`known_values`, always computed with 0).
+        checked : bool, default False
+            True: X_query is already a float64 (N, 4, 4) array of rigid transforms (validated by
+            the caller, e.g. once per plan); the check is skipped.
 
         Returns
         -------
@@ -428,12 +437,12 @@ class GraspRegressor:
         """
         if method not in _METHODS:
             raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
-        Xq = as_poses(X_query, "X_query")
+        Xq = X_query if checked else as_poses(X_query, "X_query")
         n = len(Xq)
         self.last_pairs = 0
         if (self.reuse_known and method == "truncated" and self.max_neighbors is None and n
                 and len(self)):
-            j = self.match_known(Xq)
+            j = self._match_known(Xq)
             hit = j >= 0
             if hit.any():
                 out = np.empty(n)

@@ -29,6 +29,7 @@ import os
 import numpy as np
 
 from drake_grasp.core import GraspRegressor, GraspSet, merge_near_duplicates
+from drake_grasp.core._validation import as_poses
 from drake_grasp.core.perturbation import PERTURBATION_WEIGHTS, perturb
 from drake_grasp.curves import GraspCalibration, load_grasp_calibration
 from drake_grasp.planning.grasp_database import load_model_grasps
@@ -192,16 +193,52 @@ def evaluate_explicit(X_WG, model: str, X_WO, widths=None, *, calibration: Grasp
 class ModelEvaluator:
     """Evaluator ``f(X_WG (N,4,4)) -> (N,)`` of one detection for the combiner: regression (default) or
     explicit evaluation of ``model`` at ``X_WO``. ``tolerance`` (regression on a symmetric model): each
-    value within this of the computed one (:data:`REGRESSION_TOLERANCE` by default, 0: exact)."""
+    value within this of the computed one (:data:`REGRESSION_TOLERANCE` by default, 0: exact).
+
+    The regressor (:func:`model_regressor`) and the inverse pose X_OW are looked up once, on first use,
+    and kept for the evaluator's life (one plan): the per-call lookup checked the database file's
+    modification time, which cost more than many of the calls themselves. ``accepts_checked``: the
+    combiner (:func:`drake_grasp.core.combine`) passes ``checked=True`` for its pooled poses, which
+    its GraspSets validated once, and the regression then skips its own check of them.
+    """
+
+    #: The combiner may call ``f(X, checked=True)`` and ``upper_bound(X, tight, checked=True)`` on
+    #: poses it validated (see :func:`drake_grasp.core.combine`).
+    accepts_checked = True
 
     def __init__(self, model: str, X_WO, explicit: bool = False, tolerance: float = REGRESSION_TOLERANCE):
         self.model, self.X_WO, self.explicit = model, _pose(X_WO), bool(explicit)
         self.tolerance = float(tolerance)
+        self._reg: GraspRegressor | None = None
+        self._X_OW: np.ndarray | None = None
+        self._X_WO_checked = False
 
-    def __call__(self, X_WG) -> np.ndarray:
+    @property
+    def regressor(self) -> GraspRegressor:
+        """The model's regressor, looked up once (:func:`model_regressor`)."""
+        if self._reg is None:
+            self._reg = model_regressor(self.model)
+        return self._reg
+
+    def _model_frame(self, X_WG, checked: bool) -> tuple[np.ndarray, bool]:
+        """(X_OG (N, 4, 4), whether it is known to be rigid): X_OW @ X_WG, the same product as
+        :func:`evaluate_on_model`'s. With ``checked`` (X_WG validated by the caller) X_WO is validated
+        once, and then the product needs no check (a product of rigid transforms)."""
+        if self._X_OW is None:
+            self._X_OW = _inverse(self.X_WO)
+        X_OG = self._X_OW @ _poses(X_WG)
+        if checked and not self._X_WO_checked:
+            as_poses(self.X_WO, "X_WO")
+            self._X_WO_checked = True
+        return X_OG, checked
+
+    def __call__(self, X_WG, checked: bool = False) -> np.ndarray:
         if self.explicit:
             return evaluate_explicit(X_WG, self.model, self.X_WO)
-        return evaluate_on_model(X_WG, self.model, self.X_WO, self.tolerance)
+        X_OG, ok = self._model_frame(X_WG, checked)
+        if len(X_OG) == 0:
+            return np.zeros(0)
+        return np.asarray(self.regressor(X_OG, tolerance=self.tolerance, checked=ok), float)
 
     @property
     def max_confidence(self) -> float:
@@ -209,7 +246,7 @@ class ModelEvaluator:
         :attr:`~drake_grasp.core.GraspRegressor.max_confidence`, or the explicit calibration's ceiling."""
         if self.explicit:
             return float(max(load_grasp_calibration().a, 0.0))
-        return model_regressor(self.model).max_confidence
+        return self.regressor.max_confidence
 
     @property
     def cost(self) -> float:
@@ -217,23 +254,24 @@ class ModelEvaluator:
         and more), regression on a symmetric model ~8 (its pair integrals), otherwise 1."""
         if self.explicit:
             return 100.0
-        return 8.0 if model_regressor(self.model).symmetric else 1.0
+        return 8.0 if self.regressor.symmetric else 1.0
 
     @property
     def tight_bound(self) -> bool:
         """Whether ``upper_bound(X, tight=True)`` is tighter (and costlier): regression on a rotationally
         symmetric model (the second term of Eq. 3 in closed form)."""
-        return not self.explicit and model_regressor(self.model).symmetric
+        return not self.explicit and self.regressor.symmetric
 
-    def upper_bound(self, X_WG, tight: bool = False) -> np.ndarray:
+    def upper_bound(self, X_WG, tight: bool = False, checked: bool = False) -> np.ndarray:
         """(N,) upper bounds of this evaluator at world-frame grasps, for the combiner: with regression
         the regressor's :meth:`~drake_grasp.core.GraspRegressor.upper_bound` (exact at the model's own
         grasps, cached; with ``tight`` on a symmetric model also the closed-form second term of Eq. 3),
-        with the explicit metric its ceiling."""
+        with the explicit metric its ceiling. ``checked``: X_WG already validated (the combiner's pool)."""
         X = _poses(X_WG)
         if self.explicit or len(X) == 0:
             return np.full(len(X), self.max_confidence)
-        return model_regressor(self.model).upper_bound(_inverse(self.X_WO) @ X, tight=tight)
+        X_OG, ok = self._model_frame(X, checked)
+        return self.regressor.upper_bound(X_OG, tight=tight, checked=ok)
 
     def __repr__(self) -> str:
         return f"ModelEvaluator({self.model!r}, {'explicit' if self.explicit else 'regression'})"
