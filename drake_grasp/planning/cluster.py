@@ -912,6 +912,29 @@ def _fixed_thresholds(step: float) -> tuple[float, float, float, float]:
 _FIXED_BLOCK = 1 << 16
 #: The fixed-pose score looks for collisions on every this-many-th point first.
 _COLLISION_STRIDE = 16
+#: Rows per matrix product within a block of the fixed-pose score. OpenBLAS multiplies a few rows by
+#: the (3, N) points about three times faster per element than 24 rows or more (measured on the
+#: development VM: ~2 against ~6 ns per element), and every row count of at least 5 gives the same
+#: values (see :func:`_row_pieces`).
+_PIECE_ROWS = 16
+#: Blocks with fewer rows than this are multiplied whole (their pieces would be too short).
+_MIN_PIECE_ROWS = 5
+
+
+def _row_pieces(start: int, stop: int) -> list[tuple[int, int]]:
+    """Rows [start, stop) of one block as (start, stop) pieces of at most about :data:`_PIECE_ROWS`
+    rows each, each at least :data:`_MIN_PIECE_ROWS` long (a block too short to split stays whole).
+
+    A row's product with the points is then computed by a product of at least as many rows as
+    :data:`_MIN_PIECE_ROWS` whenever its block's was: OpenBLAS gives the same bits for every such row
+    count, but not for 1, 2 or 4 rows (other kernels), so a block of those stays whole, as before.
+    ``tests/test_plan_fast_paths.py`` checks the pieces against whole-block products."""
+    m = stop - start
+    k = -(-m // _PIECE_ROWS)
+    if k <= 1 or m // k < _MIN_PIECE_ROWS:
+        return [(start, stop)]
+    edges = start + (np.arange(k + 1) * m) // k
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
 
 def _row_counts(mask: np.ndarray) -> np.ndarray:
@@ -1005,72 +1028,82 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     if N > _COLLISION_STRIDE and params.max_colliding_points == 0 and K:
         PT_sub = np.ascontiguousarray(PT[:, ::_COLLISION_STRIDE])
         step_sub = int(max(1, _FIXED_BLOCK // PT_sub.shape[1]))
-        for start in range(0, K, step_sub):
+        for start in range(0, K, step_sub):  # (few columns: pieces of rows would not pay here)
             ids = np.arange(start, min(K, start + step_sub))
             collided[ids] = collisions(ids, PT_sub)
     n_col[collided] = 1
     todo = np.flatnonzero(~collided)
+    count_collisions = params.max_colliding_points > 0
     chunk = int(max(1, _FIXED_BLOCK // max(N, 1)))
     for start in range(0, len(todo), chunk):
-        sl = todo[start:start + chunk]
-        Z = axes[2][sl] @ PT
-        Z -= offsets[sl, 2][:, None]
-        Y = axes[1][sl] @ PT
-        Y -= offsets[sl, 1][:, None]
-        X = axes[0][sl] @ PT
-        X -= offsets[sl, 0][:, None]
-        az, ay = np.abs(Z), np.abs(Y)
-        h = half_open[sl, None]
-        yr = y_reach[sl, None]
-        # Collisions at the start pose: the palm's and the fingers' boxes (y below y_reach: the palm's
-        # half width and the finger's outer face are the two terms of its maximum).
-        m = az < PALM_HALF_Z
-        m &= ay < _PALM_HALF_Y
-        m &= X >= palm_above
-        m &= X < palm_below
-        col = _row_counts(m)
-        m = az < pr2.FINGER_HALF_Z
-        fz = m.copy()
-        m &= ay > h
-        m &= ay < h + pr2.FINGER_THICKNESS
-        m &= X >= finger_above
-        m &= X < finger_below
-        n_col[sl] = col + _row_counts(m)
-        # Between the fingers (depth within the fingers, inside the opening), the edge slab and just
-        # ahead of the fingertips outside the opening.
-        inside = ay < h
-        enclosed = X >= fx0
-        enclosed &= X <= fx1
-        enclosed &= inside
-        between = enclosed & fz
-        if not slab_is_region:
-            enclosed &= az < edge_window
-        enclosed &= az < z_reach
-        # The extremes over these sparse sets: segment reductions over their elements (row-major
-        # order, so grouped by grasp; min and max are exact in any order).
-        idx = np.flatnonzero(between)
-        if len(idx):
-            rows = idx // N
-            n_between[sl] = np.bincount(rows, minlength=len(Z))
-            first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-            g = sl[rows[first]]
-            yb = Y.ravel()[idx]
-            y_min[g] = np.minimum.reduceat(yb, first)
-            y_max[g] = np.maximum.reduceat(yb, first)
-            x_min[g] = np.minimum.reduceat(X.ravel()[idx], first)
-        idx = np.flatnonzero(enclosed)
-        if len(idx):
-            rows = idx // N
-            first = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-            g = sl[rows[first]]
-            zs = Z.ravel()[idx]
-            z_lo[g] = np.minimum(np.minimum.reduceat(zs, first), 0.0)
-            z_hi[g] = np.maximum(np.maximum.reduceat(zs, first), 0.0)
-        fz &= X > fx1
-        fz &= X < hi[sl, None]
-        fz &= ~inside
-        fz &= ay < yr
-        n_ahead[sl] = _row_counts(fz)
+        # Each block as pieces of fewer rows (faster products, the same values; the extremes and
+        # counts below are per grasp, so pieces give the block's results).
+        for a, b in _row_pieces(start, min(len(todo), start + chunk)):
+            sl = todo[a:b]
+            Z = axes[2][sl] @ PT
+            Z -= offsets[sl, 2][:, None]
+            Y = axes[1][sl] @ PT
+            Y -= offsets[sl, 1][:, None]
+            X = axes[0][sl] @ PT
+            X -= offsets[sl, 0][:, None]
+            az, ay = np.abs(Z), np.abs(Y)
+            h = half_open[sl, None]
+            yr = y_reach[sl, None]
+            # Collisions at the start pose: the palm's and the fingers' boxes (y below y_reach: the palm's
+            # half width and the finger's outer face are the two terms of its maximum).
+            m = az < PALM_HALF_Z
+            m &= ay < _PALM_HALF_Y
+            m &= X >= palm_above
+            m &= X < palm_below
+            fz = az < pr2.FINGER_HALF_Z
+            f = ay > h
+            f &= fz
+            f &= ay < h + pr2.FINGER_THICKNESS
+            f &= X >= finger_above
+            f &= X < finger_below
+            if count_collisions:
+                n_col[sl] = _row_counts(m) + _row_counts(f)
+            else:  # any colliding point rejects the grasp: whether there is one is enough
+                m |= f
+                n_col[sl] = m.any(axis=1)
+            # Between the fingers (depth within the fingers, inside the opening), the edge slab and just
+            # ahead of the fingertips outside the opening.
+            inside = ay < h
+            enclosed = X >= fx0
+            enclosed &= X <= fx1
+            enclosed &= inside
+            between = enclosed & fz
+            if not slab_is_region:
+                enclosed &= az < edge_window
+            enclosed &= az < z_reach
+            # The extremes over these sparse sets: segment reductions over their elements, taken in
+            # row-major order, so grouped by grasp and each grasp's run starting at the running sum of
+            # the rows' counts (min and max are exact in any order).
+            counts = np.count_nonzero(between, axis=1)
+            n_between[sl] = counts
+            hit = counts > 0
+            if hit.any():
+                idx = np.flatnonzero(between)
+                first = (np.cumsum(counts) - counts)[hit]
+                g = sl[hit]
+                yb = Y.ravel()[idx]
+                y_min[g] = np.minimum.reduceat(yb, first)
+                y_max[g] = np.maximum.reduceat(yb, first)
+                x_min[g] = np.minimum.reduceat(X.ravel()[idx], first)
+            counts = np.count_nonzero(enclosed, axis=1)
+            hit = counts > 0
+            if hit.any():
+                idx = np.flatnonzero(enclosed)
+                first = (np.cumsum(counts) - counts)[hit]
+                g = sl[hit]
+                zs = Z.ravel()[idx]
+                z_lo[g] = np.minimum(np.minimum.reduceat(zs, first), 0.0)
+                z_hi[g] = np.maximum(np.maximum.reduceat(zs, first), 0.0)
+            fz &= X > fx1
+            fz &= X < hi[sl, None]
+            fz &= ~inside
+            fz &= ay < yr
+            n_ahead[sl] = _row_counts(fz)
 
     start_collision = n_col > params.max_colliding_points
     stop = np.full(K, _STOP_END)
