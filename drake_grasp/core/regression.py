@@ -45,6 +45,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import symmetry as _sym
+from ._products import matmul_rows
 from ._validation import as_poses, as_vector, positive_scalar
 from .neighbors import CellGrid
 from .similarity import log_similarity_dense, quaternion_pair_features, unit_quaternions
@@ -367,9 +368,10 @@ class GraspRegressor:
             sl = slice(s, s + rows)
             lsup = None
             for sign in (1.0, -1.0):
-                K = np.hstack([Qk0[sl], sign * g * QA2[sl]]) @ KK
-                P = np.hstack([Qa[sl], sign * g * QB2[sl]]) @ KP
-                Q = np.hstack([Qb[sl], sign * g * QC2[sl]]) @ KQ
+                # (in pieces of rows: faster, the same values; see ._products)
+                K = matmul_rows(np.hstack([Qk0[sl], sign * g * QA2[sl]]), KK)
+                P = matmul_rows(np.hstack([Qa[sl], sign * g * QB2[sl]]), KP)
+                Q = matmul_rows(np.hstack([Qb[sl], sign * g * QC2[sl]]), KQ)
                 P *= P
                 Q *= Q
                 P += Q
@@ -676,12 +678,13 @@ class GraspRegressor:
             rows = max(1, _SYM_MATMUL_PAIRS // M)
             for s in range(0, n, rows):
                 nq = min(n, s + rows) - s
-                terms = [(Q[s:s + nq] @ K.T).ravel() for Q, K in zip(Qf, self._sym_bilinear)]
+                # (products in pieces of rows: faster, the same values; see ._products)
+                terms = [matmul_rows(Q[s:s + nq], K.T).ravel() for Q, K in zip(Qf, self._sym_bilinear)]
                 if method == "dense":  # every pair, whole circle: exact up to quadrature
                     flat = np.arange(nq * M)
                 else:
                     e = eq[s:s + nq]
-                    d2 = e @ self._sym_emb_s.T
+                    d2 = matmul_rows(e, self._sym_emb_s.T)
                     d2 *= -2.0
                     d2 += (e * e).sum(axis=1)[:, None]
                     d2 += self._sym_emb_sq

@@ -61,6 +61,7 @@ import numpy as np
 
 from drake_grasp.execution import robot as pr2
 from drake_grasp.core import GraspSet, merge_near_duplicates
+from drake_grasp.core._products import matmul_rows, row_pieces
 from drake_grasp.curves import ScoreCalibration, load_cluster_calibration
 from drake_grasp.perception.segmentation import Cluster, SegmentationResult, TablePlane
 
@@ -489,7 +490,7 @@ def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_r
         sl = slice(start, start + chunk)
 
         def project(i):
-            A = axes[i][sl] @ PT
+            A = matmul_rows(axes[i][sl], PT)  # in pieces of rows: faster, the same values
             A -= offsets[sl, i][:, None]
             return A
 
@@ -912,31 +913,6 @@ def _fixed_thresholds(step: float) -> tuple[float, float, float, float]:
 _FIXED_BLOCK = 1 << 16
 #: The fixed-pose score looks for collisions on every this-many-th point first.
 _COLLISION_STRIDE = 16
-#: Rows per matrix product within a block of the fixed-pose score. OpenBLAS multiplies a few rows by
-#: the (3, N) points about three times faster per element than 24 rows or more (measured on the
-#: development VM: ~2 against ~6 ns per element), and every row count of at least 5 gives the same
-#: values (see :func:`_row_pieces`).
-_PIECE_ROWS = 16
-#: Blocks with fewer rows than this are multiplied whole (their pieces would be too short).
-_MIN_PIECE_ROWS = 5
-
-
-def _row_pieces(start: int, stop: int) -> list[tuple[int, int]]:
-    """Rows [start, stop) of one block as (start, stop) pieces of at most about :data:`_PIECE_ROWS`
-    rows each, each at least :data:`_MIN_PIECE_ROWS` long (a block too short to split stays whole).
-
-    A row's product with the points is then computed by a product of at least as many rows as
-    :data:`_MIN_PIECE_ROWS` whenever its block's was: OpenBLAS gives the same bits for every such row
-    count, but not for 1, 2 or 4 rows (other kernels), so a block of those stays whole, as before.
-    ``tests/test_plan_fast_paths.py`` checks the pieces against whole-block products."""
-    m = stop - start
-    k = -(-m // _PIECE_ROWS)
-    if k <= 1 or m // k < _MIN_PIECE_ROWS:
-        return [(start, stop)]
-    edges = start + (np.arange(k + 1) * m) // k
-    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
-
-
 def _row_counts(mask: np.ndarray) -> np.ndarray:
     """(rows,) number of True per row of a 2-D bool array; cheap when most rows have none."""
     out = np.zeros(len(mask), np.int64)
@@ -1036,9 +1012,9 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     count_collisions = params.max_colliding_points > 0
     chunk = int(max(1, _FIXED_BLOCK // max(N, 1)))
     for start in range(0, len(todo), chunk):
-        # Each block as pieces of fewer rows (faster products, the same values; the extremes and
-        # counts below are per grasp, so pieces give the block's results).
-        for a, b in _row_pieces(start, min(len(todo), start + chunk)):
+        # Each block as pieces of fewer rows (faster products with the same values, see
+        # drake_grasp.core._products; the counts and extremes below are per grasp).
+        for a, b in row_pieces(start, min(len(todo), start + chunk)):
             sl = todo[a:b]
             Z = axes[2][sl] @ PT
             Z -= offsets[sl, 2][:, None]
