@@ -12,6 +12,8 @@ at least :data:`MIN_PIECE_ROWS` rows (``tests/test_plan_fast_paths.py`` checks i
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 #: Rows per piece (at most about this many).
@@ -21,27 +23,31 @@ PIECE_ROWS = 16
 MIN_PIECE_ROWS = 5
 
 
+@functools.lru_cache(maxsize=1024)
+def _pieces(m: int) -> tuple[tuple[int, int], ...]:
+    """:func:`row_pieces` of rows [0, m) (cached: called once per block in the hot loops)."""
+    k = -(-m // PIECE_ROWS)
+    if k <= 1 or m // k < MIN_PIECE_ROWS:
+        return ((0, m),)
+    edges = [(i * m) // k for i in range(k + 1)]
+    return tuple(zip(edges[:-1], edges[1:]))
+
+
 def row_pieces(start: int, stop: int) -> list[tuple[int, int]]:
     """Rows [start, stop) as consecutive (start, stop) pieces of at most about :data:`PIECE_ROWS`
     rows, each at least :data:`MIN_PIECE_ROWS` (nearly equal lengths); [(start, stop)] when the
     range is too short to split."""
-    m = stop - start
-    k = -(-m // PIECE_ROWS)
-    if k <= 1 or m // k < MIN_PIECE_ROWS:
-        return [(start, stop)]
-    edges = start + (np.arange(k + 1) * m) // k
-    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+    return [(start + a, start + b) for a, b in _pieces(int(stop - start))]
 
 
 def matmul_rows(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``A @ B`` for a C-contiguous float64 A (m, k) and B (k, n) (any layout), computed piece by piece
     of :func:`row_pieces` into one (m, n) array: the same values as the whole product when
     m >= :data:`MIN_PIECE_ROWS` (see the module docstring), in less time."""
-    m = A.shape[0]
-    pieces = row_pieces(0, m)
+    pieces = _pieces(A.shape[0])
     if len(pieces) == 1:
         return A @ B
-    out = np.empty((m, B.shape[1]), dtype=np.result_type(A, B))
+    out = np.empty((A.shape[0], B.shape[1]), dtype=np.result_type(A, B))
     for a, b in pieces:
         np.matmul(A[a:b], B, out=out[a:b])
     return out

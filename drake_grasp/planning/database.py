@@ -54,7 +54,11 @@ def model_grasps(name: str) -> GraspSet:
 
     The GraspSet (validated once) is cached while the database file is unchanged (the loader's own
     cache returns the same object until then)."""
-    grasps = load_model_grasps(name)  # itself cached by file and modification time
+    return _grasp_set_of(name, load_model_grasps(name))  # the loader is cached by file and modification time
+
+
+def _grasp_set_of(name: str, grasps) -> GraspSet:
+    """The cached GraspSet of one loaded :class:`~drake_grasp.planning.grasp_database.ModelGrasps`."""
     hit = _MODEL_GRASP_SETS.get(name)
     if hit is None or hit[0] is not grasps:
         hit = (grasps, grasps.grasp_set())
@@ -345,15 +349,10 @@ def representations(detections, *, explicit: bool = False, top: int | None = Non
     out = []
     for det in _detections(detections)[:top]:
         try:
-            own = model_grasps(det.model)
-            quality = load_model_grasps(det.model).quality
+            loaded = load_model_grasps(det.model)  # one read: the grasps and their qualities agree
         except FileNotFoundError:
             continue
-        if len(quality) != len(own):  # the database file changed between the two reads
-            own = model_grasps(det.model)
-            quality = load_model_grasps(det.model).quality
-            if len(quality) != len(own):
-                raise RuntimeError(f"the grasp database entry of {det.model} changed while it was read")
+        own, quality = _grasp_set_of(det.model, loaded), loaded.quality
         # Proposals are moved to the world on first use (proposals(): the same transform).
         out.append(DetectionRepresentation(det.model, _pose(det.X_WO), float(det.probability), None,
                                            ModelEvaluator(det.model, det.X_WO, explicit), quality, own))
