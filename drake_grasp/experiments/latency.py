@@ -124,10 +124,10 @@ class _Timed:
         self.calls = 0
         self.grasps = 0
 
-    def __call__(self, X):
+    def __call__(self, X, **kwargs):  # kwargs: e.g. the combiner's checked=True (accepts_checked)
         t = time.perf_counter()
         try:
-            return self._evaluator(X)
+            return self._evaluator(X, **kwargs)
         finally:
             self.seconds += time.perf_counter() - t
             self.calls += 1
