@@ -1,4 +1,9 @@
-"""The third round of issue 13's speed-ups against the plain computations they replace, bit for bit.
+"""The third round of issue 13's speed-ups against the plain computations they replace.
+
+Bit for bit on the development VM's OpenBLAS; the products in pieces are compared to 1e-12 relative,
+since another CPU's BLAS kernels may round the last bit of a k-term dot product differently for
+different row counts (the record test's tolerance covers that); the logic (outcomes, masks, orders,
+arguments) is compared exactly.
 
 * ``matmul_rows`` (products in pieces of rows) against the whole product, and ``row_pieces``' partition;
 * the fixed-pose cluster score (pieces, collisions as one ``any``, segment starts from row counts)
@@ -53,8 +58,8 @@ def test_row_pieces_partition(m):
 
 @pytest.mark.parametrize("k", [2, 3, 4, 6, 7])
 def test_matmul_rows_equals_the_whole_product(k):
-    """Bit for bit, for contiguous and transposed right-hand sides, at row counts with and without
-    pieces (this is what the planner's fast paths assume of the machine's BLAS)."""
+    """For contiguous and transposed right-hand sides, at row counts with and without pieces (bit for
+    bit on the development VM's OpenBLAS; to rounding on any BLAS)."""
     rng = np.random.default_rng(k)
     for m in (5, 8, 17, 24, 26, 40, 81, 256, 431):
         for n in (150, 800, 2436):
@@ -62,7 +67,7 @@ def test_matmul_rows_equals_the_whole_product(k):
             Bc = np.ascontiguousarray(rng.normal(0.0, 0.05, (k, n)))
             Bt = np.ascontiguousarray(rng.normal(0.0, 0.05, (n, k))).T
             for B in (Bc, Bt):
-                np.testing.assert_array_equal(matmul_rows(A, B), A @ B)
+                np.testing.assert_allclose(matmul_rows(A, B), A @ B, rtol=1e-12, atol=1e-18)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -102,7 +107,7 @@ def test_fixed_scores_equal_score_candidates_at_zero_travel(case, max_colliding)
         cand = cp._Candidates(R, p, np.zeros(len(X)), np.full(len(X), 3))
         ref = cp._score_candidates(pts, table, centre, axes, cluster.extents, cand, opening, params)
         np.testing.assert_array_equal(out, ref["outcome"])
-        np.testing.assert_array_equal(score, ref["score"])
+        np.testing.assert_allclose(score, ref["score"], rtol=1e-12, atol=1e-12)
         assert np.count_nonzero(out == cp.OK) > 100 and np.count_nonzero(out == cp.REJECT_COLLISION) > 100
 
 
@@ -118,9 +123,9 @@ def test_cluster_plan_and_fixed_scores_with_pieces_equal_whole_products(case, mo
     monkeypatch.setattr(cp, "row_pieces", lambda a, b: [(a, b)])
     plain_plan = cp.plan_cluster_grasps(cluster, table)
     np.testing.assert_array_equal(fast_plan.grasps.X, plain_plan.grasps.X)
-    np.testing.assert_array_equal(fast_plan.grasps.confidence, plain_plan.grasps.confidence)
-    np.testing.assert_array_equal(fast_plan.raw_scores, plain_plan.raw_scores)
-    np.testing.assert_array_equal(fast_conf, cp.evaluate_on_cluster(X, cluster, table))
+    np.testing.assert_allclose(fast_plan.grasps.confidence, plain_plan.grasps.confidence, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fast_plan.raw_scores, plain_plan.raw_scores, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fast_conf, cp.evaluate_on_cluster(X, cluster, table), rtol=1e-12, atol=1e-12)
     assert len(fast_plan.grasps) > 10 and np.count_nonzero(fast_conf) > 100
 
 
@@ -143,7 +148,7 @@ def test_symmetric_regression_and_bound_with_pieces_equal_whole_products(case, m
             mp.setattr(regression, "matmul_rows", plain_matmul)
             plain = [reg._evaluate(X_OG, "truncated", t)[0] for t in (0.0, 0.005)] + [reg._sup_bound(X_OG)]
         for a, b in zip(fast, plain):
-            np.testing.assert_array_equal(a, b)
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
         assert np.count_nonzero(fast[0]) > 100
 
 

@@ -7,7 +7,9 @@ build, on the development VM's AMD EPYC) takes ~5-7 ns per output element for 24
 (1, 2 and 4 rows go through other kernels and can differ in the last bit). :func:`matmul_rows`
 therefore computes such a product in pieces of at most :data:`PIECE_ROWS` rows, each at least
 :data:`MIN_PIECE_ROWS`, so the result is bit-identical to the whole product wherever that one had
-at least :data:`MIN_PIECE_ROWS` rows (``tests/test_plan_fast_paths.py`` checks it on this machine).
+at least :data:`MIN_PIECE_ROWS` rows. That is a property of the BLAS build and the CPU, not a promise:
+elsewhere the pieces may round the last bit differently, which moves a confidence by ~1e-16
+(``tests/test_plan_fast_paths.py`` compares them to 1e-12; the record test allows 0.01).
 """
 
 from __future__ import annotations
