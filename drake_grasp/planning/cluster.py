@@ -977,25 +977,45 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
             and lo < fx0 and fx1 < hi.min(initial=inf)) or K == 0
     slab_is_region = edge_window >= z_reach
 
-    def collisions(ids, PT_):
-        """(len(ids),) whether any point of PT_ (3, n) is inside the palm or a finger of grasps ``ids``."""
+    def project(ids, PT_):
+        """The points PT_ (3, n) in the frames of grasps ``ids``: X, Y, Z, each (len(ids), n)."""
         Z = axes[2][ids] @ PT_
         Z -= offsets[ids, 2][:, None]
         Y = axes[1][ids] @ PT_
         Y -= offsets[ids, 1][:, None]
         X = axes[0][ids] @ PT_
         X -= offsets[ids, 0][:, None]
-        az, ay = np.abs(Z), np.abs(Y)
-        h = half_open[ids, None]
+        return X, Y, Z
+
+    def in_boxes(X, ay, az, h):
+        """Masks (rows, n) of the points in the palm's box, in a finger's box, and in the fingers' z band
+        (``h`` (rows, 1): half the opening)."""
         m = az < PALM_HALF_Z
         m &= ay < _PALM_HALF_Y
         m &= X >= palm_above
         m &= X < palm_below
-        f = az < pr2.FINGER_HALF_Z
-        f &= ay > h
+        fz = az < pr2.FINGER_HALF_Z
+        f = ay > h
+        f &= fz
         f &= ay < h + pr2.FINGER_THICKNESS
         f &= X >= finger_above
         f &= X < finger_below
+        return m, f, fz
+
+    def segments(mask, ids):
+        """Each row's count of ``mask`` (rows, n), and for the rows with any: the flat indices of its
+        elements (row-major, so grouped by row), each such row's first position among them, and its grasp
+        (from ``ids``); None for the second when no row has any."""
+        counts = np.count_nonzero(mask, axis=1)
+        hit = counts > 0
+        if not hit.any():
+            return counts, None
+        return counts, (np.flatnonzero(mask), (np.cumsum(counts) - counts)[hit], ids[hit])
+
+    def collisions(ids, PT_):
+        """(len(ids),) whether any point of PT_ (3, n) is inside the palm or a finger of grasps ``ids``."""
+        X, Y, Z = project(ids, PT_)
+        m, f, _ = in_boxes(X, np.abs(Y), np.abs(Z), half_open[ids, None])
         return m.any(axis=1) | f.any(axis=1)
 
     # A first pass over every _COLLISION_STRIDE-th point finds most colliding grasps (any point in the
@@ -1016,27 +1036,13 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
         # drake_grasp.core._products; the counts and extremes below are per grasp).
         for a, b in row_pieces(start, min(len(todo), start + chunk)):
             sl = todo[a:b]
-            Z = axes[2][sl] @ PT
-            Z -= offsets[sl, 2][:, None]
-            Y = axes[1][sl] @ PT
-            Y -= offsets[sl, 1][:, None]
-            X = axes[0][sl] @ PT
-            X -= offsets[sl, 0][:, None]
+            X, Y, Z = project(sl, PT)
             az, ay = np.abs(Z), np.abs(Y)
             h = half_open[sl, None]
             yr = y_reach[sl, None]
             # Collisions at the start pose: the palm's and the fingers' boxes (y below y_reach: the palm's
             # half width and the finger's outer face are the two terms of its maximum).
-            m = az < PALM_HALF_Z
-            m &= ay < _PALM_HALF_Y
-            m &= X >= palm_above
-            m &= X < palm_below
-            fz = az < pr2.FINGER_HALF_Z
-            f = ay > h
-            f &= fz
-            f &= ay < h + pr2.FINGER_THICKNESS
-            f &= X >= finger_above
-            f &= X < finger_below
+            m, f, fz = in_boxes(X, ay, az, h)
             if count_collisions:
                 n_col[sl] = _row_counts(m) + _row_counts(f)
             else:  # any colliding point rejects the grasp: whether there is one is enough
@@ -1055,23 +1061,16 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
             # The extremes over these sparse sets: segment reductions over their elements, taken in
             # row-major order, so grouped by grasp and each grasp's run starting at the running sum of
             # the rows' counts (min and max are exact in any order).
-            counts = np.count_nonzero(between, axis=1)
-            n_between[sl] = counts
-            hit = counts > 0
-            if hit.any():
-                idx = np.flatnonzero(between)
-                first = (np.cumsum(counts) - counts)[hit]
-                g = sl[hit]
+            n_between[sl], seg = segments(between, sl)
+            if seg is not None:
+                idx, first, g = seg
                 yb = Y.ravel()[idx]
                 y_min[g] = np.minimum.reduceat(yb, first)
                 y_max[g] = np.maximum.reduceat(yb, first)
                 x_min[g] = np.minimum.reduceat(X.ravel()[idx], first)
-            counts = np.count_nonzero(enclosed, axis=1)
-            hit = counts > 0
-            if hit.any():
-                idx = np.flatnonzero(enclosed)
-                first = (np.cumsum(counts) - counts)[hit]
-                g = sl[hit]
+            _, seg = segments(enclosed, sl)
+            if seg is not None:
+                idx, first, g = seg
                 zs = Z.ravel()[idx]
                 z_lo[g] = np.minimum(np.minimum.reduceat(zs, first), 0.0)
                 z_hi[g] = np.maximum(np.maximum.reduceat(zs, first), 0.0)
