@@ -460,6 +460,10 @@ def test_object_bootstrap_and_paired_level_tests():
     assert between == {"database/naive": expected} and expected["only_a"] == 3 and expected["only_b"] == 13
     with pytest.raises(ValueError, match="no cell"):
         reality.planner_tests(summary, "database/cluster")
+    twice = {**summary, "database/naive": dict(summary["database/naive"],
+                                               failures=summary["database/naive"]["failures"] * 2)}
+    with pytest.raises(ValueError, match="twice"):
+        reality.planner_tests(twice, "database/collaborative")
     with pytest.raises(ValueError, match="not the same trials"):
         reality.planner_tests({**summary, "database/naive": reality.summarize(both[:50], ["database/naive"])[
             "database/naive"]}, "database/collaborative")

@@ -321,6 +321,12 @@ def test_reproduce_quick_end_to_end(tmp_path, capsys):
     assert main(["reproduce", "--out", str(out), "--replot"]) == 0
     assert (out / "report.md").read_text() == report_before
     assert all((out / name).is_file() for name in EXPECTED_FILES) and not (out / "work").exists()
+    replotted = json.loads((out / "results.json").read_text())
+    assert replotted["calibration"]["grasps"].get("band95") and replotted["replotted_at"] is not None
+    # A committed curve other than the one the grasps were scored with is not put in their report.
+    replotted["calibration"]["grasps"]["parameters"] = {"a": 0.5, "m": 0.01, "s": 0.002}
+    (out / "results.json").write_text(json.dumps(replotted))
+    assert R.render(out)["calibration"]["grasps"] == replotted["calibration"]["grasps"]  # kept as stored
     assert main(["reproduce", "--out", str(tmp_path / "nothing"), "--replot"]) == 2
     assert "holds no finished reproduce run" in capsys.readouterr().err
 

@@ -577,6 +577,8 @@ def fit_checks(raw: list[dict], calibration: GraspCalibration, *, resamples: int
     (:func:`flatness_test`), both from the executed rows ``raw`` (``quality``, ``success``; rows with
     ``feasible`` false are left out) as stored, so the file's own rows reproduce them."""
     rows = [r for r in raw if r.get("feasible", True)]
+    if not rows:
+        raise ValueError("no executed row to check the fit on")
     q = np.array([r["quality"] for r in rows], float)
     y = np.array([bool(r["success"]) for r in rows])
     grid = np.linspace(0.0, max(float(q.max()), 1e-3), BAND_GRID + 1)[1:]
@@ -623,8 +625,9 @@ def plot_calibration(result: dict, path: Path) -> None:
     sign = "-" if p["m"] >= 0 else "+"
     fit_label = f"fit: P = {p['a']:.3f} / (1 + exp(-(q {sign} {abs(p['m']):.4f}) / {p['s']:.4f})), q > 0"
     checks = {k: result[k] for k in ("band95", "flatness") if k in result}
-    if len(checks) < 2 and any(r.get("feasible", True) for r in result.get("raw", [])):
-        checks = fit_checks(result["raw"], cal)
+    if len(checks) < 2:  # both stored, or both from the rows (none without an executed row)
+        feasible = any(r.get("feasible", True) for r in result.get("raw", []))
+        checks = fit_checks(result["raw"], cal) if feasible else {}
     if checks:
         band = checks["band95"]
         ax.fill_between(band["quality"], band["low"], band["high"], color="0.8",

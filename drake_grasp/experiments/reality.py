@@ -600,7 +600,8 @@ def planner_tests(cells: dict, reference: str) -> dict:
 
     The cells of one summary share their trials (each row holds every cell's result), so a trial is
     discordant exactly when its key is among one cell's failures only; the failure lists are complete, which
-    lets a committed summary be tested without its rows.
+    lets a committed summary be tested without its rows. Only the trial counts are checked to agree; the
+    cells must come from one summary.
 
     Returns
     -------
@@ -608,14 +609,19 @@ def planner_tests(cells: dict, reference: str) -> dict:
     """
     if reference not in cells:
         raise ValueError(f"no cell {reference!r} to test against (cells: {', '.join(cells)})")
-    failed = {cell: {f["key"] for f in summary["failures"]} for cell, summary in cells.items()}
+    failed = {}
+    for cell, summary in cells.items():
+        keys = [f["key"] for f in summary["failures"]]
+        if len(set(keys)) != len(keys):
+            raise ValueError(f"{cell} lists a failed trial twice: its trials are not one per key")
+        failed[cell] = set(keys)
     out = {}
     for cell, summary in cells.items():
         if cell == reference:
             continue
         if summary["trials"] != cells[reference]["trials"]:
             raise ValueError(f"{cell} has {summary['trials']} trials, {reference} {cells[reference]['trials']}: "
-                             "not the same trials")
+                             "not the same trials (cells of one summary share theirs)")
         only_ref, only_cell = len(failed[cell] - failed[reference]), len(failed[reference] - failed[cell])
         out[cell] = mcnemar_exact([True] * only_ref + [False] * only_cell, [False] * only_ref + [True] * only_cell)
     return out

@@ -904,6 +904,9 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
     pjobs = physics_jobs(scene_rows, config.physics_per_condition, config.errors, config.seed)
     physics_rows = run_jobs(physics_grasp, pjobs, work / f"physics-{config.errors}-x{physics_key(config.errors)}.jsonl",
                             desc="physics ground truth", **run) if pjobs else []
+    # A reused execution is keyed by the grasp and its scene; its ground truth and confidence are this run's.
+    physics_rows = [row | {"ground_truth": job.ground_truth, "confidence": job.confidence, "cell": job.cell}
+                    for row, job in zip(physics_rows, pjobs)]
     latency_jobs = list(names)
     latency_kwargs = {"pose": (0.65, -0.05, 0.4), "seed": config.seed, "repeats": config.latency_repeats,
                       "explicit": config.explicit}
@@ -969,7 +972,14 @@ def render(out_dir) -> dict:
         raise FileNotFoundError(f"{out} holds no finished reproduce run (latency.json is missing)") from None
     cfg = result["config"]
     result["summary"] = summarize(scene_rows, physics_rows, latency_rows, n_boot=cfg["n_boot"], seed=cfg["seed"])
-    result["calibration"] = calibration_curves()
+    # The curves the grasps were scored with stay; a committed curve with the same fit only adds what the
+    # file stores beside it (its band and test).
+    now = calibration_curves()
+    for name, curve in now.items():
+        was = result["calibration"].get(name)
+        if curve is not None and was is not None and curve.get("parameters") == was.get("parameters"):
+            result["calibration"][name] = curve
+    result["replotted_at"] = _machine()["commit"]
     return _write_report(out, result, scene_rows, physics_rows)
 
 
@@ -1004,13 +1014,17 @@ def _fig5_consequences(fig5: dict | None) -> str:
     from drake_grasp.curves import GraspCalibration
     from drake_grasp.planning.collaborative import NAIVE_THRESHOLD
 
-    if not fig5:
+    p = (fig5 or {}).get("parameters") or {}
+    if not all(k in p for k in ("a", "m", "s")):
         return "No Fig. 5 curve is committed; the provisional curve maps the qualities."
-    cal = GraspCalibration(**fig5["parameters"])
+    cal = GraspCalibration(p["a"], p["m"], p["s"])
     low, high = float(cal.probability(np.array([1e-9]))[0]), float(cal.a)
-    text = (f"Our Fig. 5 curve rises only from {low:.3f} (q -> 0) to {high:.3f}, so the ground truth is close to "
-            "that times the weight of the perturbations the metric accepts (q > 0); the paper's fell to zero for "
-            "poor grasps.")
+    text = f"Our Fig. 5 curve rises from {low:.3f} (q -> 0) to {high:.3f}"
+    if high - low < 0.1:
+        text += (", so the ground truth is close to that times the weight of the perturbations the metric accepts "
+                 "(q > 0); the paper's fell to zero for poor grasps.")
+    else:
+        text += "."
     if low > NAIVE_THRESHOLD:
         text += (f" The naive planner keeps the top detection's grasps whose Fig. 5 probability exceeds "
                  f"{NAIVE_THRESHOLD}: with this curve that is every grasp of positive quality.")
