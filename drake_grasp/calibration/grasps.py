@@ -566,8 +566,8 @@ def flatness_test(quality, success, calibration: GraspCalibration) -> dict:
             "deviance": deviance, "p_value": float(chi2.sf(deviance, 2))}
 
 
-#: Qualities at which the stored band is evaluated (``band95`` in ``grasps.json``), as fractions of the
-#: largest executed quality.
+#: How many qualities, evenly spaced in (0, largest executed quality], the stored band (``band95`` in
+#: ``grasps.json``) is evaluated at.
 BAND_GRID = 40
 
 

@@ -858,7 +858,11 @@ def _machine() -> dict:
     except (OSError, subprocess.SubprocessError):
         pass
     return {"commit": commit, "python": platform.python_version(), "machine": platform.machine(),
-            "cpus": os.cpu_count(), "load1": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
+            "cpus": os.cpu_count(), "load1": _load1()}
+
+
+def _load1() -> float | None:
+    return round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None
 
 
 def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: int = 1, scheduler: str | None = None,
@@ -926,7 +930,7 @@ def reproduce(out_dir, config: ReproduceConfig = ReproduceConfig(), *, workers: 
     _write_grasps_csv(out / "grasps.csv", scene_rows)
     result = {"config": dc.asdict(config) | {"objects": names}, "summary": summary, "table_one": table,
               "calibration": curves, "paper": PAPER, "n_scenes": len(scene_rows), "n_physics": len(physics_rows),
-              "wall_s": round(time.perf_counter() - start, 1), "machine": machine | {"load1": _machine()["load1"]},
+              "wall_s": round(time.perf_counter() - start, 1), "machine": machine | {"load1": _load1()},
               "command": command}
     return _write_report(out, result, scene_rows, physics_rows)
 
@@ -949,9 +953,11 @@ def _write_report(out: Path, result: dict, scene_rows, physics_rows) -> dict:
 
 def render(out_dir) -> dict:
     """Redraw a finished run's figures and ``report.md`` from the data it saved (nothing is planned, executed
-    or timed again): Table I and the run's facts from ``results.json``, the statistics recomputed from
-    ``scenes.json``, ``physics.json`` and ``latency.json``, and the calibration curves as committed now. For a report whose
-    text or figures changed after a long run.
+    or timed again): Table I, the calibration curves and the run's facts from ``results.json``, the
+    statistics recomputed from ``scenes.json``, ``physics.json`` and ``latency.json``. A committed
+    calibration with the same fit as the run's replaces it (adding what the file stores beside the fit,
+    e.g. Fig. 5's band); one with another fit does not, since the grasps were scored with the run's.
+    For a report whose text or figures changed after a long run.
 
     Raises
     ------
@@ -960,16 +966,12 @@ def render(out_dir) -> dict:
     """
     out = Path(out_dir)
     try:
-        result = json.loads((out / "results.json").read_text())
-        scene_rows = json.loads((out / "scenes.json").read_text())
-        physics_rows = json.loads((out / "physics.json").read_text())
+        result, scene_rows, physics_rows, latency_rows = (
+            json.loads((out / name).read_text()) for name in ("results.json", "scenes.json", "physics.json",
+                                                               "latency.json"))
     except FileNotFoundError as error:
         raise FileNotFoundError(f"{out} holds no finished reproduce run ({Path(error.filename).name} is missing)") \
             from None
-    try:
-        latency_rows = json.loads((out / "latency.json").read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{out} holds no finished reproduce run (latency.json is missing)") from None
     cfg = result["config"]
     result["summary"] = summarize(scene_rows, physics_rows, latency_rows, n_boot=cfg["n_boot"], seed=cfg["seed"])
     # The curves the grasps were scored with stay; a committed curve with the same fit only adds what the

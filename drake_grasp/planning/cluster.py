@@ -913,6 +913,8 @@ def _fixed_thresholds(step: float) -> tuple[float, float, float, float]:
 _FIXED_BLOCK = 1 << 16
 #: The fixed-pose score looks for collisions on every this-many-th point first.
 _COLLISION_STRIDE = 16
+
+
 def _row_counts(mask: np.ndarray) -> np.ndarray:
     """(rows,) number of True per row of a 2-D bool array; cheap when most rows have none."""
     out = np.zeros(len(mask), np.int64)

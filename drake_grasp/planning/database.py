@@ -199,8 +199,8 @@ class ModelEvaluator:
     explicit evaluation of ``model`` at ``X_WO``. ``tolerance`` (regression on a symmetric model): each
     value within this of the computed one (:data:`REGRESSION_TOLERANCE` by default, 0: exact).
 
-    The regressor (:func:`model_regressor`) and the inverse pose X_OW are looked up once, on first use,
-    and kept for the evaluator's life (one plan): the per-call lookup checked the database file's
+    X_WO is validated once, here. The regressor (:func:`model_regressor`) is looked up once, on first
+    use, and kept for the evaluator's life (one plan), with X_OW: the per-call lookup checked the database file's
     modification time, which cost more than many of the calls themselves. ``accepts_checked``: the
     combiner (:func:`drake_grasp.core.combine`) passes ``checked=True`` for its pooled poses, which
     its GraspSets validated once, and the regression then skips its own check of them.
@@ -211,11 +211,10 @@ class ModelEvaluator:
     accepts_checked = True
 
     def __init__(self, model: str, X_WO, explicit: bool = False, tolerance: float = REGRESSION_TOLERANCE):
-        self.model, self.X_WO, self.explicit = model, _pose(X_WO), bool(explicit)
+        self.model, self.X_WO, self.explicit = model, as_poses(_pose(X_WO), "X_WO")[0], bool(explicit)
         self.tolerance = float(tolerance)
         self._reg: GraspRegressor | None = None
-        self._X_OW: np.ndarray | None = None
-        self._X_WO_checked = False
+        self._X_OW = _inverse(self.X_WO)
 
     @property
     def regressor(self) -> GraspRegressor:
@@ -224,25 +223,15 @@ class ModelEvaluator:
             self._reg = model_regressor(self.model)
         return self._reg
 
-    def _model_frame(self, X_WG, checked: bool) -> tuple[np.ndarray, bool]:
-        """(X_OG (N, 4, 4), whether it is known to be rigid): X_OW @ X_WG, the same product as
-        :func:`evaluate_on_model`'s. With ``checked`` (X_WG validated by the caller) X_WO is validated
-        once, and then the product needs no check (a product of rigid transforms)."""
-        if self._X_OW is None:
-            self._X_OW = _inverse(self.X_WO)
-        X_OG = self._X_OW @ _poses(X_WG)
-        if checked and not self._X_WO_checked:
-            as_poses(self.X_WO, "X_WO")
-            self._X_WO_checked = True
-        return X_OG, checked
-
     def __call__(self, X_WG, checked: bool = False) -> np.ndarray:
+        """Confidences (N,) at world-frame grasps; ``checked``: X_WG already validated (the combiner's
+        pool), so X_OW @ X_WG (the same product as :func:`evaluate_on_model`'s) is rigid unchecked."""
         if self.explicit:
             return evaluate_explicit(X_WG, self.model, self.X_WO)
-        X_OG, ok = self._model_frame(X_WG, checked)
+        X_OG = self._X_OW @ _poses(X_WG)
         if len(X_OG) == 0:
             return np.zeros(0)
-        return np.asarray(self.regressor(X_OG, tolerance=self.tolerance, checked=ok), float)
+        return np.asarray(self.regressor(X_OG, tolerance=self.tolerance, checked=checked), float)
 
     @property
     def max_confidence(self) -> float:
@@ -274,8 +263,7 @@ class ModelEvaluator:
         X = _poses(X_WG)
         if self.explicit or len(X) == 0:
             return np.full(len(X), self.max_confidence)
-        X_OG, ok = self._model_frame(X, checked)
-        return self.regressor.upper_bound(X_OG, tight=tight, checked=ok)
+        return self.regressor.upper_bound(self._X_OW @ X, tight=tight, checked=checked)
 
     def __repr__(self) -> str:
         return f"ModelEvaluator({self.model!r}, {'explicit' if self.explicit else 'regression'})"
