@@ -985,8 +985,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from drake_grasp.allocator import tune_allocator
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    if os.environ.get("DRAKE_GRASP_ALLOCATOR", "tuned") != "default":  # "default": glibc's own settings
+        tune_allocator()  # freed numpy temporaries are reused instead of faulted in again (drake_grasp.allocator)
     try:
         return args.func(args)
     except CliError as e:
