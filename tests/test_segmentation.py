@@ -247,3 +247,35 @@ def test_euclidean_clusters_partition_like_open3d_dbscan():
             # Same partition: each reference group maps to one of ours and vice versa.
             pairs = np.unique(np.column_stack([ref, ours]), axis=0)
             assert len(pairs) == len(np.unique(ref)) == len(np.unique(ours))
+
+
+def test_euclidean_clusters_joins_pieces_found_at_half_the_tolerance():
+    """The half-tolerance pieces are joined exactly where the full graph joins them: two blobs 2.5 cm apart are
+    one cluster at 3 cm and two at 2 cm; a line of points 2 cm apart (40 pieces: the full-graph path) is one
+    cluster at 3 cm; labels are numbered by first point. Checked against Open3D's DBSCAN (min_points 1)."""
+    import open3d as o3d
+
+    from drake_grasp.perception import segmentation as seg
+
+    rng = np.random.default_rng(3)
+    g = np.arange(0.0, 0.02, 0.003)
+    cube = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    blobs = np.concatenate([cube, cube + [0.02 + 0.025, 0, 0], cube + [0.2, 0, 0]])
+    line = np.column_stack([np.arange(40) * 0.02, np.zeros(40), np.zeros(40)])
+    cases = [(blobs, 0.03, 2), (blobs, 0.02, 3), (line, 0.03, 1), (line, 0.01, 40)]
+    for pts, eps, n_clusters in cases:
+        pts = pts[rng.permutation(len(pts))]
+        ours = seg._euclidean_clusters(pts, eps)
+        ref = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).cluster_dbscan(eps=eps, min_points=1))
+        assert len(np.unique(ours)) == len(np.unique(ref)) == n_clusters
+        assert len(np.unique(np.column_stack([ref, ours]), axis=0)) == n_clusters  # the same partition
+        _, first = np.unique(ours, return_index=True)
+        assert np.all(np.diff(first) > 0)  # label 0 holds the first point, label 1 the first point of the rest...
+    # The line at 3 cm is 40 pieces at 1.5 cm: more than the pairwise join takes, so the whole graph is built.
+    assert len(np.unique(seg._components(40, _pairs_within(line, 0.015)))) > seg._MAX_JOINED_COMPONENTS
+
+
+def _pairs_within(points, r):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points).query_pairs(r, output_type="ndarray")

@@ -178,13 +178,47 @@ def _radius_inliers(points: np.ndarray, radius: float, neighbors: int) -> np.nda
     return np.flatnonzero(counts > neighbors)
 
 
+#: :func:`_euclidean_clusters` joins the components found at half the tolerance pairwise while there are at
+#: most this many of them (a scene's objects and a few fragments); beyond, it takes the full graph.
+_MAX_JOINED_COMPONENTS = 24
+
+
 def _euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
     """(N,) component label of each of the (N, 3) points in the graph joining points within
     ``tolerance``: Euclidean clustering, i.e. DBSCAN with min_points 1 (Open3D's
-    ``cluster_dbscan(tolerance, 1)`` gives the same partition), from scipy's k-d tree pairs and
-    sparse connected components."""
+    ``cluster_dbscan(tolerance, 1)`` gives the same partition). Labels are numbered in order of each
+    component's first point.
+
+    On a 3 mm voxel grid a point has ~500 neighbours within 3 cm, and building the whole graph cost 40-190 ms
+    per scene. The components of the graph at half the tolerance (an eighth of the pairs) are pieces of the
+    true ones; two pieces belong together exactly when some point of one lies within ``tolerance`` of the
+    other, which a nearest-neighbour query of the smaller against the larger one's k-d tree decides. With
+    more than :data:`_MAX_JOINED_COMPONENTS` pieces (noise, heavy clutter) the whole graph is built instead.
+    """
     n = len(points)
-    pairs = cKDTree(points).query_pairs(tolerance, output_type="ndarray")
+    tree = cKDTree(points)
+    labels = _components(n, tree.query_pairs(0.5 * tolerance, output_type="ndarray"))
+    k = int(labels.max()) + 1 if n else 0
+    if 1 < k <= _MAX_JOINED_COMPONENTS:
+        members = [np.flatnonzero(labels == c) for c in range(k)]
+        trees = [cKDTree(points[m]) for m in members]
+        joins = []
+        for a in range(k):
+            for b in range(a + 1, k):
+                small, big = (a, b) if len(members[a]) <= len(members[b]) else (b, a)
+                d, _ = trees[big].query(points[members[small]], k=1, distance_upper_bound=tolerance * (1 + 1e-9))
+                if np.any(d <= tolerance):
+                    joins.append((a, b))
+        labels = _components(k, np.array(joins, np.intp).reshape(-1, 2))[labels]
+    elif k > _MAX_JOINED_COMPONENTS:
+        labels = _components(n, tree.query_pairs(tolerance, output_type="ndarray"))
+    # Numbered by first point, whichever graph found them.
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    return np.argsort(np.argsort(first))[inverse]
+
+
+def _components(n: int, pairs: np.ndarray) -> np.ndarray:
+    """(n,) connected-component labels of the graph on n nodes with edges ``pairs`` (P, 2)."""
     graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     # Weak components of the one-way edges are the undirected components, without symmetrising.
     return connected_components(graph, directed=True, connection="weak")[1]
