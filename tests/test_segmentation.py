@@ -204,6 +204,24 @@ def test_the_table_plane_does_not_depend_on_where_ransac_landed():
     assert abs(fits[0][1] + 0.72) < 0.002
 
 
+def test_the_table_points_do_not_depend_on_where_ransac_landed():
+    """The table's coarse points (its hull and n_points) come from the final plane, not from the coarse fixed
+    point RANSAC's hypothesis led to: RANSAC seeded differently gives the same table, bit for bit."""
+    import dataclasses
+
+    from drake_grasp.perception.segmentation import _find_table
+
+    # With this noise the coarse fixed point differed between seeds (6 sizes of the table's point set over 8
+    # seeds), while the final plane did not.
+    cloud = tabletop_cloud(SHAPES, noise=0.006, outlier_fraction=0.02, seed=0)
+    fits = [_find_table(cloud, dataclasses.replace(SegmenterParams(), seed=seed, plane_iterations=40))
+            for seed in range(8)]
+    for normal, offset, on_plane in fits[1:]:
+        np.testing.assert_array_equal(normal, fits[0][0])
+        assert offset == fits[0][1]
+        np.testing.assert_array_equal(on_plane, fits[0][2])
+
+
 def _clouds_for_the_library_checks():
     """Object-like candidate clouds: noisy shapes with outliers, touching and separated objects."""
     from drake_grasp.perception.segmentation import _voxels
@@ -249,10 +267,24 @@ def test_euclidean_clusters_partition_like_open3d_dbscan():
             assert len(pairs) == len(np.unique(ref)) == len(np.unique(ours))
 
 
+def _full_graph_labels(points, tolerance):
+    """The reference: components of the whole graph of point pairs within the tolerance (scipy)."""
+    from scipy.spatial import cKDTree
+
+    from drake_grasp.perception.segmentation import _components
+
+    return _components(len(points), cKDTree(points).query_pairs(tolerance, output_type="ndarray"))
+
+
+def _same_partition(a, b) -> bool:
+    return len(np.unique(a)) == len(np.unique(b)) == len(np.unique(np.column_stack([a, b]), axis=0))
+
+
 def test_euclidean_clusters_joins_pieces_found_at_half_the_tolerance():
-    """The half-tolerance pieces are joined exactly where the full graph joins them: two blobs 2.5 cm apart are
-    one cluster at 3 cm and two at 2 cm; a line of points 2 cm apart (40 pieces: the full-graph path) is one
-    cluster at 3 cm; labels are numbered by first point. Checked against Open3D's DBSCAN (min_points 1)."""
+    """The half-tolerance pieces are joined exactly where the whole graph joins them, checked against it and
+    against Open3D's DBSCAN (min_points 1): two blobs 2.5 cm apart are one cluster at 3 cm and two at 2 cm; a
+    chain of ten blobs is one cluster only through its links; a line of points 2 cm apart (40 pieces: the
+    whole-graph path) is one cluster at 3 cm; labels are numbered by first point."""
     import open3d as o3d
 
     from drake_grasp.perception import segmentation as seg
@@ -261,18 +293,39 @@ def test_euclidean_clusters_joins_pieces_found_at_half_the_tolerance():
     g = np.arange(0.0, 0.02, 0.003)
     cube = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
     blobs = np.concatenate([cube, cube + [0.02 + 0.025, 0, 0], cube + [0.2, 0, 0]])
+    chain = np.concatenate([cube[::4] + [i * (0.0195 + 0.025), 0.003 * (i % 3), 0] for i in range(10)])
     line = np.column_stack([np.arange(40) * 0.02, np.zeros(40), np.zeros(40)])
-    cases = [(blobs, 0.03, 2), (blobs, 0.02, 3), (line, 0.03, 1), (line, 0.01, 40)]
+    cases = [(blobs, 0.03, 2), (blobs, 0.02, 3), (chain, 0.03, 1), (chain, 0.02, 10), (line, 0.03, 1),
+             (line, 0.01, 40)]
     for pts, eps, n_clusters in cases:
         pts = pts[rng.permutation(len(pts))]
         ours = seg._euclidean_clusters(pts, eps)
         ref = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).cluster_dbscan(eps=eps, min_points=1))
-        assert len(np.unique(ours)) == len(np.unique(ref)) == n_clusters
-        assert len(np.unique(np.column_stack([ref, ours]), axis=0)) == n_clusters  # the same partition
+        assert len(np.unique(ours)) == n_clusters
+        assert _same_partition(ours, ref) and _same_partition(ours, _full_graph_labels(pts, eps))
         _, first = np.unique(ours, return_index=True)
         assert np.all(np.diff(first) > 0)  # label 0 holds the first point, label 1 the first point of the rest...
-    # The line at 3 cm is 40 pieces at 1.5 cm: more than the pairwise join takes, so the whole graph is built.
+    # The chain's pieces at 1.5 cm are its ten blobs (the pairwise join); the line's are 40 (the whole graph).
+    assert len(np.unique(seg._components(len(chain), _pairs_within(chain, 0.015)))) == 10
     assert len(np.unique(seg._components(40, _pairs_within(line, 0.015)))) > seg._MAX_JOINED_COMPONENTS
+
+
+def test_euclidean_clusters_at_exactly_the_tolerance():
+    """A pair whose squared distance is one rounding step above the tolerance's is not joined, on either path
+    (the square root rounds it down to the tolerance itself); grid-like clouds full of near-ties partition
+    like the whole graph; no points and one point are handled."""
+    from drake_grasp.perception import segmentation as seg
+
+    tie = np.array([[0.0, 0.0, 0.0], [0.0033911238465615828, 0.019710410423359567, 0.0]])
+    assert np.array_equal(_full_graph_labels(tie, 0.02), [0, 1])
+    np.testing.assert_array_equal(seg._euclidean_clusters(tie, 0.02), [0, 1])
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        pts = rng.integers(0, 12, (150, 3)) * 0.01 + rng.integers(0, 2, (150, 3)) * 1e-17
+        for eps in (0.01, 0.02, np.sqrt(2) * 0.01, 0.03):
+            assert _same_partition(seg._euclidean_clusters(pts, eps), _full_graph_labels(pts, eps))
+    assert seg._euclidean_clusters(np.zeros((0, 3)), 0.03).shape == (0,)
+    np.testing.assert_array_equal(seg._euclidean_clusters(np.zeros((1, 3)), 0.03), [0])
 
 
 def _pairs_within(points, r):

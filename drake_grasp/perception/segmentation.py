@@ -179,7 +179,7 @@ def _radius_inliers(points: np.ndarray, radius: float, neighbors: int) -> np.nda
 
 
 #: :func:`_euclidean_clusters` joins the components found at half the tolerance pairwise while there are at
-#: most this many of them (a scene's objects and a few fragments); beyond, it takes the full graph.
+#: most this many of them (a scene's objects and a few fragments); beyond, it builds the whole graph too.
 _MAX_JOINED_COMPONENTS = 24
 
 
@@ -189,11 +189,15 @@ def _euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
     ``cluster_dbscan(tolerance, 1)`` gives the same partition). Labels are numbered in order of each
     component's first point.
 
-    On a 3 mm voxel grid a point has ~500 neighbours within 3 cm, and building the whole graph cost 40-190 ms
-    per scene. The components of the graph at half the tolerance (an eighth of the pairs) are pieces of the
-    true ones; two pieces belong together exactly when some point of one lies within ``tolerance`` of the
-    other, which a nearest-neighbour query of the smaller against the larger one's k-d tree decides. With
-    more than :data:`_MAX_JOINED_COMPONENTS` pieces (noise, heavy clutter) the whole graph is built instead.
+    On the 3 mm voxel grid a point of an object's surface has ~500 neighbours within 3 cm, and building that
+    whole graph cost 40-190 ms per scene. The components at half the tolerance (about a quarter of the pairs
+    on these clouds) are pieces of the true ones, and every edge of the full graph either lies inside a piece
+    or links two pieces; so the true components are those of the graph of pieces linked by at least one
+    point pair within ``tolerance``. Each pair of pieces is decided by a nearest-neighbour query of the
+    smaller one's points against the larger one's k-d tree (pieces whose bounding boxes are farther apart
+    are skipped), confirmed by the same inclusive distance test as ``query_pairs``
+    (``query_ball_point``). With more than :data:`_MAX_JOINED_COMPONENTS` pieces (noise, heavy clutter) the
+    whole graph is built after all, at the old cost plus the half-tolerance graph's.
     """
     n = len(points)
     tree = cKDTree(points)
@@ -201,18 +205,28 @@ def _euclidean_clusters(points: np.ndarray, tolerance: float) -> np.ndarray:
     k = int(labels.max()) + 1 if n else 0
     if 1 < k <= _MAX_JOINED_COMPONENTS:
         members = [np.flatnonzero(labels == c) for c in range(k)]
-        trees = [cKDTree(points[m]) for m in members]
+        lo = np.array([points[m].min(axis=0) for m in members])
+        hi = np.array([points[m].max(axis=0) for m in members])
+        trees: dict[int, cKDTree] = {}
+        reach = tolerance * (1 + 1e-6)  # the prefilter's slack: the confirmation below is exact
         joins = []
         for a in range(k):
             for b in range(a + 1, k):
+                if np.any(lo[b] - hi[a] > reach) or np.any(lo[a] - hi[b] > reach):
+                    continue  # farther apart than the tolerance along an axis
                 small, big = (a, b) if len(members[a]) <= len(members[b]) else (b, a)
-                d, _ = trees[big].query(points[members[small]], k=1, distance_upper_bound=tolerance * (1 + 1e-9))
-                if np.any(d <= tolerance):
+                if big not in trees:
+                    trees[big] = cKDTree(points[members[big]])
+                q = points[members[small]]
+                d, _ = trees[big].query(q, k=1, distance_upper_bound=reach)
+                near = np.isfinite(d)
+                if near.any() and trees[big].query_ball_point(q[near], tolerance, return_length=True).any():
                     joins.append((a, b))
         labels = _components(k, np.array(joins, np.intp).reshape(-1, 2))[labels]
     elif k > _MAX_JOINED_COMPONENTS:
         labels = _components(n, tree.query_pairs(tolerance, output_type="ndarray"))
-    # Numbered by first point, whichever graph found them.
+    # A guard: scipy numbers components by their first node, which makes both paths number them by first
+    # point, but does not document it.
     _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
     return np.argsort(np.argsort(first))[inverse]
 
@@ -258,6 +272,14 @@ def _converge_plane(points: np.ndarray, normal: np.ndarray, offset: float, band:
     return normal, offset
 
 
+def _spans_area(points: np.ndarray) -> bool:
+    """Whether the (N, 3) points' xy projection has a convex hull of positive area."""
+    try:
+        return len(points) >= 3 and ConvexHull(points[:, :2]).volume > 0
+    except QhullError:
+        return False
+
+
 def _find_table(points: np.ndarray, params: SegmenterParams):
     """Largest near-horizontal plane of table size: (normal, offset, inliers (K, 3)) or None.
 
@@ -296,7 +318,10 @@ def _find_table(points: np.ndarray, params: SegmenterParams):
             if area >= params.min_table_area:
                 for band in (params.plane_distance, params.plane_distance / 2):
                     normal, offset = _converge_plane(points, normal, offset, band)
-                return normal, offset, on_plane
+                # The table's points on the coarse grid, near the final plane: the coarse fit above is a fixed
+                # point that can depend (by a point or so) on where RANSAC landed; the final plane does not.
+                final = coarse[np.abs(coarse @ normal + offset) < params.plane_distance]
+                return normal, offset, final if _spans_area(final) else on_plane
         coarse = np.delete(coarse, inliers, axis=0)  # a wall or an object's side: look again
     return None
 
