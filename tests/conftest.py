@@ -1,6 +1,9 @@
-"""Test-session set-up: the allocator setting every drake-grasp command uses (drake_grasp.allocator), so that
-the tests run the code as the commands do, and at their speed."""
+"""Test-session set-up."""
 
-from drake_grasp.allocator import tune_allocator
 
-tune_allocator()
+def pytest_configure(config):
+    # The allocator setting every drake-grasp command uses (drake_grasp.allocator; DRAKE_GRASP_ALLOCATOR=default
+    # keeps glibc's own), so that the tests run the code as the commands do.
+    from drake_grasp.allocator import configure_from_environment
+
+    configure_from_environment()

@@ -985,12 +985,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from drake_grasp.allocator import tune_allocator
+    from drake_grasp.allocator import configure_from_environment
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    if os.environ.get("DRAKE_GRASP_ALLOCATOR", "tuned") != "default":  # "default": glibc's own settings
-        tune_allocator()  # freed numpy temporaries are reused instead of faulted in again (drake_grasp.allocator)
+    try:
+        # Freed numpy temporaries are reused instead of faulted in again (drake_grasp.allocator).
+        configure_from_environment()
+    except ValueError as e:
+        _log(f"error: {e}")
+        return 2
     try:
         return args.func(args)
     except CliError as e:

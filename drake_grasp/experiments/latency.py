@@ -48,8 +48,8 @@ Targets (issue 13, one core): plan median <= 50 ms and worst object <= 150 ms in
 segment + recognize + plan median <= 150 ms; explicit / regression >= 500. ``summary["targets"]`` says
 which are met. Run pinned to one core (``cpu``; OpenBLAS limited to one thread) and quote the load
 average (``load1`` per run and in the summary). The process's allocator keeps freed memory
-(:func:`drake_grasp.allocator.tune_allocator`, recorded as ``config["allocator"]``), as in every
-``drake-grasp`` command.
+(:func:`drake_grasp.allocator.configure_from_environment`, recorded as ``config["allocator"]``), as in
+every ``drake-grasp`` command (``DRAKE_GRASP_ALLOCATOR=default``: glibc's own settings).
 
 Python::
 
@@ -299,7 +299,7 @@ def run_latency_benchmark(names=None, *, conditions=CONDITIONS, pose=DEFAULT_POS
     """
     from tqdm import tqdm
 
-    from drake_grasp.allocator import tune_allocator
+    from drake_grasp.allocator import configure_from_environment
     from drake_grasp.curves import load_cluster_calibration
     from drake_grasp.objects.models import test_set
     from drake_grasp.perception.segmentation import nearest_cluster, segment_cloud
@@ -312,7 +312,7 @@ def run_latency_benchmark(names=None, *, conditions=CONDITIONS, pose=DEFAULT_POS
     rng = np.random.default_rng(seed)
     cal = load_cluster_calibration()
     rows = []
-    allocator = tune_allocator()  # as every drake-grasp command (drake_grasp.allocator)
+    allocator = configure_from_environment()  # as every drake-grasp command (drake_grasp.allocator)
     with _pinned(cpu):
         for name in tqdm(names, desc="latency", disable=not progress):
             points, cluster0, table0, render_s, _ = perceive(name, pose, seed)
