@@ -67,7 +67,8 @@ def check_rigid(X: np.ndarray, name: str = "X") -> None:
         )
     # The scalar triple product (c0 x c1) . c2, written out: np.cross costs ~75 us per call, which
     # dominated validating a single pose.
-    det = ((c0[:, 1] * c1[:, 2] - c0[:, 2] * c1[:, 1]) * c2[:, 0] + (c0[:, 2] * c1[:, 0] - c0[:, 0] * c1[:, 2]) * c2[:, 1]
+    det = ((c0[:, 1] * c1[:, 2] - c0[:, 2] * c1[:, 1]) * c2[:, 0]
+           + (c0[:, 2] * c1[:, 0] - c0[:, 0] * c1[:, 2]) * c2[:, 1]
            + (c0[:, 0] * c1[:, 1] - c0[:, 1] * c1[:, 0]) * c2[:, 2])
     if np.any(det < 0):
         raise ValueError(
