@@ -18,7 +18,7 @@ candidate triangles of its nearest samples (mean error 0.06-0.18 mm against trim
 point-mesh distance, at most ~1 mm right at the surface where trilinear interpolation rounds the
 kink of an unsigned distance). Further out the distance is to the sample found by scipy's Euclidean
 distance transform (its nearest occupied cell; ~0.3 mm too long on average, where only the pull
-towards the surface matters). Building takes ~0.3-2 s per model (~35 s for the database).
+towards the surface matters). Building takes ~0.2-1.5 s per model (~25 s of CPU for the database).
 
 Fields are cached under ``paths.cache_dir() / "distance_fields"`` as ``.npy`` grids with ``.json``
 headers, named by the model, the SHA-256 of the mesh file and a hash of the field parameters, so a
@@ -151,6 +151,33 @@ def _surface_candidates(mesh: trimesh.Trimesh, params: DistanceFieldParams) -> t
     return points, face_ids.astype(np.intp)
 
 
+#: Band cells handled together by :func:`_near_band` (small enough for the cache; any size gives
+#: the same grid).
+_BAND_PIECE = 16384
+
+
+def _near_band(cells: np.ndarray, far: np.ndarray, origin: np.ndarray, h: float, shape, tree: cKDTree, k: int,
+               face_ids: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Distances of the band cells ``cells`` (flat indices): the smaller of their far-field value ``far``
+    and the exact distance to the triangles of their ``k`` nearest surface samples."""
+    p_band = origin + h * np.column_stack(np.unravel_index(cells, shape))
+    _, nearest = tree.query(p_band, k=k)
+    nearest = nearest.reshape(len(p_band), k)
+    tris = np.sort(face_ids[nearest], axis=1)
+    fresh = np.ones(tris.shape, bool)
+    fresh[:, 1:] = tris[:, 1:] != tris[:, :-1]
+    cell_of = np.nonzero(fresh)[0]
+    tri_of = tris[fresh]
+    p_pair = p_band[cell_of]
+    closest = trimesh.triangles.closest_point(triangles[tri_of], p_pair)
+    pair_d = np.linalg.norm(closest - p_pair, axis=1)
+    exact = np.full(len(p_band), np.inf)
+    if len(cell_of):  # cell_of is sorted: the minimum per cell is a segment reduction
+        starts = np.flatnonzero(np.r_[True, cell_of[1:] != cell_of[:-1]])
+        exact[cell_of[starts]] = np.minimum.reduceat(pair_d, starts)
+    return np.minimum(far, exact)  # a sample can only over-estimate the distance
+
+
 def build_distance_field(
     mesh: trimesh.Trimesh, params: DistanceFieldParams = DistanceFieldParams(), *, name: str = "",
     mesh_sha256: str = "",
@@ -201,28 +228,24 @@ def build_distance_field(
     del src, d
 
     # Near band: exact distance to the best candidate triangle (those of the nearest surface points;
-    # duplicates removed, since neighbouring samples often lie on the same triangle).
+    # duplicates removed, since neighbouring samples often lie on the same triangle). Done in pieces
+    # of _BAND_PIECE cells: every step is per cell (a k-d tree query, a row sort, trimesh's
+    # closest_point row by row, a per-cell minimum), so the pieces give the same floats as one pass
+    # over the whole band, with arrays that stay in the cache.
     band = np.flatnonzero(dist.ravel() < params.exact_band)
-    p_band = origin + h * np.column_stack(np.unravel_index(band, shape))
     k = min(params.candidates, len(points))
-    _, nearest = cKDTree(points).query(p_band, k=k)
-    nearest = nearest.reshape(len(p_band), k)
-    tris = np.sort(face_ids[nearest], axis=1)
-    fresh = np.ones(tris.shape, bool)
-    fresh[:, 1:] = tris[:, 1:] != tris[:, :-1]
-    cell_of = np.nonzero(fresh)[0]
-    tri_of = tris[fresh]
-    closest = trimesh.triangles.closest_point(mesh.triangles[tri_of], p_band[cell_of])
-    pair_d = np.linalg.norm(closest - p_band[cell_of], axis=1)
-    exact = np.full(len(p_band), np.inf)
-    if len(cell_of):  # cell_of is sorted: the minimum per cell is a segment reduction
-        starts = np.flatnonzero(np.r_[True, cell_of[1:] != cell_of[:-1]])
-        exact[cell_of[starts]] = np.minimum.reduceat(pair_d, starts)
+    tree = cKDTree(points)
+    triangles = mesh.triangles
     flat = dist.reshape(-1)
-    flat[band] = np.minimum(flat[band], exact)  # a sample can only over-estimate the distance
-    dist = np.minimum(dist, trunc)
-
-    grid = np.round(dist / trunc * _QMAX).astype(np.uint8)
+    for s in range(0, len(band), _BAND_PIECE):
+        cells_s = band[s:s + _BAND_PIECE]
+        flat[cells_s] = _near_band(cells_s, flat[cells_s], origin, h, shape, tree, k, face_ids, triangles)
+    np.minimum(dist, trunc, out=dist)
+    # round(dist / trunc * _QMAX) in place: the same operations in the same order, no temporaries.
+    np.divide(dist, trunc, out=dist)
+    np.multiply(dist, _QMAX, out=dist)
+    np.round(dist, out=dist)
+    grid = dist.astype(np.uint8)
     return DistanceField(grid, origin, h, trunc, mesh_sha256, name)
 
 
