@@ -166,8 +166,8 @@ def test_missing_fields_are_built_in_parallel_processes_with_the_same_grids(tmp_
     monkeypatch.setenv("DRAKE_GRASP_FIELD_WORKERS", "2")
     assert df._build_workers(len(names)) == 2
     calls = []
-    real = df._build_in_parallel
-    monkeypatch.setattr(df, "_build_in_parallel", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    real = df.FieldBuild
+    monkeypatch.setattr(df, "FieldBuild", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
     bank, built = df.load_bank(models, cache=tmp_path)
     assert sorted(built) == sorted(names) and [sorted(c) for c in calls] == [sorted(names)]
     for n in names:

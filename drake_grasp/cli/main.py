@@ -677,6 +677,10 @@ def bench_latency(args) -> int:
 
 def cmd_demo(args) -> int:
     """Clear a table of test objects with the collaborative planner, printing each attempt."""
+    if args.planner != "cluster":  # recognition needs every model's distance field at the first look
+        from drake_grasp.recognition.distance_field import start_database_build
+
+        start_database_build()  # on a first run the missing fields build while the station is built
     from drake_grasp.reports import write_json
     from drake_grasp.scenario import ObjectPlacement, load_scenario
     from drake_grasp.station import build_station, run_report, run_station

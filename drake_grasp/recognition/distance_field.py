@@ -601,14 +601,15 @@ def load_bank(
     """Load (building where needed) the fields of database models and pack them.
 
     Cached grids are memory-mapped and copied straight into the bank, so the peak memory of loading
-    is the bank itself (one byte per cell), not twice that.
+    is the bank itself (one byte per cell), not twice that. A build started earlier in the background
+    (:func:`start_field_build`) into the same cache is waited for first.
 
     Parameters
     ----------
     models : name -> ObjectModel (anything with ``mesh_path`` and ``load_mesh()``).
     params : field parameters.
     cache : cache folder override.
-    progress : show a tqdm bar when some fields have to be built (~0.3-2 s per model).
+    progress : show a tqdm bar when some fields have to be built (~0.2-1.5 s per model).
 
     Returns
     -------
@@ -620,12 +621,16 @@ def load_bank(
     if not names:
         raise ValueError("no models to load distance fields for")
     fields, built = [], []
+    pending = _PENDING.pop(_build_key(params, cache), None)
+    if pending is not None:  # a background build of this cache: its fields are ready when it ends
+        built += sorted(set(pending.wait(progress)) & set(names))
     # The bar is only worth showing when fields have to be built (loading takes a fraction of a second).
     shas = {n: mesh_file_sha256(models[n].mesh_path) for n in names}
-    missing = [n for n in names if not field_cache_path(n, shas[n], params, cache).with_suffix(".json").is_file()]
+    missing = _missing(names, shas, params, cache)
     workers = _build_workers(len(missing))
     if workers > 1:  # a first run: the missing fields are built side by side, then loaded below
-        built += sorted(_build_in_parallel({n: models[n] for n in missing}, shas, params, cache, workers, progress))
+        build = FieldBuild({n: models[n] for n in missing}, shas, params, cache, workers)
+        built += sorted(build.wait(progress))
     left = [n for n in missing if n not in built]
     for name in tqdm(names, desc="building distance fields", disable=not (progress and left)):
         m = models[name]
@@ -633,9 +638,58 @@ def load_bank(
             name, m.mesh_path, params, cache=cache, mesh_loader=m.load_mesh, mmap=True, mesh_sha256=shas[name]
         )
         fields.append(dc.replace(field, name=name))
-        if was_built:
+        if was_built and name not in built:
             built.append(name)
     return FieldBank.from_fields(fields), built
+
+
+def _missing(names, shas: Mapping[str, str], params: DistanceFieldParams, cache: Path | None) -> list[str]:
+    """The names whose field is not in the cache."""
+    return [n for n in names if not field_cache_path(n, shas[n], params, cache).with_suffix(".json").is_file()]
+
+
+def _build_key(params: DistanceFieldParams, cache: Path | None) -> tuple[str, str]:
+    return str(field_cache_dir(cache).resolve()), params.key()
+
+
+#: Background builds by (cache folder, parameter key): started by :func:`start_field_build`, waited
+#: for by the next :func:`load_bank` of that cache.
+_PENDING: dict[tuple[str, str], "FieldBuild"] = {}
+
+
+def start_field_build(
+    models: Mapping[str, "object"], params: DistanceFieldParams = DistanceFieldParams(), *,
+    cache: Path | None = None,
+) -> "FieldBuild | None":
+    """Start building the missing fields of ``models`` in worker processes and return at once.
+
+    The next :func:`load_bank` of the same cache and parameters waits for these workers and then loads
+    their fields, so the caller can do other work (build a station, let the objects settle) meanwhile.
+    Returns None when nothing is started: every field is cached, a build of this cache is already
+    running, or fewer than 4 are missing (:func:`load_bank` builds those in its own process).
+    """
+    key = _build_key(params, cache)
+    if key in _PENDING:
+        return None
+    names = sorted(models)
+    shas = {n: mesh_file_sha256(models[n].mesh_path) for n in names}
+    missing = _missing(names, shas, params, cache)
+    workers = _build_workers(len(missing))
+    if workers <= 1:
+        return None
+    build = FieldBuild({n: models[n] for n in missing}, shas, params, cache, workers)
+    if not build.jobs:
+        return None
+    _PENDING[key] = build
+    return build
+
+
+def start_database_build(params: DistanceFieldParams = DistanceFieldParams()) -> "FieldBuild | None":
+    """:func:`start_field_build` for the models the recognizer's default database holds (the built-in
+    database and the user's models, into the default cache)."""
+    from drake_grasp.objects.models import load_database
+
+    return start_field_build(load_database(paths.objects_dir().resolve(), include_user=True), params)
 
 
 def _build_workers(n_missing: int) -> int:
@@ -661,72 +715,117 @@ def _worker_mesh_path(model) -> str | None:
     return str(model.mesh_path) if type(model).load_mesh is ObjectModel.load_mesh else None
 
 
-def _build_in_parallel(models: Mapping[str, "object"], shas: Mapping[str, str], params: DistanceFieldParams,
-                       cache: Path | None, workers: int, progress: bool) -> list[str]:
-    """Build the fields of ``models`` in ``workers`` processes; returns the names built.
+class FieldBuild:
+    """Fields being built in ``workers`` processes, started by the constructor; :meth:`wait` joins them.
 
     Each worker is ``python -m drake_grasp.recognition.distance_field`` (a fresh interpreter: unlike
     multiprocessing's spawn it never re-runs the caller's main script, and unlike fork it inherits no
-    threads) building a share of the fields, largest meshes first, with :func:`load_or_build_field`
-    (same grids, atomic cache writes). Models whose mesh a worker cannot load the same way, and any
-    field a failed worker left out, are built afterwards in this process by :func:`load_bank`.
+    threads). It is handed one field at a time from a shared queue, largest meshes first, so the
+    workers finish together, and builds it with :func:`load_or_build_field` (same grids, atomic cache
+    writes). Models whose mesh a worker cannot load the same way, and any field a failed worker left
+    out, are built afterwards in the caller's process by :func:`load_bank`.
     """
-    import subprocess
-    import sys
-    import threading
-    import warnings
 
-    from tqdm import tqdm
+    def __init__(self, models: Mapping[str, "object"], shas: Mapping[str, str], params: DistanceFieldParams,
+                 cache: Path | None, workers: int):
+        import subprocess
+        import sys
+        import threading
 
-    import drake_grasp
+        import drake_grasp
 
-    jobs = [(n, _worker_mesh_path(models[n]), shas[n]) for n in models]
-    jobs = sorted((j for j in jobs if j[1] is not None), key=lambda j: -Path(j[1]).stat().st_size)
-    shares = [jobs[i::workers] for i in range(workers)]
-    shares = [s for s in shares if s]
-    if len(shares) < 2:
-        return []
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    root = str(Path(drake_grasp.__file__).resolve().parent.parent)  # this drake_grasp, not another
-    env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
-    header = {"params": dc.asdict(params), "cache": None if cache is None else str(cache)}
-    built, lock = [], threading.Lock()
-    with tqdm(total=len(jobs), desc=f"building distance fields ({len(shares)} processes)",
-              disable=not progress) as bar:
-        procs = []
-        for share in shares:
+        jobs = [(n, _worker_mesh_path(models[n]), shas[n]) for n in models]
+        self.jobs = sorted((j for j in jobs if j[1] is not None), key=lambda j: -Path(j[1]).stat().st_size)
+        self.built: list[str] = []
+        self._queue = list(reversed(self.jobs))  # popped from the end: largest first
+        self._lock = threading.Condition()
+        self._errors: list[tuple[int, str]] = []
+        self._procs, self._readers = [], []
+        if len(self.jobs) < 2:  # not worth a process: load_bank builds it in-process
+            self.jobs = []
+            return
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+        root = str(Path(drake_grasp.__file__).resolve().parent.parent)  # this drake_grasp, not another
+        env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+        header = json.dumps({"params": dc.asdict(params), "cache": None if cache is None else str(cache)})
+        for _ in range(min(workers, len(self.jobs))):
+            err = tempfile.TemporaryFile("w+")  # a file, not a pipe: a chatty worker never blocks on it
             proc = subprocess.Popen([sys.executable, "-m", "drake_grasp.recognition.distance_field"], env=env,
-                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            proc.stdin.write(json.dumps({**header, "fields": share}))
-            proc.stdin.close()
-            procs.append(proc)
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1)
+            proc.err_file = err
+            proc.stdin.write(header + "\n")
+            self._feed(proc)
+            self._procs.append(proc)
+            reader = threading.Thread(target=self._follow, args=(proc,), daemon=True)
+            reader.start()
+            self._readers.append(reader)
 
-        def follow(proc):
-            for line in proc.stdout:
-                with lock:
-                    built.append(line.strip())
-                    bar.update()
+    def _feed(self, proc) -> None:
+        """Hand ``proc`` the next field, or close its input when none is left."""
+        with self._lock:
+            job = self._queue.pop() if self._queue else None
+        try:
+            if job is None:
+                proc.stdin.close()
+            else:
+                proc.stdin.write(json.dumps(job) + "\n")
+                proc.stdin.flush()
+        except (BrokenPipeError, OSError, ValueError):  # the worker died: wait() reports it
+            if job is not None:
+                with self._lock:
+                    self._queue.append(job)
 
-        readers = [threading.Thread(target=follow, args=(p,), daemon=True) for p in procs]
-        for r in readers:
-            r.start()
-        for proc, r in zip(procs, readers):
-            err = proc.stderr.read()
-            proc.wait()
-            r.join()
+    def _follow(self, proc) -> None:
+        for line in proc.stdout:
+            with self._lock:
+                self.built.append(line.strip())
+                self._lock.notify_all()
+            self._feed(proc)
+        proc.wait()
+        proc.err_file.seek(0)
+        err = proc.err_file.read()
+        proc.err_file.close()
+        with self._lock:
             if proc.returncode != 0:
-                warnings.warn(f"a distance-field worker failed (exit {proc.returncode}); the fields it left are "
-                              f"built in this process: {err.strip()[-500:]}", RuntimeWarning, stacklevel=3)
-    return built
+                self._errors.append((proc.returncode, err))
+            self._lock.notify_all()
+
+    def done(self) -> bool:
+        return all(not r.is_alive() for r in self._readers)
+
+    def wait(self, progress: bool = False) -> list[str]:
+        """Block until every worker has finished; returns the names built (a bar with ``progress``)."""
+        import warnings
+
+        from tqdm import tqdm
+
+        with tqdm(total=len(self.jobs), initial=len(self.built), disable=not (progress and self.jobs),
+                  desc=f"building distance fields ({len(self._procs)} processes)") as bar:
+            with self._lock:
+                while not self.done():
+                    self._lock.wait(0.5)
+                    bar.update(len(self.built) - bar.n)
+                bar.update(len(self.built) - bar.n)
+        for r in self._readers:
+            r.join()
+        for code, err in self._errors:
+            warnings.warn(f"a distance-field worker failed (exit {code}); the fields it left are "
+                          f"built in this process: {err.strip()[-500:]}", RuntimeWarning, stacklevel=3)
+        self._errors = []
+        return list(self.built)
 
 
 def _worker_main(stream_in, stream_out) -> None:
-    """Worker of :func:`_build_in_parallel`: build the fields named in the JSON job on ``stream_in``,
-    printing each name to ``stream_out`` when its field is cached."""
-    job = json.load(stream_in)
+    """Worker of :class:`FieldBuild`: a JSON header line (the parameters and the cache), then one JSON
+    ``[name, mesh path, mesh sha256]`` line per field to build; prints each name to ``stream_out`` when
+    its field is cached."""
+    job = json.loads(stream_in.readline())
     params = DistanceFieldParams(**job["params"])
     cache = Path(job["cache"]) if job["cache"] is not None else None
-    for name, mesh_path, sha in job["fields"]:
+    for line in stream_in:
+        if not line.strip():
+            continue
+        name, mesh_path, sha = json.loads(line)
         # As ObjectModel.load_mesh (the vertices and faces as stored).
         loader = lambda p=mesh_path: trimesh.load(p, file_type="obj", force="mesh", process=False)  # noqa: E731
         load_or_build_field(name, Path(mesh_path), params, cache=cache, mesh_loader=loader, mesh_sha256=sha)

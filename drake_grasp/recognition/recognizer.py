@@ -236,22 +236,27 @@ class RecognitionDatabase:
         EmptyDatabaseError
             If nothing is left.
         """
-        from drake_grasp.objects.models import UnknownModelError
+        return _active_mask(self.names, exclude)
 
-        if isinstance(exclude, str):
-            exclude = [exclude]
-        mask = np.ones(len(self.names), bool)
-        index = {n: i for i, n in enumerate(self.names)}
-        for name in exclude:
-            if name not in index:
-                raise UnknownModelError(name, self.names)
-            mask[index[name]] = False
-        if not mask.any():
-            raise EmptyDatabaseError(
-                f"no model left to recognise: all {len(self.names)} models of the database are excluded"
-                if len(self.names) else "the recognition database is empty"
-            )
-        return mask
+
+def _active_mask(names: Sequence[str], exclude: Iterable[str] = ()) -> np.ndarray:
+    """:meth:`RecognitionDatabase.active_mask` over the model ``names``."""
+    from drake_grasp.objects.models import UnknownModelError
+
+    if isinstance(exclude, str):
+        exclude = [exclude]
+    mask = np.ones(len(names), bool)
+    index = {n: i for i, n in enumerate(names)}
+    for name in exclude:
+        if name not in index:
+            raise UnknownModelError(name, tuple(names))
+        mask[index[name]] = False
+    if not mask.any():
+        raise EmptyDatabaseError(
+            f"no model left to recognise: all {len(names)} models of the database are excluded"
+            if len(names) else "the recognition database is empty"
+        )
+    return mask
 
 
 def load_recognition_database(
@@ -804,8 +809,11 @@ class ObjectRecognizer(LeafSystem):
 
     ``segmentation`` is a :class:`~drake_grasp.perception.segmentation.SegmentationResult`; ``detections`` a
     :class:`SceneDetections`: one :class:`RecognitionResult` per cluster, in the segmentation's order. The
-    database is loaded, and ``exclude`` checked, when the system is built; ``exclude`` removes models from
-    every query (the novel-object condition: the objects on the table are not in the database).
+    ``exclude`` is checked when the system is built; ``exclude`` removes models from every query (the
+    novel-object condition: the objects on the table are not in the database). A given ``database`` is used
+    as it is; the default one (``database=None``) is loaded at the first evaluation, and on a first run its
+    missing distance fields are built meanwhile by worker processes started when the system is built
+    (:func:`~drake_grasp.recognition.distance_field.start_database_build`).
     """
 
     def __init__(
@@ -813,9 +821,21 @@ class ObjectRecognizer(LeafSystem):
         params: RecognizerParams = RecognizerParams(), calibration: RecognitionCalibration | None = None,
     ):
         super().__init__()
-        self._database = database if database is not None else default_database(params.field)
+        self._database = database
+        self._field_params = params.field
         self._exclude = tuple([exclude] if isinstance(exclude, str) else exclude)
-        self._database.active_mask(self._exclude)  # fail now, not at the first evaluation
+        if database is None:
+            # The default database is loaded at the first evaluation (the first look): on a first run its
+            # missing fields are built meanwhile, in worker processes started here, while the station is
+            # built and the objects settle.
+            from drake_grasp.objects.models import load_database
+            from drake_grasp.recognition.distance_field import start_database_build
+
+            start_database_build(params.field)
+            names = sorted(load_database(paths.objects_dir().resolve(), include_user=True))
+            _active_mask(names, self._exclude)  # fail now, not at the first evaluation
+        else:
+            database.active_mask(self._exclude)
         self._top = int(top)
         self._params = params
         self._calibration = calibration if calibration is not None else load_recognition_calibration()
@@ -829,12 +849,15 @@ class ObjectRecognizer(LeafSystem):
 
     @property
     def database(self) -> RecognitionDatabase:
+        """The models and their fields (the default database is loaded on first use)."""
+        if self._database is None:
+            self._database = default_database(self._field_params)
         return self._database
 
     def _calc_detections(self, context, output):
         segmentation = self.segmentation_input_port.Eval(context)
         output.set_value(recognize_scene(
-            segmentation, self._database, exclude=self._exclude, top=self._top, params=self._params,
+            segmentation, self.database, exclude=self._exclude, top=self._top, params=self._params,
             calibration=self._calibration,
         ))
 
