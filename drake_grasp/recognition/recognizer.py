@@ -831,9 +831,9 @@ class ObjectRecognizer(LeafSystem):
             from drake_grasp.objects.models import load_database
             from drake_grasp.recognition.distance_field import start_database_build
 
-            start_database_build(params.field)
             names = sorted(load_database(paths.objects_dir().resolve(), include_user=True))
             _active_mask(names, self._exclude)  # fail now, not at the first evaluation
+            start_database_build(params.field)
         else:
             database.active_mask(self._exclude)
         self._top = int(top)
