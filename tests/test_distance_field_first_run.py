@@ -138,3 +138,21 @@ def test_load_bank_waits_for_a_started_build_instead_of_building_again(tmp_path,
     for n in NAMES:
         np.testing.assert_array_equal(bank.field(n).grid, build_distance_field(models[n].load_mesh()).grid)
     assert df.start_field_build(models, cache=tmp_path) is None  # all cached: nothing to start
+
+
+def test_workers_run_this_drake_grasp_even_from_inside_another_checkout(tmp_path, monkeypatch):
+    """Started from a folder holding another ``drake_grasp`` (say the main checkout while running a
+    worktree's code), the workers still import this one: no worker fails, none is left to this process."""
+    import warnings
+
+    other = tmp_path / "other_checkout"
+    (other / "drake_grasp").mkdir(parents=True)
+    (other / "drake_grasp" / "__init__.py").write_text("raise ImportError('the other checkout was imported')\n")
+    monkeypatch.chdir(other)
+    monkeypatch.setenv("DRAKE_GRASP_FIELD_WORKERS", "2")
+    models = {n: object_models.get_model(n) for n in NAMES}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a failed worker warns
+        build = df.start_field_build(models, cache=tmp_path / "cache")
+        _, built = df.load_bank(models, cache=tmp_path / "cache")
+    assert sorted(build.built) == sorted(NAMES) and sorted(built) == sorted(NAMES)

@@ -718,7 +718,7 @@ def _worker_mesh_path(model) -> str | None:
 class FieldBuild:
     """Fields being built in ``workers`` processes, started by the constructor; :meth:`wait` joins them.
 
-    Each worker is ``python -m drake_grasp.recognition.distance_field`` (a fresh interpreter: unlike
+    Each worker is ``python -P -m drake_grasp.recognition.distance_field`` (a fresh interpreter: unlike
     multiprocessing's spawn it never re-runs the caller's main script, and unlike fork it inherits no
     threads). It is handed one field at a time from a shared queue, largest meshes first, so the
     workers finish together, and builds it with :func:`load_or_build_field` (same grids, atomic cache
@@ -750,7 +750,9 @@ class FieldBuild:
         header = json.dumps({"params": dc.asdict(params), "cache": None if cache is None else str(cache)})
         for _ in range(min(workers, len(self.jobs))):
             err = tempfile.TemporaryFile("w+")  # a file, not a pipe: a chatty worker never blocks on it
-            proc = subprocess.Popen([sys.executable, "-m", "drake_grasp.recognition.distance_field"], env=env,
+            # -P: no current folder first on sys.path, so the worker runs this drake_grasp (``root``) even
+            # when started from inside another checkout.
+            proc = subprocess.Popen([sys.executable, "-P", "-m", "drake_grasp.recognition.distance_field"], env=env,
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1)
             proc.err_file = err
             proc.stdin.write(header + "\n")
