@@ -18,7 +18,7 @@ candidate triangles of its nearest samples (mean error 0.06-0.18 mm against trim
 point-mesh distance, at most ~1 mm right at the surface where trilinear interpolation rounds the
 kink of an unsigned distance). Further out the distance is to the sample found by scipy's Euclidean
 distance transform (its nearest occupied cell; ~0.3 mm too long on average, where only the pull
-towards the surface matters). Building takes ~0.2-1.5 s per model (~25 s of CPU for the database).
+towards the surface matters). Building takes ~0.2-1.5 s per model (~27 s of CPU for the database in one process).
 
 Fields are cached under ``paths.cache_dir() / "distance_fields"`` as ``.npy`` grids with ``.json``
 headers, named by the model, the SHA-256 of the mesh file and a hash of the field parameters, so a
