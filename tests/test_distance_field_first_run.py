@@ -74,8 +74,11 @@ def small_default_database(tmp_path, monkeypatch):
     monkeypatch.setenv("DRAKE_GRASP_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("DRAKE_GRASP_FIELD_WORKERS", "2")
     rec._default_database.cache_clear()
+    rec._LOADED_DEFAULTS.clear()
+    df._PENDING.clear()
     yield models
     rec._default_database.cache_clear()
+    rec._LOADED_DEFAULTS.clear()
     df._PENDING.clear()
 
 
@@ -106,8 +109,12 @@ def test_the_recognizer_builds_its_fields_in_the_background_and_loads_them_when_
         want = build_distance_field(models[n].load_mesh(), name=n)
         np.testing.assert_array_equal(database.bank.field(n).grid, want.grid)
         np.testing.assert_array_equal(database.bank.field(n).origin, want.origin)
+    # Loaded in this process: another recognizer takes it from memory, at once, and starts nothing.
+    same = rec.ObjectRecognizer()
+    assert same._database is database and started == [sorted(NAMES)] and not df._PENDING
     # Everything cached now: a second recognizer starts no worker.
     rec._default_database.cache_clear()
+    rec._LOADED_DEFAULTS.clear()
     again = rec.ObjectRecognizer(exclude=["jar_jam"])
     assert started == [sorted(NAMES)] and not df._PENDING
     np.testing.assert_array_equal(again.database.bank.data, database.bank.data)
@@ -156,3 +163,52 @@ def test_workers_run_this_drake_grasp_even_from_inside_another_checkout(tmp_path
         build = df.start_field_build(models, cache=tmp_path / "cache")
         _, built = df.load_bank(models, cache=tmp_path / "cache")
     assert sorted(build.built) == sorted(NAMES) and sorted(built) == sorted(NAMES)
+
+
+def _with_a_broken_mesh(tmp_path):
+    """NAMES and a model whose mesh file is not a mesh (its field cannot be built anywhere)."""
+    import dataclasses
+
+    models = {n: object_models.get_model(n) for n in NAMES}
+    folder = tmp_path / "broken"
+    folder.mkdir()
+    (folder / "broken.obj").write_text("this is not a mesh\n")
+    models["broken"] = dataclasses.replace(models["can_tuna"], name="broken", directory=folder)
+    return models
+
+
+def test_a_failed_worker_names_its_field_and_no_second_set_of_workers_is_started(tmp_path, monkeypatch):
+    monkeypatch.setenv("DRAKE_GRASP_FIELD_WORKERS", "2")
+    df._PENDING.clear()
+    models = _with_a_broken_mesh(tmp_path)
+    build = df.start_field_build(models, cache=tmp_path / "cache")
+    assert build is not None and len(build.jobs) == len(models)
+    started = []
+    monkeypatch.setattr(df, "FieldBuild", lambda *a, **k: started.append(sorted(a[0])))
+    with pytest.warns(RuntimeWarning, match="while building the field of 'broken'"):
+        with pytest.raises(ValueError):  # the build in this process then raises the real error
+            df.load_bank(models, cache=tmp_path / "cache")
+    assert build.failed and started == [] and not df._PENDING
+    assert sorted(build.built) == sorted(NAMES)  # the other worker went on with the queue
+
+
+def test_an_interrupted_wait_stops_the_workers(tmp_path, monkeypatch):
+    import time
+
+    monkeypatch.setenv("DRAKE_GRASP_FIELD_WORKERS", "2")
+    models = {n: object_models.get_model(n) for n in NAMES}
+    build = df.FieldBuild(models, {n: df.mesh_file_sha256(m.mesh_path) for n, m in models.items()},
+                          DistanceFieldParams(), tmp_path / "cache", 2)
+    assert len(build._procs) == 2
+
+    def interrupted(timeout=None):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build._lock, "wait", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        build.wait()
+    deadline = time.monotonic() + 10
+    while any(p.poll() is None for p in build._procs) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert all(p.poll() is not None for p in build._procs)
+    assert all(p.returncode < 0 for p in build._procs)  # killed, not finished (4 fields take seconds)

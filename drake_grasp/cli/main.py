@@ -677,16 +677,8 @@ def bench_latency(args) -> int:
 
 def cmd_demo(args) -> int:
     """Clear a table of test objects with the collaborative planner, printing each attempt."""
-    if args.planner != "cluster":  # recognition needs every model's distance field at the first look
-        from drake_grasp.recognition.distance_field import start_database_build
-
-        start_database_build()  # on a first run the missing fields build while the station is built
-    from drake_grasp.reports import write_json
     from drake_grasp.scenario import ObjectPlacement, load_scenario
-    from drake_grasp.station import build_station, run_report, run_station
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     if args.object:
         scenario = load_scenario()
         scenario.objects = [ObjectPlacement(model=args.object, x=DEFAULT_X, y=-0.05, yaw=0.4)]
@@ -698,6 +690,15 @@ def cmd_demo(args) -> int:
         from drake_grasp.errors import preset
 
         scenario.errors = preset(args.errors)
+    if args.planner != "cluster":  # recognition needs every model's distance field at the first look
+        from drake_grasp.recognition.distance_field import start_database_build
+
+        start_database_build()  # on a first run the missing fields build while the station is built
+    from drake_grasp.reports import write_json
+    from drake_grasp.station import build_station, run_report, run_station
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     meshcat = _start_meshcat(args)
     names = ", ".join(o.model or Path(o.mesh).name for o in scenario.objects)
     _log(f"the PR2 looks at the table ({names}) with its head stereo camera; the {args.planner} planner plans, "

@@ -151,8 +151,8 @@ def _surface_candidates(mesh: trimesh.Trimesh, params: DistanceFieldParams) -> t
     return points, face_ids.astype(np.intp)
 
 
-#: Band cells handled together by :func:`_near_band` (small enough for the cache; any size gives
-#: the same grid).
+#: Band cells handled together by :func:`_near_band`: bounds its temporaries (a piece's candidate
+#: triangles are ~7 MB) instead of holding the whole band's at once; any size gives the same grid.
 _BAND_PIECE = 16384
 
 
@@ -602,7 +602,9 @@ def load_bank(
 
     Cached grids are memory-mapped and copied straight into the bank, so the peak memory of loading
     is the bank itself (one byte per cell), not twice that. A build started earlier in the background
-    (:func:`start_field_build`) into the same cache is waited for first.
+    (:func:`start_field_build`) into the same cache is waited for first, whole, even if ``models`` names
+    only some of its fields; if one of its workers failed, what it left is built here, not by new
+    workers.
 
     Parameters
     ----------
@@ -621,16 +623,21 @@ def load_bank(
     if not names:
         raise ValueError("no models to load distance fields for")
     fields, built = [], []
-    pending = _PENDING.pop(_build_key(params, cache), None)
+    pending = _PENDING.get(_build_key(params, cache))
+    failed = False
     if pending is not None:  # a background build of this cache: its fields are ready when it ends
         built += sorted(set(pending.wait(progress)) & set(names))
+        _PENDING.pop(_build_key(params, cache), None)  # after the wait: an interrupted one stays known
+        failed = pending.failed
     # The bar is only worth showing when fields have to be built (loading takes a fraction of a second).
     shas = {n: mesh_file_sha256(models[n].mesh_path) for n in names}
     missing = _missing(names, shas, params, cache)
     workers = _build_workers(len(missing))
-    if workers > 1:  # a first run: the missing fields are built side by side, then loaded below
-        build = FieldBuild({n: models[n] for n in missing}, shas, params, cache, workers)
-        built += sorted(build.wait(progress))
+    if workers > 1 and not failed:  # a first run: the missing fields are built side by side, then loaded below
+        # (after a failed build of workers, what it left is built here: its error would only repeat)
+        build = _started_build({n: models[n] for n in missing}, shas, params, cache, workers)
+        if build is not None:
+            built += sorted(build.wait(progress))
     left = [n for n in missing if n not in built]
     for name in tqdm(names, desc="building distance fields", disable=not (progress and left)):
         m = models[name]
@@ -665,8 +672,10 @@ def start_field_build(
 
     The next :func:`load_bank` of the same cache and parameters waits for these workers and then loads
     their fields, so the caller can do other work (build a station, let the objects settle) meanwhile.
-    Returns None when nothing is started: every field is cached, a build of this cache is already
-    running, or fewer than 4 are missing (:func:`load_bank` builds those in its own process).
+    Returns None when nothing is started: every field is cached, a build of this cache was started and
+    not yet collected by :func:`load_bank`, fewer than 4 are missing or only one process would build them
+    (one CPU, ``DRAKE_GRASP_FIELD_WORKERS=1``), fewer than 2 can be built by a worker, or the processes
+    cannot be started (a warning says why); :func:`load_bank` then builds the fields in its own process.
     """
     key = _build_key(params, cache)
     if key in _PENDING:
@@ -677,11 +686,24 @@ def start_field_build(
     workers = _build_workers(len(missing))
     if workers <= 1:
         return None
-    build = FieldBuild({n: models[n] for n in missing}, shas, params, cache, workers)
-    if not build.jobs:
+    build = _started_build({n: models[n] for n in missing}, shas, params, cache, workers)
+    if build is None or not build.jobs:
         return None
     _PENDING[key] = build
     return build
+
+
+def _started_build(models, shas, params, cache, workers) -> "FieldBuild | None":
+    """A :class:`FieldBuild`, or None (with a warning) when its processes cannot be started: the fields
+    are then built in the caller's process."""
+    import warnings
+
+    try:
+        return FieldBuild(models, shas, params, cache, workers)
+    except OSError as e:
+        warnings.warn(f"could not start distance-field workers ({e}); the fields are built in this process",
+                      RuntimeWarning, stacklevel=3)
+        return None
 
 
 def start_database_build(params: DistanceFieldParams = DistanceFieldParams()) -> "FieldBuild | None":
@@ -723,7 +745,9 @@ class FieldBuild:
     threads). It is handed one field at a time from a shared queue, largest meshes first, so the
     workers finish together, and builds it with :func:`load_or_build_field` (same grids, atomic cache
     writes). Models whose mesh a worker cannot load the same way, and any field a failed worker left
-    out, are built afterwards in the caller's process by :func:`load_bank`.
+    out, are built afterwards in the caller's process by :func:`load_bank` (which then starts no other
+    workers: ``failed``). A worker's failure is reported with the field it was building; an interrupted
+    :meth:`wait` stops the workers.
     """
 
     def __init__(self, models: Mapping[str, "object"], shas: Mapping[str, str], params: DistanceFieldParams,
@@ -737,9 +761,14 @@ class FieldBuild:
         jobs = [(n, _worker_mesh_path(models[n]), shas[n]) for n in models]
         self.jobs = sorted((j for j in jobs if j[1] is not None), key=lambda j: -Path(j[1]).stat().st_size)
         self.built: list[str] = []
+        #: Whether a worker failed (load_bank then builds what is left in its own process).
+        self.failed = False
         self._queue = list(reversed(self.jobs))  # popped from the end: largest first
+        self._names = {j[0] for j in self.jobs}
         self._lock = threading.Condition()
-        self._errors: list[tuple[int, str]] = []
+        self._errors: list[tuple[int, str, str]] = []
+        self._current: dict[int, str] = {}  # worker pid -> the field it was handed last
+        self._finished = 0
         self._procs, self._readers = [], []
         if len(self.jobs) < 2:  # not worth a process: load_bank builds it in-process
             self.jobs = []
@@ -748,24 +777,34 @@ class FieldBuild:
         root = str(Path(drake_grasp.__file__).resolve().parent.parent)  # this drake_grasp, not another
         env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
         header = json.dumps({"params": dc.asdict(params), "cache": None if cache is None else str(cache)})
-        for _ in range(min(workers, len(self.jobs))):
-            err = tempfile.TemporaryFile("w+")  # a file, not a pipe: a chatty worker never blocks on it
-            # -P: no current folder first on sys.path, so the worker runs this drake_grasp (``root``) even
-            # when started from inside another checkout.
-            proc = subprocess.Popen([sys.executable, "-P", "-m", "drake_grasp.recognition.distance_field"], env=env,
-                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1)
-            proc.err_file = err
-            proc.stdin.write(header + "\n")
-            self._feed(proc)
-            self._procs.append(proc)
-            reader = threading.Thread(target=self._follow, args=(proc,), daemon=True)
-            reader.start()
-            self._readers.append(reader)
+        try:
+            for _ in range(min(workers, len(self.jobs))):
+                err = tempfile.TemporaryFile("w+")  # a file, not a pipe: a chatty worker never blocks on it
+                # -P: no current folder first on sys.path, so the worker runs this drake_grasp (``root``) even
+                # when started from inside another checkout.
+                proc = subprocess.Popen([sys.executable, "-P", "-m", "drake_grasp.recognition.distance_field"],
+                                        env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
+                                        bufsize=1)
+                proc.err_file = err
+                self._procs.append(proc)
+                try:
+                    proc.stdin.write(header + "\n")
+                except (BrokenPipeError, OSError, ValueError):
+                    pass  # the worker died at once: its reader reports it
+                else:
+                    self._feed(proc)
+                reader = threading.Thread(target=self._follow, args=(proc,), daemon=True)
+                reader.start()
+                self._readers.append(reader)
+        except BaseException:
+            self.stop()
+            raise
 
     def _feed(self, proc) -> None:
         """Hand ``proc`` the next field, or close its input when none is left."""
         with self._lock:
             job = self._queue.pop() if self._queue else None
+            self._current[proc.pid] = job[0] if job is not None else ""
         try:
             if job is None:
                 proc.stdin.close()
@@ -779,8 +818,11 @@ class FieldBuild:
 
     def _follow(self, proc) -> None:
         for line in proc.stdout:
+            name = line.strip()
+            if name not in self._names:  # not a protocol line (a library printing): no field finished
+                continue
             with self._lock:
-                self.built.append(line.strip())
+                self.built.append(name)
                 self._lock.notify_all()
             self._feed(proc)
         proc.wait()
@@ -789,11 +831,22 @@ class FieldBuild:
         proc.err_file.close()
         with self._lock:
             if proc.returncode != 0:
-                self._errors.append((proc.returncode, err))
+                self._errors.append((proc.returncode, self._current.get(proc.pid, ""), err))
+                self.failed = True
+            self._finished += 1
             self._lock.notify_all()
 
     def done(self) -> bool:
-        return all(not r.is_alive() for r in self._readers)
+        with self._lock:
+            return self._finished >= len(self._procs)
+
+    def stop(self) -> None:
+        """Stop every worker now (what they finished stays cached)."""
+        with self._lock:
+            self._queue.clear()
+        for proc in self._procs:
+            if proc.poll() is None:
+                proc.kill()
 
     def wait(self, progress: bool = False) -> list[str]:
         """Block until every worker has finished; returns the names built (a bar with ``progress``)."""
@@ -801,18 +854,24 @@ class FieldBuild:
 
         from tqdm import tqdm
 
-        with tqdm(total=len(self.jobs), initial=len(self.built), disable=not (progress and self.jobs),
-                  desc=f"building distance fields ({len(self._procs)} processes)") as bar:
-            with self._lock:
-                while not self.done():
-                    self._lock.wait(0.5)
+        try:
+            with tqdm(total=len(self.jobs), initial=len(self.built), disable=not (progress and self.jobs),
+                      desc=f"building distance fields ({len(self._procs)} processes)") as bar:
+                with self._lock:
+                    while self._finished < len(self._procs):
+                        self._lock.wait(0.5)
+                        bar.update(len(self.built) - bar.n)
                     bar.update(len(self.built) - bar.n)
-                bar.update(len(self.built) - bar.n)
-        for r in self._readers:
-            r.join()
-        for code, err in self._errors:
-            warnings.warn(f"a distance-field worker failed (exit {code}); the fields it left are "
-                          f"built in this process: {err.strip()[-500:]}", RuntimeWarning, stacklevel=3)
+            for r in self._readers:
+                r.join()
+        except BaseException:  # interrupted: no worker outlives the wait
+            self.stop()
+            raise
+        for code, name, err in self._errors:
+            doing = f" while building the field of {name!r}" if name else ""
+            detail = err.strip()[-500:] or "no message (killed by a signal, or out of memory?)"
+            warnings.warn(f"a distance-field worker failed (exit {code}){doing}; the fields it left are "
+                          f"built in this process: {detail}", RuntimeWarning, stacklevel=3)
         self._errors = []
         return list(self.built)
 

@@ -300,24 +300,38 @@ def _wall_thickness(model) -> float:
 
 
 @functools.lru_cache(maxsize=4)
-def _default_database(root: str, stamp: int, params: DistanceFieldParams, user: tuple = ()) -> RecognitionDatabase:
+def _default_database(root: str, stamp: int, params: DistanceFieldParams, user: tuple = (),
+                      cache: str = "") -> RecognitionDatabase:
     from drake_grasp.objects.models import load_database
 
     # Issue 16: the built-in models and the user's own (whose fields are built on demand like the others).
-    return load_recognition_database(load_database(Path(root), include_user=True), params, progress=True)
+    db = load_recognition_database(load_database(Path(root), include_user=True), params, progress=True)
+    _LOADED_DEFAULTS.add((root, stamp, params, user, cache))
+    return db
 
 
-def default_database(params: DistanceFieldParams = DistanceFieldParams()) -> RecognitionDatabase:
-    """The fields of the whole model database and of the user's models, loaded once per process
-    (reloaded if the manifest or the user models change)."""
+#: The keys of :func:`_default_database` loaded in this process (an ObjectRecognizer then starts no build).
+_LOADED_DEFAULTS: set = set()
+
+
+def _default_key(params: DistanceFieldParams) -> tuple:
+    """The arguments of :func:`_default_database` now: the database folder and its manifest's time, the
+    parameters, the user models' stamp and the field cache folder."""
     from drake_grasp.objects.user_models import user_database_stamp
+    from drake_grasp.recognition.distance_field import field_cache_dir
 
     root = paths.objects_dir().resolve()
     try:
         stamp = (root / "manifest.json").stat().st_mtime_ns
     except FileNotFoundError:
         stamp = -1
-    return _default_database(str(root), stamp, params, user_database_stamp())
+    return str(root), stamp, params, user_database_stamp(), str(field_cache_dir())
+
+
+def default_database(params: DistanceFieldParams = DistanceFieldParams()) -> RecognitionDatabase:
+    """The fields of the whole model database and of the user's models, loaded once per process
+    (reloaded if the manifest, the user models or the field cache folder change)."""
+    return _default_database(*_default_key(params))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -811,9 +825,12 @@ class ObjectRecognizer(LeafSystem):
     :class:`SceneDetections`: one :class:`RecognitionResult` per cluster, in the segmentation's order. The
     ``exclude`` is checked when the system is built; ``exclude`` removes models from every query (the
     novel-object condition: the objects on the table are not in the database). A given ``database`` is used
-    as it is; the default one (``database=None``) is loaded at the first evaluation, and on a first run its
-    missing distance fields are built meanwhile by worker processes started when the system is built
-    (:func:`~drake_grasp.recognition.distance_field.start_database_build`).
+    as it is; the default one (``database=None``) is taken from memory if this process loaded it already,
+    else loaded at the first evaluation, and on a first run its missing distance fields are built meanwhile
+    by worker processes started when the system is built, if four or more are missing and more than one
+    CPU is available (:func:`~drake_grasp.recognition.distance_field.start_database_build`; otherwise
+    they are built at the first evaluation). That first evaluation's time includes loading the fields,
+    and on a first run waiting for them.
     """
 
     def __init__(
@@ -824,6 +841,8 @@ class ObjectRecognizer(LeafSystem):
         self._database = database
         self._field_params = params.field
         self._exclude = tuple([exclude] if isinstance(exclude, str) else exclude)
+        if database is None and _default_key(params.field) in _LOADED_DEFAULTS:
+            self._database = database = default_database(params.field)  # already in memory: nothing to build
         if database is None:
             # The default database is loaded at the first evaluation (the first look): on a first run its
             # missing fields are built meanwhile, in worker processes started here, while the station is
