@@ -73,12 +73,10 @@ def small_default_database(tmp_path, monkeypatch):
     monkeypatch.setattr(object_models, "load_database", lambda *a, **k: dict(models))
     monkeypatch.setenv("DRAKE_GRASP_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("DRAKE_GRASP_FIELD_WORKERS", "2")
-    rec._default_database.cache_clear()
-    rec._LOADED_DEFAULTS.clear()
+    rec._DEFAULTS.clear()
     df._PENDING.clear()
     yield models
-    rec._default_database.cache_clear()
-    rec._LOADED_DEFAULTS.clear()
+    rec._DEFAULTS.clear()
     df._PENDING.clear()
 
 
@@ -113,8 +111,7 @@ def test_the_recognizer_builds_its_fields_in_the_background_and_loads_them_when_
     same = rec.ObjectRecognizer()
     assert same._database is database and started == [sorted(NAMES)] and not df._PENDING
     # Everything cached now: a second recognizer starts no worker.
-    rec._default_database.cache_clear()
-    rec._LOADED_DEFAULTS.clear()
+    rec._DEFAULTS.clear()
     again = rec.ObjectRecognizer(exclude=["jar_jam"])
     assert started == [sorted(NAMES)] and not df._PENDING
     np.testing.assert_array_equal(again.database.bank.data, database.bank.data)

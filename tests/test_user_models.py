@@ -94,7 +94,7 @@ def write_l_block_mm_y_up(path: Path, height_mm: float = 100.0) -> Path:
 def _clear_caches():
     om.load_database.cache_clear()
     um.load_user_database.cache_clear()
-    recognizer._default_database.cache_clear()
+    recognizer._DEFAULTS.clear()
     pdb._model.cache_clear()
     pdb.quality_evaluator.cache_clear()
 

@@ -272,12 +272,12 @@ def _converge_plane(points: np.ndarray, normal: np.ndarray, offset: float, band:
     return normal, offset
 
 
-def _spans_area(points: np.ndarray) -> bool:
-    """Whether the (N, 3) points' xy projection has a convex hull of positive area."""
+def _hull_area(points: np.ndarray) -> float:
+    """Area (m^2) of the convex hull of the (N, 3) points' xy projection; 0 where it is degenerate."""
     try:
-        return len(points) >= 3 and ConvexHull(points[:, :2]).volume > 0
+        return float(ConvexHull(points[:, :2]).volume) if len(points) >= 3 else 0.0  # a 2D hull's "volume"
     except QhullError:
-        return False
+        return 0.0
 
 
 def _find_table(points: np.ndarray, params: SegmenterParams):
@@ -311,17 +311,13 @@ def _find_table(points: np.ndarray, params: SegmenterParams):
             # exactly the same one.
             normal, offset = _converge_plane(coarse, *_refit_plane(coarse[inliers]), params.plane_distance)
             on_plane = coarse[np.abs(coarse @ normal + offset) < params.plane_distance]
-            try:
-                area = ConvexHull(on_plane[:, :2]).volume  # a 2D hull's "volume" is its area
-            except QhullError:
-                area = 0.0
-            if area >= params.min_table_area:
+            if _hull_area(on_plane) >= params.min_table_area:
                 for band in (params.plane_distance, params.plane_distance / 2):
                     normal, offset = _converge_plane(points, normal, offset, band)
                 # The table's points on the coarse grid, near the final plane: the coarse fit above is a fixed
                 # point that can depend (by a point or so) on where RANSAC landed; the final plane does not.
                 final = coarse[np.abs(coarse @ normal + offset) < params.plane_distance]
-                return normal, offset, final if _spans_area(final) else on_plane
+                return normal, offset, final if _hull_area(final) > 0 else on_plane
         coarse = np.delete(coarse, inliers, axis=0)  # a wall or an object's side: look again
     return None
 

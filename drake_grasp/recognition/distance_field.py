@@ -623,11 +623,12 @@ def load_bank(
     if not names:
         raise ValueError("no models to load distance fields for")
     fields, built = [], []
-    pending = _PENDING.get(_build_key(params, cache))
+    key = _build_key(params, cache)
+    pending = _PENDING.get(key)
     failed = False
     if pending is not None:  # a background build of this cache: its fields are ready when it ends
         built += sorted(set(pending.wait(progress)) & set(names))
-        _PENDING.pop(_build_key(params, cache), None)  # after the wait: an interrupted one stays known
+        _PENDING.pop(key, None)  # after the wait: an interrupted one stays known
         failed = pending.failed
     # The bar is only worth showing when fields have to be built (loading takes a fraction of a second).
     shas = {n: mesh_file_sha256(models[n].mesh_path) for n in names}
@@ -835,10 +836,6 @@ class FieldBuild:
                 self.failed = True
             self._finished += 1
             self._lock.notify_all()
-
-    def done(self) -> bool:
-        with self._lock:
-            return self._finished >= len(self._procs)
 
     def stop(self) -> None:
         """Stop every worker now (what they finished stays cached)."""

@@ -27,7 +27,6 @@ in Meshcat. The report behind ``drake-grasp recognize`` is :func:`drake_grasp.cl
 from __future__ import annotations
 
 import dataclasses as dc
-import functools
 import math
 import time
 from pathlib import Path
@@ -299,23 +298,13 @@ def _wall_thickness(model) -> float:
     return float(wall) if isinstance(wall, (int, float)) and 0 < wall < 0.05 else 0.0
 
 
-@functools.lru_cache(maxsize=4)
-def _default_database(root: str, stamp: int, params: DistanceFieldParams, user: tuple = (),
-                      cache: str = "") -> RecognitionDatabase:
-    from drake_grasp.objects.models import load_database
-
-    # Issue 16: the built-in models and the user's own (whose fields are built on demand like the others).
-    db = load_recognition_database(load_database(Path(root), include_user=True), params, progress=True)
-    _LOADED_DEFAULTS.add((root, stamp, params, user, cache))
-    return db
-
-
-#: The keys of :func:`_default_database` loaded in this process (an ObjectRecognizer then starts no build).
-_LOADED_DEFAULTS: set = set()
+#: Default databases loaded in this process, by :func:`_default_key` (the oldest dropped beyond four).
+_DEFAULTS: dict[tuple, "RecognitionDatabase"] = {}
+_MAX_DEFAULTS = 4
 
 
 def _default_key(params: DistanceFieldParams) -> tuple:
-    """The arguments of :func:`_default_database` now: the database folder and its manifest's time, the
+    """What the default database depends on now: the database folder and its manifest's time, the
     parameters, the user models' stamp and the field cache folder."""
     from drake_grasp.objects.user_models import user_database_stamp
     from drake_grasp.recognition.distance_field import field_cache_dir
@@ -331,7 +320,17 @@ def _default_key(params: DistanceFieldParams) -> tuple:
 def default_database(params: DistanceFieldParams = DistanceFieldParams()) -> RecognitionDatabase:
     """The fields of the whole model database and of the user's models, loaded once per process
     (reloaded if the manifest, the user models or the field cache folder change)."""
-    return _default_database(*_default_key(params))
+    from drake_grasp.objects.models import load_database
+
+    key = _default_key(params)
+    db = _DEFAULTS.get(key)
+    if db is None:
+        # Issue 16: the built-in models and the user's own (whose fields are built on demand like the others).
+        db = load_recognition_database(load_database(Path(key[0]), include_user=True), params, progress=True)
+        if len(_DEFAULTS) >= _MAX_DEFAULTS:
+            _DEFAULTS.pop(next(iter(_DEFAULTS)))
+        _DEFAULTS[key] = db
+    return db
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -841,8 +840,8 @@ class ObjectRecognizer(LeafSystem):
         self._database = database
         self._field_params = params.field
         self._exclude = tuple([exclude] if isinstance(exclude, str) else exclude)
-        if database is None and _default_key(params.field) in _LOADED_DEFAULTS:
-            self._database = database = default_database(params.field)  # already in memory: nothing to build
+        if database is None:  # already loaded in this process: nothing to build
+            self._database = database = _DEFAULTS.get(_default_key(params.field))
         if database is None:
             # The default database is loaded at the first evaluation (the first look): on a first run its
             # missing fields are built meanwhile, in worker processes started here, while the station is
