@@ -120,7 +120,6 @@ def test_cluster_plan_and_fixed_scores_with_pieces_equal_whole_products(case, mo
     fast_plan = cp.plan_cluster_grasps(cluster, table)
     fast_conf = cp.evaluate_on_cluster(X, cluster, table)
     monkeypatch.setattr(cp, "matmul_rows", plain_matmul)
-    monkeypatch.setattr(cp, "row_pieces", lambda a, b: [(a, b)])
     plain_plan = cp.plan_cluster_grasps(cluster, table)
     np.testing.assert_array_equal(fast_plan.grasps.X, plain_plan.grasps.X)
     np.testing.assert_allclose(fast_plan.grasps.confidence, plain_plan.grasps.confidence, rtol=1e-12, atol=1e-12)

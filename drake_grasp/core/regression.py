@@ -46,6 +46,7 @@ from scipy.spatial import cKDTree
 
 from . import symmetry as _sym
 from ._products import matmul_rows
+from ._symmetry_kernels import sup_bounds
 from ._validation import as_poses, as_vector, positive_scalar
 from .neighbors import CellGrid
 from .similarity import log_similarity_dense, quaternion_pair_features, unit_quaternions
@@ -340,50 +341,26 @@ class GraspRegressor:
         truncated path keeps every pair whose supremum reaches exp(-cutoff^2 / 2), so when the best
         supremum over *all* known grasps does, it is h*'s). The supremum over rotations is closed
         form (module :mod:`.symmetry`): log sup N = max over s = +-1 of (k0 + s g A2) +
-        |(a + s g B2, b + s g C2)|, each coefficient bilinear in per-grasp features, so a block of
-        queries against the whole known set is six matrix products and a few passes, with no
+        |(a + s g B2, b + s g C2)|, each coefficient bilinear in per-grasp features, so each query
+        takes one compiled loop over the known set (:func:`._symmetry_kernels.sup_bounds`), with no
         quadrature. Rounding is covered by margins: the confidence taken is the largest among the
         known grasps within 1e-9 (in log N) of the best, the supremum is raised by 1e-9 in log,
         and below the cutoff the largest confidence of all is used.
         """
         self.build_index()
         if not hasattr(self, "_sup_factors"):
-            g = 0.25 * self.kappa
             Kk0, Ka, Kb, KA2, KB2, KC2 = self._sym_bilinear
-            self._sup_factors = (g, np.ascontiguousarray(np.hstack([Kk0, KA2]).T),
-                                 np.ascontiguousarray(np.hstack([Ka, KB2]).T),
-                                 np.ascontiguousarray(np.hstack([Kb, KC2]).T))
-        g, KK, KP, KQ = self._sup_factors
+            self._sup_factors = np.ascontiguousarray(np.hstack([Kk0, KA2, Ka, KB2, Kb, KC2]).T)
         c = self._sym_c_s
-        c_all = float(max(0.0, c.max()))
         rho_q, z_q, Rc_q = _sym.reduce_poses(Xq, self._R_MA)
         Fq = _sym.features(rho_q, z_q, Rc_q, self.sigma_p)
         Fq[1] -= self._sym_z0
         Qk0, Qa, Qb, QA2, QB2, QC2 = _sym.bilinear_features(Fq, self.kappa, "query")
-        n, M = len(Xq), len(self)
-        out = np.empty(n)
-        rows = max(1, _SYM_MATMUL_PAIRS // (2 * M))
+        Qf = np.ascontiguousarray(np.hstack([Qk0, QA2, Qa, QB2, Qb, QC2]))
         margin = 1e-9
-        for s in range(0, n, rows):
-            sl = slice(s, s + rows)
-            lsup = None
-            for sign in (1.0, -1.0):
-                # (in pieces of rows: faster, the same values; see ._products)
-                K = matmul_rows(np.hstack([Qk0[sl], sign * g * QA2[sl]]), KK)
-                P = matmul_rows(np.hstack([Qa[sl], sign * g * QB2[sl]]), KP)
-                Q = matmul_rows(np.hstack([Qb[sl], sign * g * QC2[sl]]), KQ)
-                P *= P
-                Q *= Q
-                P += Q
-                np.sqrt(P, out=P)
-                K += P
-                lsup = K if lsup is None else np.maximum(lsup, K, out=lsup)
-            top = lsup.max(axis=1)
-            near = lsup >= (top - margin)[:, None]
-            c_star = np.max(np.where(near, c, 0.0), axis=1)
-            c_star = np.where(top >= -0.5 * self.cutoff_sigmas ** 2 + margin, c_star, c_all)
-            out[sl] = c_star * np.exp(top + margin)
-        return out
+        # One compiled pass per query over the known grasps (see ._symmetry_kernels).
+        return sup_bounds(Qf, self._sup_factors, np.ascontiguousarray(c, dtype=float), 0.25 * self.kappa, margin,
+                          -0.5 * self.cutoff_sigmas ** 2 + margin, float(max(0.0, c.max())))
 
     # -- index -------------------------------------------------------------------------------
     def build_index(self) -> "GraspRegressor":

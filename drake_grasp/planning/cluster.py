@@ -61,8 +61,9 @@ import numpy as np
 
 from drake_grasp.execution import robot as pr2
 from drake_grasp.core import GraspSet, merge_near_duplicates
-from drake_grasp.core._products import matmul_rows, row_pieces
+from drake_grasp.core._products import matmul_rows
 from drake_grasp.curves import ScoreCalibration, load_cluster_calibration
+from drake_grasp.planning._cluster_kernel import fixed_pose_counts
 from drake_grasp.perception.segmentation import Cluster, SegmentationResult, TablePlane
 
 # ---------------------------------------------------------------------------------------------------
@@ -909,26 +910,16 @@ def _fixed_thresholds(step: float) -> tuple[float, float, float, float]:
     return tuple(out)
 
 
-#: Grasp-point elements per block of the fixed-pose score (small enough to stay in cache).
-_FIXED_BLOCK = 1 << 16
-#: The fixed-pose score looks for collisions on every this-many-th point first.
+#: Without tolerated collisions the fixed-pose score looks for them on every this-many-th point first.
 _COLLISION_STRIDE = 16
-
-
-def _row_counts(mask: np.ndarray) -> np.ndarray:
-    """(rows,) number of True per row of a 2-D bool array; cheap when most rows have none."""
-    out = np.zeros(len(mask), np.int64)
-    rows = np.flatnonzero(mask.any(axis=1))
-    if len(rows):
-        out[rows] = np.count_nonzero(mask[rows], axis=1)
-    return out
 
 
 def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, box_axes: np.ndarray,
                   extents: np.ndarray, R: np.ndarray, p0: np.ndarray, opening: np.ndarray,
                   params: ClusterPlannerParams) -> tuple[np.ndarray, np.ndarray]:
     """(outcome, score) of grasps judged where they are (no advance): the same verdicts and scores as
-    :func:`_score_candidates` with zero travel, computed on dense (grasp, point) blocks.
+    :func:`_score_candidates` with zero travel, the (grasp, point) pass compiled
+    (:func:`~drake_grasp.planning._cluster_kernel.fixed_pose_counts`).
 
     With no advance every step-dependent quantity of :func:`_score_candidates` is that of step 0: the
     collision count is the number of points in the palm's or a finger's box at the start pose (depth
@@ -961,126 +952,20 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     z_reach = max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
     lo = pr2.PALM_BOX_G[0][0]
     hi = FINGER_X[1] + params.ahead_lookahead + M * step  # as x_range of _score_candidates
-    fx0, fx1 = FINGER_X
-    ahead_hi = FINGER_X[1] + params.ahead_lookahead
     palm_above, palm_below, finger_above, finger_below = _fixed_thresholds(step)
-    PT = np.ascontiguousarray(Pc.T)
-    offsets = np.einsum("kji,kj->ki", R, pc)
-    axes = [np.ascontiguousarray(R[:, :, i]) for i in range(3)]
-
-    n_col = np.zeros(K, np.int64)
-    n_between = np.zeros(K, np.int64)
-    n_ahead = np.zeros(K, np.int64)
-    y_min, y_max, x_min, z_lo, z_hi = (np.zeros(K) for _ in range(5))
-    inf = np.inf
-    # Each test below is _pairs_in_region's region (|z| < z_reach, |y| < y_reach, lo < x < hi) and a
-    # box; where the box lies inside the region the region test is left out (checked here).
-    assert (PALM_HALF_Z <= z_reach and pr2.FINGER_HALF_Z <= z_reach and lo < palm_above and finger_below < hi.min(initial=inf)
-            and lo < fx0 and fx1 < hi.min(initial=inf)) or K == 0
-    slab_is_region = edge_window >= z_reach
-
-    def project(ids, PT_):
-        """The points PT_ (3, n) in the frames of grasps ``ids``: X, Y, Z, each (len(ids), n)."""
-        Z = axes[2][ids] @ PT_
-        Z -= offsets[ids, 2][:, None]
-        Y = axes[1][ids] @ PT_
-        Y -= offsets[ids, 1][:, None]
-        X = axes[0][ids] @ PT_
-        X -= offsets[ids, 0][:, None]
-        return X, Y, Z
-
-    def in_boxes(X, ay, az, h):
-        """Masks (rows, n) of the points in the palm's box, in a finger's box, and in the fingers' z band
-        (``h`` (rows, 1): half the opening)."""
-        m = az < PALM_HALF_Z
-        m &= ay < _PALM_HALF_Y
-        m &= X >= palm_above
-        m &= X < palm_below
-        fz = az < pr2.FINGER_HALF_Z
-        f = ay > h
-        f &= fz
-        f &= ay < h + pr2.FINGER_THICKNESS
-        f &= X >= finger_above
-        f &= X < finger_below
-        return m, f, fz
-
-    def segments(mask, ids):
-        """Each row's count of ``mask`` (rows, n), and for the rows with any: the flat indices of its
-        elements (row-major, so grouped by row), each such row's first position among them, and its grasp
-        (from ``ids``); None for the second when no row has any."""
-        counts = np.count_nonzero(mask, axis=1)
-        hit = counts > 0
-        if not hit.any():
-            return counts, None
-        return counts, (np.flatnonzero(mask), (np.cumsum(counts) - counts)[hit], ids[hit])
-
-    def collisions(ids, PT_):
-        """(len(ids),) whether any point of PT_ (3, n) is inside the palm or a finger of grasps ``ids``."""
-        X, Y, Z = project(ids, PT_)
-        m, f, _ = in_boxes(X, np.abs(Y), np.abs(Z), half_open[ids, None])
-        return m.any(axis=1) | f.any(axis=1)
-
-    # A first pass over every _COLLISION_STRIDE-th point finds most colliding grasps (any point in the
-    # palm or a finger at the start pose: rejected, whatever else); only the others get the full pass.
-    collided = np.zeros(K, bool)
-    if N > _COLLISION_STRIDE and params.max_colliding_points == 0 and K:
-        PT_sub = np.ascontiguousarray(PT[:, ::_COLLISION_STRIDE])
-        step_sub = int(max(1, _FIXED_BLOCK // PT_sub.shape[1]))
-        for start in range(0, K, step_sub):  # (few columns: pieces of rows would not pay here)
-            ids = np.arange(start, min(K, start + step_sub))
-            collided[ids] = collisions(ids, PT_sub)
-    n_col[collided] = 1
-    todo = np.flatnonzero(~collided)
-    count_collisions = params.max_colliding_points > 0
-    chunk = int(max(1, _FIXED_BLOCK // max(N, 1)))
-    for start in range(0, len(todo), chunk):
-        # Each block as pieces of fewer rows (faster products with the same values, see
-        # drake_grasp.core._products; the counts and extremes below are per grasp).
-        for a, b in row_pieces(start, min(len(todo), start + chunk)):
-            sl = todo[a:b]
-            X, Y, Z = project(sl, PT)
-            az, ay = np.abs(Z), np.abs(Y)
-            h = half_open[sl, None]
-            yr = y_reach[sl, None]
-            # Collisions at the start pose: the palm's and the fingers' boxes (y below y_reach: the palm's
-            # half width and the finger's outer face are the two terms of its maximum).
-            m, f, fz = in_boxes(X, ay, az, h)
-            if count_collisions:
-                n_col[sl] = _row_counts(m) + _row_counts(f)
-            else:  # any colliding point rejects the grasp: whether there is one is enough
-                m |= f
-                n_col[sl] = m.any(axis=1)
-            # Between the fingers (depth within the fingers, inside the opening), the edge slab and just
-            # ahead of the fingertips outside the opening.
-            inside = ay < h
-            enclosed = X >= fx0
-            enclosed &= X <= fx1
-            enclosed &= inside
-            between = enclosed & fz
-            if not slab_is_region:
-                enclosed &= az < edge_window
-            enclosed &= az < z_reach
-            # The extremes over these sparse sets: segment reductions over their elements, taken in
-            # row-major order, so grouped by grasp and each grasp's run starting at the running sum of
-            # the rows' counts (min and max are exact in any order).
-            n_between[sl], seg = segments(between, sl)
-            if seg is not None:
-                idx, first, g = seg
-                yb = Y.ravel()[idx]
-                y_min[g] = np.minimum.reduceat(yb, first)
-                y_max[g] = np.maximum.reduceat(yb, first)
-                x_min[g] = np.minimum.reduceat(X.ravel()[idx], first)
-            _, seg = segments(enclosed, sl)
-            if seg is not None:
-                idx, first, g = seg
-                zs = Z.ravel()[idx]
-                z_lo[g] = np.minimum(np.minimum.reduceat(zs, first), 0.0)
-                z_hi[g] = np.maximum(np.maximum.reduceat(zs, first), 0.0)
-            fz &= X > fx1
-            fz &= X < hi[sl, None]
-            fz &= ~inside
-            fz &= ay < yr
-            n_ahead[sl] = _row_counts(fz)
+    # Each test of the pass is _pairs_in_region's region (|z| < z_reach, |y| < y_reach, lo < x < hi) and
+    # a box; where the box lies inside the region the region test is left out (checked here).
+    assert (PALM_HALF_Z <= z_reach and pr2.FINGER_HALF_Z <= z_reach and lo < palm_above
+            and finger_below < hi.min(initial=np.inf) and lo < FINGER_X[0]
+            and FINGER_X[1] < hi.min(initial=np.inf)) or K == 0
+    # The counts and extremes over (grasp, point) pairs, in one compiled pass (see _cluster_kernel).
+    n_col, n_between, n_ahead, y_min, y_max, x_min, z_lo, z_hi = fixed_pose_counts(
+        np.ascontiguousarray(Pc), np.ascontiguousarray(R, dtype=float),
+        np.ascontiguousarray(np.einsum("kji,kj->ki", R, pc)), np.ascontiguousarray(half_open, dtype=float),
+        np.ascontiguousarray(y_reach, dtype=float), np.ascontiguousarray(hi, dtype=float),
+        float(_PALM_HALF_Y), float(PALM_HALF_Z), (palm_above, palm_below), float(pr2.FINGER_HALF_Z),
+        float(pr2.FINGER_THICKNESS), (finger_above, finger_below), (float(FINGER_X[0]), float(FINGER_X[1])),
+        float(edge_window), float(z_reach), params.max_colliding_points > 0, _COLLISION_STRIDE)
 
     start_collision = n_col > params.max_colliding_points
     stop = np.full(K, _STOP_END)
