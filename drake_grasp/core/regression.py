@@ -46,7 +46,7 @@ from scipy.spatial import cKDTree
 
 from . import symmetry as _sym
 from ._products import matmul_rows
-from ._symmetry_kernels import sup_bounds
+from ._symmetry_kernels import sup_bounds, symmetric_brackets, symmetric_pair_terms
 from ._validation import as_poses, as_vector, positive_scalar
 from .neighbors import CellGrid
 from .similarity import log_similarity_dense, quaternion_pair_features, unit_quaternions
@@ -134,6 +134,24 @@ def _second_term(i, j, w_max, c, n_query, tie_order=None):
     sel = rank == best[ih]
     c_star[ih[sel]] = c[jh[sel]]
     return c_star * n_max
+
+
+def _bracket_verdicts(second, A_lo, S_hi, A_hi, S_lo, tolerance: float):
+    """(value (n,), settled (n,) bool) of the symmetric regression's bracket shortcut
+    (``GraspRegressor._sym_solve``) from the per-query sums of the pair brackets: sum c_h lower_h,
+    sum upper_h, sum c_h upper_h, sum lower_h, and the second term."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        L_lo = np.where(S_hi > 0, A_lo / np.where(S_hi > 0, S_hi, 1.0), 0.0)
+    done = (L_lo >= second * (1.0 + 1e-7)) & (S_hi > 0)
+    out = second.copy()
+    if tolerance > 0 and not done.all():
+        with np.errstate(invalid="ignore", divide="ignore"):
+            L_hi = np.where(S_lo > 0, A_hi / np.where(S_lo > 0, S_lo, 1.0), 0.0)
+        lo, hi = np.minimum(L_lo, second), np.minimum(L_hi, second)
+        pinned = ~done & (S_lo > 0) & (hi - lo <= 2.0 * tolerance)
+        out[pinned] = 0.5 * (lo[pinned] + hi[pinned])
+        done |= pinned
+    return out, done
 
 
 class GraspRegressor:
@@ -647,28 +665,28 @@ class GraspRegressor:
         Fq[1] -= self._sym_z0
         eq = _sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa)
         out = np.empty(n)
-        if method == "dense" or self._sym_mode() == "block":
-            # The six pair coefficients of a block of queries against every known grasp are
-            # six small matrix products, and so is the embedding distance of the truncation.
-            Qf = _sym.bilinear_features(Fq, self.kappa, "query")
-            c2 = self.cutoff_sigmas ** 2
-            rows = max(1, _SYM_MATMUL_PAIRS // M)
-            for s in range(0, n, rows):
-                nq = min(n, s + rows) - s
-                # (products in pieces of rows: faster, the same values; see ._products)
-                terms = [matmul_rows(Q[s:s + nq], K.T).ravel() for Q, K in zip(Qf, self._sym_bilinear)]
-                if method == "dense":  # every pair, whole circle: exact up to quadrature
-                    flat = np.arange(nq * M)
-                else:
-                    e = eq[s:s + nq]
-                    d2 = matmul_rows(e, self._sym_emb_s.T)
-                    d2 *= -2.0
-                    d2 += (e * e).sum(axis=1)[:, None]
-                    d2 += self._sym_emb_sq
-                    flat = np.flatnonzero(d2.ravel() <= c2)
-                    terms = [t[flat] for t in terms]
-                qi, ki = np.divmod(flat, M)
-                out[s:s + nq] = self._sym_solve(terms, qi, ki, nq, tolerance)
+        if method == "truncated" and self._sym_mode() == "block" and self._sym_c_nonneg:
+            # The shortcut's brackets for every query in one compiled pass over the known grasps
+            # (._symmetry_kernels); only the queries they do not settle get the pair integrals.
+            Qk0, Qa, Qb, QA2, QB2, QC2 = _sym.bilinear_features(Fq, self.kappa, "query")
+            if not hasattr(self, "_bracket_factors"):
+                Kk0, Ka, Kb, KA2, KB2, KC2 = self._sym_bilinear
+                self._bracket_factors = np.ascontiguousarray(np.hstack([Kk0, KA2, Ka, KB2, Kb, KC2]).T)
+            Qf = np.ascontiguousarray(np.hstack([Qk0, QA2, Qa, QB2, Qb, QC2]))
+            c2 = float(self.cutoff_sigmas ** 2)
+            second, A_lo, S_hi, A_hi, S_lo, pairs = symmetric_brackets(
+                Qf, self._bracket_factors, np.ascontiguousarray(eq), self._sym_emb_s, self._sym_emb_sq, c2,
+                np.ascontiguousarray(self._sym_c_s, dtype=float), self._sym_order, 0.25 * self.kappa,
+                *_sym.I0E_TABLE)
+            self.last_pairs += pairs
+            out, done = _bracket_verdicts(second, A_lo, S_hi, A_hi, S_lo, tolerance)
+            rest = np.flatnonzero(~done)
+            if len(rest):  # the same pairs and coefficients, for the pair integrals
+                qi, ki, terms = symmetric_pair_terms(Qf[rest], self._bracket_factors, np.ascontiguousarray(eq[rest]),
+                                                     self._sym_emb_s, self._sym_emb_sq, c2)
+                out[rest] = self._sym_integrate(list(terms), qi, ki, len(rest)) if len(qi) else 0.0
+        elif method == "dense" or self._sym_mode() == "block":
+            out = self._sym_blocks(Fq, eq, method, tolerance)
         else:
             i, k = self._sym_candidates(eq)
             edges = np.r_[np.arange(0, n, _SYM_QUERY_BLOCK), n]
@@ -678,6 +696,34 @@ class GraspRegressor:
                 terms = _sym.pair_terms(np.take(Fq, ib, axis=1),
                                         np.take(self._sym_feat_s, kb, axis=1), self.kappa)
                 out[s:e] = self._sym_solve(terms, ib - s, kb, e - s, tolerance)
+        return out
+
+    def _sym_blocks(self, Fq, eq, method, tolerance: float = 0.0):
+        """Eq. 2-3 for queries with features Fq (11, n) and embeddings eq (n, 4), against every known
+        grasp in blocks of queries (``method`` "dense": every pair; "truncated": those within the cutoff)."""
+        n, M = Fq.shape[1], len(self)
+        out = np.empty(n)
+        # The six pair coefficients of a block of queries against every known grasp are
+        # six small matrix products, and so is the embedding distance of the truncation.
+        Qf = _sym.bilinear_features(Fq, self.kappa, "query")
+        c2 = self.cutoff_sigmas ** 2
+        rows = max(1, _SYM_MATMUL_PAIRS // M)
+        for s in range(0, n, rows):
+            nq = min(n, s + rows) - s
+            # (products in pieces of rows: faster, the same values; see ._products)
+            terms = [matmul_rows(Q[s:s + nq], K.T).ravel() for Q, K in zip(Qf, self._sym_bilinear)]
+            if method == "dense":  # every pair, whole circle: exact up to quadrature
+                flat = np.arange(nq * M)
+            else:
+                e = eq[s:s + nq]
+                d2 = matmul_rows(e, self._sym_emb_s.T)
+                d2 *= -2.0
+                d2 += (e * e).sum(axis=1)[:, None]
+                d2 += self._sym_emb_sq
+                flat = np.flatnonzero(d2.ravel() <= c2)
+                terms = [t[flat] for t in terms]
+            qi, ki = np.divmod(flat, M)
+            out[s:s + nq] = self._sym_solve(terms, qi, ki, nq, tolerance)
         return out
 
     def _sym_solve(self, terms, i, k, n, tolerance: float = 0.0):
@@ -706,20 +752,9 @@ class GraspRegressor:
             second = _second_term(i, k, np.exp(lsup), c, n, tie_order=self._sym_order)
             A_lo = np.bincount(i, weights=lower * c[k], minlength=n)
             S_hi = np.bincount(i, weights=upper, minlength=n)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                L_lo = np.where(S_hi > 0, A_lo / np.where(S_hi > 0, S_hi, 1.0), 0.0)
-            done = (L_lo >= second * (1.0 + 1e-7)) & (S_hi > 0)
-            out = second
-            if tolerance > 0 and not done.all():
-                A_hi = np.bincount(i, weights=upper * c[k], minlength=n)
-                S_lo = np.bincount(i, weights=lower, minlength=n)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    L_hi = np.where(S_lo > 0, A_hi / np.where(S_lo > 0, S_lo, 1.0), 0.0)
-                lo, hi = np.minimum(L_lo, second), np.minimum(L_hi, second)
-                pinned = ~done & (S_lo > 0) & (hi - lo <= 2.0 * tolerance)
-                out = second.copy()
-                out[pinned] = 0.5 * (lo[pinned] + hi[pinned])
-                done |= pinned
+            A_hi = np.bincount(i, weights=upper * c[k], minlength=n)
+            S_lo = np.bincount(i, weights=lower, minlength=n)
+            out, done = _bracket_verdicts(second, A_lo, S_hi, A_hi, S_lo, tolerance)
             if done.all():
                 return out
             if done.any():

@@ -100,6 +100,9 @@ _I0E_D = _I0E_STEP * (i1e(_I0E_X) - _I0E_F)
 #: Asymptotic series of sqrt(2 pi x) i0e(x): sum_k ((2k - 1)!!)^2 / (k! 8^k) x^-k.
 _I0E_ASYM = np.array([1.0, 1 / 8, 9 / 128, 225 / 3072, 11025 / 98304, 893025 / 3932160,
                       108056025 / 188743680])
+#: The table and series as the compiled passes take them (``._symmetry_kernels``): step, values,
+#: scaled derivatives, largest tabulated x, series coefficients.
+I0E_TABLE = (_I0E_STEP, _I0E_F, _I0E_D, _I0E_MAX, _I0E_ASYM)
 
 
 def fast_i0e(x: np.ndarray) -> np.ndarray:
