@@ -127,6 +127,37 @@ def test_bank_lookup_equals_single_field_lookup(database):
     assert np.max(np.abs(near - d)) < 2.5 * bank.cell_size
 
 
+def test_compiled_normal_equations_equal_the_sums_over_the_gradient_lookup(database, meshes):
+    """The fitter's compiled pass (cost, J^T J, J^T d per hypothesis) against the same sums built from
+    ``_evaluate``'s (hypotheses x points) distances and Jacobians (FieldBank.lookup_xyz): hypotheses on
+    and off their fields' grids, yaw fixed for some, points beyond the truncation included."""
+    from drake_grasp.recognition.recognizer import _evaluate, _mean_distance, _model_points, _normal_equations
+
+    bank = database.bank
+    cluster = _cluster(meshes, "mug_tall", 0.70, -0.08, -2.0)
+    q = (cluster - np.array([0.0, 0.0, TABLE_Z]))[:300]
+    rng = np.random.default_rng(4)
+    H = 40
+    fid = rng.integers(0, len(bank), H)
+    theta = np.column_stack([rng.normal(0.70, 0.03, H), rng.normal(-0.08, 0.03, H), rng.uniform(-np.pi, np.pi, H)])
+    theta[:4, :2] += 0.5  # every point off the grid: cost = M truncation^2, no gradient
+    free = (rng.random(H) < 0.7).astype(np.float32)
+    cost, A, b = _normal_equations(bank, fid, q, theta, free)
+    d, J = _evaluate(bank, fid, q, theta, True)
+    J[..., 2] *= free[:, None]
+    np.testing.assert_allclose(cost, (d * d).sum(axis=1), rtol=1e-5)
+    np.testing.assert_allclose(A, np.einsum("hmi,hmj->hij", J, J), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(b, np.einsum("hmi,hm->hi", J, d), rtol=1e-4, atol=1e-8)
+    np.testing.assert_allclose(cost[:4], len(q) * bank.truncation ** 2, rtol=1e-6)
+    assert np.all(A[:4] == 0) and np.all(b[:4] == 0)
+    assert np.all(A[free == 0][:, 2] == 0) and np.count_nonzero(A[4:, 0, 0]) > 20  # most touch the grid
+    # The scores rank hypotheses: the compiled distances give the numpy lookups' means to the bit.
+    np.testing.assert_array_equal(_mean_distance(bank, fid, q, theta), d.mean(axis=1))
+    px, py, pz, _, _ = _model_points(q, theta)
+    np.testing.assert_array_equal(_mean_distance(bank, fid, q, theta, nearest=True),
+                                  bank.nearest_xyz(fid, px, py, pz).mean(axis=1))
+
+
 def test_distance_field_cache_rebuilds_when_the_mesh_changes(tmp_path):
     mesh_path = tmp_path / "thing.obj"
     cache = tmp_path / "cache"

@@ -38,7 +38,8 @@ from pydrake.systems.framework import LeafSystem
 
 from drake_grasp import paths
 from drake_grasp.curves import RecognitionCalibration, load_recognition_calibration
-from drake_grasp.recognition.distance_field import DistanceFieldParams, FieldBank, load_bank
+from drake_grasp.recognition._fit_kernel import distances, normal_equations
+from drake_grasp.recognition.distance_field import _QMAX, DistanceFieldParams, FieldBank, load_bank
 from drake_grasp.perception.segmentation import Cluster, SegmentationResult, TablePlane
 
 # ---------------------------------------------------------------------------------------------------
@@ -439,18 +440,38 @@ def _evaluate(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np.ndarray
     return d, J
 
 
-def _residuals_and_jacobian(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np.ndarray):
-    """Distances d (H, M) and their derivatives by x, y and yaw (three (H, M) float32 arrays)."""
-    px, py, pz, c, s = _model_points(q, theta)
-    d, gx, gy = bank.lookup_fit(fid, px, py, pz)
-    jx = gy * s - gx * c  # d p_O / dx = -Rz(-yaw) e_x
-    jy = -(gx * s + gy * c)  # d p_O / dy = -Rz(-yaw) e_y
-    jyaw = gx * py - gy * px  # d p_O / dyaw = (p_Oy, -p_Ox, 0)
-    return d, jx, jy, jyaw
+def _normal_equations(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np.ndarray, free: np.ndarray):
+    """Per hypothesis: cost sum d^2 (H,), J^T J (H, 3, 3) and J^T d (H, 3) of the truncated distances d
+    of the points q (M, 3) by (x, y, yaw), the yaw's column times ``free`` (H,) (0: fixed).
+
+    The float32 distances and derivatives of :meth:`FieldBank.lookup_fit` at the points
+    :func:`_model_points` gives, in one compiled pass (:mod:`._fit_kernel`)."""
+    f = np.float32
+    cost, A, b = normal_equations(
+        bank.data, bank.offsets, bank.shapes, np.ascontiguousarray(bank.origins, f), f(1.0 / bank.cell_size),
+        f(bank.truncation / _QMAX), f(bank.truncation / _QMAX / bank.cell_size), f(bank.truncation),
+        *_kernel_points(fid, q, theta), np.ascontiguousarray(free, f))
+    return cost, A, b
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("hm,hm->h", a, b, dtype=np.float64)
+def _kernel_points(fid: np.ndarray, q: np.ndarray, theta: np.ndarray):
+    """The compiled passes' hypothesis and point arguments: fid, the points' float32 x, y, z, and each
+    hypothesis' float32 x, y, cos and sin of the yaw (the values :func:`_model_points` uses)."""
+    f = np.float32
+    q = np.asarray(q, f)
+    return (np.ascontiguousarray(fid, np.int64), np.ascontiguousarray(q[:, 0]), np.ascontiguousarray(q[:, 1]),
+            np.ascontiguousarray(q[:, 2]), np.ascontiguousarray(theta[:, 0], f), np.ascontiguousarray(theta[:, 1], f),
+            np.cos(theta[:, 2]).astype(f), np.sin(theta[:, 2]).astype(f))
+
+
+def _mean_distance(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np.ndarray, nearest: bool = False):
+    """(H,) mean truncated distance of the points q (M, 3) under each hypothesis: the mean over the row of
+    :func:`_evaluate`'s distances (trilinear), or of :meth:`FieldBank.nearest_xyz` at the points of
+    :func:`_model_points` (``nearest``), in one compiled pass (:mod:`._fit_kernel`)."""
+    d = distances(bank.data, bank.offsets, bank.shapes, np.ascontiguousarray(bank.origins, np.float32),
+                  np.float32(1.0 / bank.cell_size), bank.truncation / _QMAX, float(bank.truncation),
+                  *_kernel_points(fid, q, theta), bool(nearest))
+    return d.mean(axis=1)
 
 
 def _levenberg_marquardt(
@@ -475,43 +496,30 @@ def _levenberg_marquardt(
         return theta, iters
     idx = np.arange(H)  # hypotheses still active, and their state below
     th, f_id = theta.copy(), fid.copy()
-    free = np.where(symmetric, 0.0, 1.0).astype(np.float32)[:, None]  # yaw fixed if symmetric
-    d, jx, jy, jyaw = _residuals_and_jacobian(bank, f_id, q, th)
-    jyaw *= free
-    cost = _dot(d, d)
+    free = np.where(symmetric, 0.0, 1.0).astype(np.float32)  # yaw fixed if symmetric
+    cost, A, b = _normal_equations(bank, f_id, q, th, free)
     lam = np.full(H, 1e-3)
     for _ in range(iterations):
         if idx.size == 0:
             break
-        A = np.empty((idx.size, 3, 3))
-        A[:, 0, 0] = _dot(jx, jx)
-        A[:, 1, 1] = _dot(jy, jy)
-        A[:, 2, 2] = _dot(jyaw, jyaw)
-        A[:, 0, 1] = A[:, 1, 0] = _dot(jx, jy)
-        A[:, 0, 2] = A[:, 2, 0] = _dot(jx, jyaw)
-        A[:, 1, 2] = A[:, 2, 1] = _dot(jy, jyaw)
-        b = np.column_stack([_dot(jx, d), _dot(jy, d), _dot(jyaw, d)])
         # Marquardt scaling (x, y in metres, yaw in radians) plus a floor so a hypothesis whose points
         # are all beyond the truncation (zero gradient) gets a zero step instead of a singular system.
         diag = np.einsum("hii->hi", A)
         M = A + (lam[:, None] * diag + 1e-12)[:, :, None] * np.eye(3)
         step = -np.linalg.solve(M, b[..., None])[..., 0]
-        step[:, 2] *= free[:, 0]
+        step[:, 2] *= free
         shift = np.hypot(step[:, 0], step[:, 1])
         step[:, :2] *= np.minimum(1.0, params.max_step / np.maximum(shift, 1e-12))[:, None]
         step[:, 2] = np.clip(step[:, 2], -params.max_yaw_step, params.max_yaw_step)
         trial = th + step
-        d_new, jx_new, jy_new, jyaw_new = _residuals_and_jacobian(bank, f_id, q, trial)
-        jyaw_new *= free
-        cost_new = _dot(d_new, d_new)
+        cost_new, A_new, b_new = _normal_equations(bank, f_id, q, trial, free)
         better = cost_new < cost
         iters[idx] += 1
-        # Most steps are accepted: keep the new arrays and copy back only the rejected rows.
+        # Most steps are accepted: keep the new sums and copy back only the rejected rows.
         worse = ~better
         if worse.any():
-            trial[worse], cost_new[worse] = th[worse], cost[worse]
-            d_new[worse], jx_new[worse], jy_new[worse], jyaw_new[worse] = d[worse], jx[worse], jy[worse], jyaw[worse]
-        th, cost, d, jx, jy, jyaw = trial, cost_new, d_new, jx_new, jy_new, jyaw_new
+            trial[worse], cost_new[worse], A_new[worse], b_new[worse] = th[worse], cost[worse], A[worse], b[worse]
+        th, cost, A, b = trial, cost_new, A_new, b_new
         lam = np.where(better, np.maximum(lam * 0.3, 1e-7), lam * 10.0)
         moved = np.hypot(step[:, 0], step[:, 1]) + 0.05 * np.abs(step[:, 2])
         # Done: an accepted step that barely moved while lightly damped (a heavily damped step is
@@ -521,7 +529,7 @@ def _levenberg_marquardt(
             theta[idx[done]] = th[done]
             keep = ~done
             idx, th, f_id, free, cost, lam = idx[keep], th[keep], f_id[keep], free[keep], cost[keep], lam[keep]
-            d, jx, jy, jyaw = d[keep], jx[keep], jy[keep], jyaw[keep]
+            A, b = A[keep], b[keep]
     theta[idx] = th
     theta[:, 2] = np.where(symmetric, 0.0, _wrap(theta[:, 2]))
     return theta, iters
@@ -648,8 +656,7 @@ def fit_models(
     frac = lo + (hi - lo) * row_k / (n_shift[row_h] - 1)
     shift = frac * radius[row_h]
     rows = np.column_stack([centroid[0] + shift * away[0], centroid[1] + shift * away[1], yaw0[row_h]])
-    px, py, pz, _, _ = _model_points(q_search, rows)
-    s0_rows = bank.nearest_xyz(fid[row_h], px, py, pz).mean(axis=1)
+    s0_rows = _mean_distance(bank, fid[row_h], q_search, rows, nearest=True)
     grid = np.full((len(fid), int(n_shift.max())), np.inf)
     grid[row_h, row_k] = s0_rows
     k1 = np.argmin(grid, axis=1)
@@ -675,8 +682,7 @@ def fit_models(
                  group=start)
     coarse_iters = min(params.coarse_iterations, params.max_iterations)
     theta1, it1 = _levenberg_marquardt(bank, fid[h1], sym[h1], q_coarse, theta0[h1], coarse_iters, params)
-    d1, _ = _evaluate(bank, fid[h1], q_coarse, theta1, False)
-    s1 = d1.mean(axis=1)
+    s1 = _mean_distance(bank, fid[h1], q_coarse, theta1)
     clock.append(time.perf_counter())
 
     # Stage 2: fine fit of the best.
@@ -690,8 +696,7 @@ def fit_models(
 
     # Stage 3: the raw score on every point (up to score_points), then the best hypothesis per model.
     q_score = q_all if len(q_all) <= params.score_points else q_all[order[:params.score_points]]
-    d2, _ = _evaluate(bank, fid[h2], q_score, theta2, False)
-    s2 = d2.mean(axis=1)
+    s2 = _mean_distance(bank, fid[h2], q_score, theta2)
     best_h: dict[int, int] = {}
     for j in np.argsort(s2, kind="stable"):
         best_h.setdefault(int(fid[h2][j]), int(j))
