@@ -7,11 +7,13 @@ numpy builds (hypotheses x points) arrays of coordinates, cell corners, distance
 then reduces them; this loop computes the same float32 values point by point and accumulates the sums
 in float64, without the arrays.
 
-The arithmetic is that of :meth:`drake_grasp.recognition.distance_field.FieldBank.lookup_fit` and
-``recognizer._residuals_and_jacobian``, operation for operation in float32 (numba keeps float32 when
-every operand is float32; the constants are passed as float32). Only the float64 sums are added in
-another order than numpy's, so a fitted pose agrees with the numpy path to rounding
-(``tests/test_recognition.py`` compares the two).
+The arithmetic is the float32 trilinear interpolation of
+:meth:`drake_grasp.recognition.distance_field.FieldBank.lookup_xyz` at the points of
+``recognizer._model_points``, operation for operation (numba keeps float32 when every operand is
+float32; the constants are passed as float32), with the derivatives scaled in float32. The float64
+sums are added point by point, not in numpy's order, so a fitted pose agrees with a numpy evaluation
+to rounding (on the 50 recorded clusters: the same detections, poses within 1.4e-14 m);
+``tests/test_recognition.py`` holds the sums to ``recognizer._evaluate``'s arrays.
 """
 
 from __future__ import annotations

@@ -513,56 +513,6 @@ class FieldBank:
         g[outside] = 0.0
         return d, g
 
-    def lookup_fit(self, fid: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray):
-        """Distances and their x, y derivatives: the fitter's inner loop (z is fixed by the table).
-
-        Same arguments as :meth:`lookup_xyz`; returns float32 (H, M) arrays d (m), dd/dx, dd/dy.
-        """
-        f = np.float32
-        inv_h = f(1.0 / self.cell_size)
-        shapes = self.shapes[fid]
-        origins = self.origins[fid].astype(f)
-        ux = (np.asarray(x, f) - origins[:, 0:1]) * inv_h
-        uy = (np.asarray(y, f) - origins[:, 1:2]) * inv_h
-        uz = (np.asarray(z, f) - origins[:, 2:3]) * inv_h
-        fx, fy, fz = np.floor(ux), np.floor(uy), np.floor(uz)
-        tx, ty, tz = ux - fx, uy - fy, uz - fz
-        ix, iy, iz = fx.astype(np.intp), fy.astype(np.intp), fz.astype(np.intp)
-        # One unsigned comparison per axis: a negative index wraps to a huge one.
-        u = np.uintp
-        inside = ix.view(u) <= (shapes[:, 0:1] - 2).astype(u)
-        inside &= iy.view(u) <= (shapes[:, 1:2] - 2).astype(u)
-        inside &= iz.view(u) <= (shapes[:, 2:3] - 2).astype(u)
-        sz = shapes[:, 2:3]
-        sy = shapes[:, 1:2] * sz
-        base = self.offsets[fid][:, None] + ix * sy + iy * sz + iz
-        outside = ~inside
-        base[outside] = 0
-        data = self.data
-        c000 = data[base].astype(f)
-        c001 = data[base + 1].astype(f)
-        c010 = data[base + sz].astype(f)
-        c011 = data[base + (sz + 1)].astype(f)
-        c100 = data[base + sy].astype(f)
-        c101 = data[base + (sy + 1)].astype(f)
-        c110 = data[base + (sy + sz)].astype(f)
-        c111 = data[base + (sy + sz + 1)].astype(f)
-        c00 = c000 + (c001 - c000) * tz
-        c01 = c010 + (c011 - c010) * tz
-        c10 = c100 + (c101 - c100) * tz
-        c11 = c110 + (c111 - c110) * tz
-        c0 = c00 + (c01 - c00) * ty
-        c1 = c10 + (c11 - c10) * ty
-        scale = f(self.truncation / _QMAX)
-        d = (c0 + (c1 - c0) * tx) * scale
-        d[outside] = self.truncation
-        gscale = f(self.truncation / _QMAX / self.cell_size)
-        gx = (c1 - c0) * gscale
-        gy = ((c01 - c00) + ((c11 - c10) - (c01 - c00)) * tx) * gscale
-        gx[outside] = 0.0
-        gy[outside] = 0.0
-        return d, gx, gy
-
     def nearest_xyz(self, fid: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Distance at the nearest cell centre: a quarter of the trilinear cost, for coarse searches.
 

@@ -416,7 +416,9 @@ def _model_points(q: np.ndarray, theta: np.ndarray):
 
 
 def _evaluate(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np.ndarray, jacobian: bool):
-    """Residuals (and Jacobians) of hypotheses.
+    """Residuals (and Jacobians) of hypotheses as (hypotheses x points) arrays: the plain numpy form of
+    what the fitter computes in compiled passes (:func:`_normal_equations`, :func:`_mean_distance`), kept
+    as their reference.
 
     Parameters
     ----------
@@ -444,8 +446,8 @@ def _normal_equations(bank: FieldBank, fid: np.ndarray, q: np.ndarray, theta: np
     """Per hypothesis: cost sum d^2 (H,), J^T J (H, 3, 3) and J^T d (H, 3) of the truncated distances d
     of the points q (M, 3) by (x, y, yaw), the yaw's column times ``free`` (H,) (0: fixed).
 
-    The float32 distances and derivatives of :meth:`FieldBank.lookup_fit` at the points
-    :func:`_model_points` gives, in one compiled pass (:mod:`._fit_kernel`)."""
+    The float32 distances and derivatives of the trilinear lookup at the points :func:`_model_points`
+    gives, in one compiled pass (:mod:`._fit_kernel`)."""
     f = np.float32
     cost, A, b = normal_equations(
         bank.data, bank.offsets, bank.shapes, np.ascontiguousarray(bank.origins, f), f(1.0 / bank.cell_size),
