@@ -20,6 +20,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from drake_grasp.perception._cloud_kernels import converge_plane, crop_box
+
 
 @dc.dataclass(frozen=True)
 class SegmenterParams:
@@ -150,14 +152,10 @@ def principal_box(points: np.ndarray, normal: np.ndarray, offset: float) -> tupl
 
 
 def _crop(points: np.ndarray, params: SegmenterParams) -> np.ndarray:
-    """The points inside the workspace box (bounds included), in their order; non-finite rows are outside."""
-    lo, hi = np.asarray(params.workspace_min), np.asarray(params.workspace_max)
-    # Column by column: numpy's all(axis=1) over rows of three is several times slower.
-    keep = (points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0])
-    for k in (1, 2):
-        keep &= points[:, k] >= lo[k]
-        keep &= points[:, k] <= hi[k]
-    return points[keep]
+    """The points inside the workspace box (bounds included), in their order; non-finite rows are outside
+    (one compiled pass: :func:`._cloud_kernels.crop_box`)."""
+    return crop_box(np.ascontiguousarray(points, dtype=float), np.asarray(params.workspace_min, float),
+                    np.asarray(params.workspace_max, float))
 
 
 def _finite_rows(points: np.ndarray) -> np.ndarray:
@@ -251,7 +249,10 @@ def _voxels(points: np.ndarray, voxel_size: float) -> np.ndarray:
 def _refit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Least-squares plane through points: (unit normal pointing up, offset)."""
     centre = points.mean(axis=0)
-    normal = np.linalg.svd(points - centre, full_matrices=False)[2][-1]
+    # The smallest principal direction, from the 3 x 3 scatter matrix (the SVD of the (N, 3) centred
+    # points gives the same direction, to rounding, at ~15 times the cost).
+    d = points - centre
+    normal = np.linalg.eigh(d.T @ d)[1][:, 0]
     if normal[2] < 0:
         normal = -normal
     return normal, float(-normal @ centre)
@@ -259,17 +260,11 @@ def _refit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
 
 def _converge_plane(points: np.ndarray, normal: np.ndarray, offset: float, band: float,
                     max_iterations: int = 20) -> tuple[np.ndarray, float]:
-    """Refit the plane by least squares to the points within ``band`` of it until that set stops changing."""
-    near = np.abs(points @ normal + offset) < band
-    for _ in range(max_iterations):
-        if near.sum() < 3:
-            break
-        normal, offset = _refit_plane(points[near])
-        again = np.abs(points @ normal + offset) < band
-        if np.array_equal(again, near):
-            break
-        near = again
-    return normal, offset
+    """Refit the plane by least squares to the points within ``band`` of it until that set stops changing
+    (a compiled pass per refit: :mod:`._cloud_kernels`)."""
+    normal, offset = converge_plane(np.ascontiguousarray(points, dtype=float), np.asarray(normal, float),
+                                    float(offset), float(band), int(max_iterations))
+    return normal, float(offset)
 
 
 def _hull_area(points: np.ndarray) -> float:
