@@ -1,7 +1,7 @@
 """The speed-ups of issue 13 give the same answers as the paths they replace.
 
 * the lazy combine (bounds, certified greedy merge) returns what the eager one returns;
-* the chunked greedy merge equals a brute-force greedy merge;
+* the compiled greedy merge equals a brute-force greedy merge (numpy);
 * the cluster evaluator's fixed-pose score equals ``score_on_cluster``;
 * the regressor's reuse of its known grasps' values, its closed-form shortcut for symmetric models and
   its tight bound agree with the direct computation (the bound from above);
@@ -171,11 +171,15 @@ def test_fixed_pose_cluster_score_equals_score_on_cluster(mug):
     for widths in (None, 0.07, rng.uniform(0.0, 0.09, len(X))):
         want = cp.score_on_cluster(X, cluster, table, widths=widths, calibration=CLUSTER_FALLBACK).confidence
         got = cp.evaluate_on_cluster(X, cluster, table, widths=widths, calibration=CLUSTER_FALLBACK)
-        np.testing.assert_array_equal(got, want)
+        # The same verdicts; the values to rounding (the compiled pass sums each coordinate's three
+        # products in its own order, the planner's scoring through BLAS).
+        np.testing.assert_array_equal(got > 0, want > 0)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
         assert np.count_nonzero(want) > 50
     ev = cp.cluster_evaluator(cluster, table, calibration=CLUSTER_FALLBACK)
-    np.testing.assert_array_equal(ev(X[:300]), cp.score_on_cluster(X[:300], cluster, table,
-                                                                    calibration=CLUSTER_FALLBACK).confidence)
+    np.testing.assert_allclose(ev(X[:300]), cp.score_on_cluster(X[:300], cluster, table,
+                                                                 calibration=CLUSTER_FALLBACK).confidence,
+                               rtol=1e-12, atol=0)
     assert np.all(ev.upper_bound(X[:300]) >= ev(X[:300])) and np.all(ev.upper_bound(X[:300], tight=True) == ev(X[:300]))
 
 
@@ -206,7 +210,9 @@ def test_regressor_reuse_shortcut_and_bound(mug):
             finally:
                 reg._sym_c_nonneg = saved
             shortcut, _ = reg._evaluate(X_OG, "truncated")
-            np.testing.assert_array_equal(shortcut, integrated)
+            # (to rounding: the shortcut's compiled pass forms each pair's coefficients in its own
+            # order, the integrated path through BLAS products)
+            np.testing.assert_allclose(shortcut, integrated, rtol=1e-12, atol=1e-15)
             assert np.median(bound - values) < 0.01  # tight: the second term of Eq. 3
 
 

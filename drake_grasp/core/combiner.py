@@ -19,9 +19,9 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ._validation import as_poses, as_vector, positive_scalar
+from ._merge_kernel import greedy_merge
 from .grasp_set import GraspSet
 
 Evaluator = Callable[[np.ndarray], np.ndarray]
@@ -65,51 +65,6 @@ def pair_overlap(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.clip((1.0 + xx + np.abs(w)) * 0.25, 0.0, 1.0)
 
 
-#: Grasps examined per chunk of the greedy merge.
-_MERGE_CHUNK = 256
-
-
-def _close(P, X, YZ, Pb, Xb, YZb, r2: float, s_min: float) -> np.ndarray:
-    """(len(P), len(Pb)) bool: within sqrt(r2) and with half-turn-symmetric overlap >= s_min."""
-    d = P[:, None, :] - Pb[None, :, :]
-    d2 = np.einsum("ijk,ijk->ij", d, d)
-    xx = X @ Xb.T
-    w = YZ @ YZb.T
-    overlap = np.clip((1.0 + xx + np.abs(w)) * 0.25, 0.0, 1.0)
-    return (d2 <= r2) & (overlap >= s_min - 1e-12)
-
-
-def _greedy_independent(n: int, pairs: np.ndarray) -> np.ndarray:
-    """Nodes 0..n-1 kept by the greedy walk in index order (a node is kept unless a kept node before
-    it is its neighbour), in increasing order; ``pairs`` (P, 2) are the edges.
-
-    Vectorised in rounds: a node none of whose earlier neighbours is still undecided is decided
-    (kept, unless an earlier neighbour was kept: then it is already suppressed), and the neighbours
-    of the nodes kept in a round are suppressed; the walk's verdicts, in as many rounds as the
-    longest chain of undecided earlier neighbours."""
-    if n == 0:
-        return np.zeros(0, dtype=np.intp)
-    if not len(pairs):
-        return np.arange(n, dtype=np.intp)
-    lo = np.minimum(pairs[:, 0], pairs[:, 1]).astype(np.intp)
-    hi = np.maximum(pairs[:, 0], pairs[:, 1]).astype(np.intp)
-    state = np.zeros(n, np.int8)  # 0 undecided, 1 kept, 2 suppressed
-    while True:
-        undecided = state == 0
-        if not undecided.any():
-            break
-        # An undecided node waits while an earlier neighbour is undecided.
-        live = undecided[lo] & undecided[hi]
-        waiting = np.zeros(n, bool)
-        waiting[hi[live]] = True
-        now = undecided & ~waiting
-        state[now] = 1
-        # Their later neighbours are suppressed (earlier ones are decided already).
-        hit = now[lo] & (state[hi] == 0)
-        state[hi[hit]] = 2
-    return np.flatnonzero(state == 1)
-
-
 def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
                           merge_angle: float = np.deg2rad(15), max_grasps: int | None = None
                           ) -> np.ndarray:
@@ -127,54 +82,24 @@ def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
 
     Notes
     -----
-    The grasps are examined in that order, a chunk at a time: each chunk is tested against the
-    grasps kept so far (dense tests) and its own close pairs come from a k-d tree over its
-    positions; the walk stops as soon as ``max_grasps`` are kept, so the cost grows with the
-    grasps examined, not with every close pair of the whole set.
+    The walk is one compiled loop (:func:`._merge_kernel.greedy_merge`): each grasp is tested against
+    the grasps kept so far in the grid cells around it only, and the walk stops as soon as
+    ``max_grasps`` are kept, so the cost grows with the grasps examined.
     """
     n = len(grasps)
     order = np.argsort(-grasps.confidence, kind="stable")
     limit = n if max_grasps is None else int(max_grasps)
     if n == 0 or limit <= 0:
         return np.zeros(0, dtype=np.intp)
-    P = grasps.positions
-    R = grasps.rotations
-    r2 = float(merge_distance) ** 2
+    P, R = np.ascontiguousarray(grasps.positions, dtype=float), grasps.rotations
     s_min = np.cos(0.5 * min(merge_angle, np.pi)) ** 2
-    kept: list[int] = []
-    KP, KX, KYZ = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 6))
-    for s in range(0, n, _MERGE_CHUNK):
-        idx = order[s:s + _MERGE_CHUNK]
-        Pc, Rc = P[idx], R[idx]
-        Xc = np.ascontiguousarray(Rc[:, :, 0])
-        YZc = np.concatenate([Rc[:, :, 1], Rc[:, :, 2]], axis=1)
-        blocked = (_close(Pc, Xc, YZc, KP, KX, KYZ, r2, s_min).any(axis=1) if kept
-                   else np.zeros(len(idx), bool))
-        free = np.flatnonzero(~blocked)
-        if not len(free):
-            continue
-        # Close pairs among the chunk's unblocked grasps: positions by k-d tree (the same <= radius
-        # test as the dense one), then the orientation test on those pairs.
-        pairs = cKDTree(Pc[free]).query_pairs(float(merge_distance), output_type="ndarray")
-        if len(pairs):
-            a, b = free[pairs[:, 0]], free[pairs[:, 1]]
-            d = Pc[a] - Pc[b]
-            ok = np.einsum("ij,ij->i", d, d) <= r2
-            xx = np.einsum("ij,ij->i", Xc[a], Xc[b])
-            ww = np.einsum("ij,ij->i", YZc[a], YZc[b])
-            ok &= np.clip((1.0 + xx + np.abs(ww)) * 0.25, 0.0, 1.0) >= s_min - 1e-12
-            pairs = pairs[ok]
-        new = free[_greedy_independent(len(free), pairs)]  # in walk order
-        if len(kept) + len(new) > limit:
-            new = new[:limit - len(kept)]
-        if len(new):
-            kept.extend(idx[new].tolist())
-            if len(kept) >= limit:
-                break
-            KP = np.concatenate([KP, Pc[new]])
-            KX = np.concatenate([KX, Xc[new]])
-            KYZ = np.concatenate([KYZ, YZc[new]])
-    return np.asarray(kept, dtype=np.intp)
+    # Cells wider than the merge distance (with slack for rounding, so close pairs are in neighbouring
+    # cells), and at most ~128 along the set's largest extent.
+    cell = max(float(merge_distance) * (1 + 1e-9) + 1e-12, float(np.ptp(P, axis=0).max()) / 128)
+    kept = greedy_merge(P, np.ascontiguousarray(R[:, :, 0]),
+                        np.ascontiguousarray(np.concatenate([R[:, :, 1], R[:, :, 2]], axis=1)),
+                        order.astype(np.int64), float(merge_distance) ** 2, float(s_min), cell, limit)
+    return kept.astype(np.intp)
 
 
 @dataclass(frozen=True)
