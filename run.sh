@@ -91,12 +91,22 @@ ensure_venv() {
   echo "$want" > "$stamp"
 }
 
+ensure_compiled() {
+  # numba compiles the pipeline's passes on first use and caches them beside the sources; its cache follows
+  # the files' modification times, and so does this stamp.
+  local stamp="$VENV/.drake_grasp_compiled" want
+  want="$(stat -c '%n %Y %s' drake_grasp/compiled.py drake_grasp/*/_*kernel*.py | sha256sum | cut -d' ' -f1)"
+  [ "$(cat "$stamp" 2>/dev/null)" = "$want" ] && return
+  log "compiling the pipeline's numba passes (first time: about 20 s)"
+  "$VENV/bin/python" -m drake_grasp.compiled && echo "$want" > "$stamp"
+}
+
 cmd="${1:-demo}"
 [ $# -gt 0 ] && shift
 case "$cmd" in
-  setup) ensure_venv ;;
-  demo) ensure_venv; exec "$VENV/bin/drake-grasp" demo "$@" ;;
-  test) ensure_venv; ensure_chromium; exec "$VENV/bin/python" -m pytest "$@" ;;
-  cli) ensure_venv; exec "$VENV/bin/drake-grasp" "$@" ;;
+  setup) ensure_venv; ensure_compiled ;;
+  demo) ensure_venv; ensure_compiled; exec "$VENV/bin/drake-grasp" demo "$@" ;;
+  test) ensure_venv; ensure_compiled; ensure_chromium; exec "$VENV/bin/python" -m pytest "$@" ;;
+  cli) ensure_venv; ensure_compiled; exec "$VENV/bin/drake-grasp" "$@" ;;
   *) log "unknown job '$cmd': use demo, test, setup or cli"; exit 2 ;;
 esac

@@ -262,7 +262,7 @@ def _converge_plane(points: np.ndarray, normal: np.ndarray, offset: float, band:
                     max_iterations: int = 20) -> tuple[np.ndarray, float]:
     """Refit the plane by least squares to the points within ``band`` of it until that set stops changing
     (a compiled pass per refit: :mod:`._cloud_kernels`)."""
-    normal, offset = converge_plane(np.ascontiguousarray(points, dtype=float), np.asarray(normal, float),
+    normal, offset = converge_plane(np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(normal, float),
                                     float(offset), float(band), int(max_iterations))
     return normal, float(offset)
 
