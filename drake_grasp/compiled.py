@@ -23,6 +23,7 @@ KERNELS = (
     ("drake_grasp.perception._cloud_kernels", "converge_plane"),
     ("drake_grasp.recognition._fit_kernel", "normal_equations"),
     ("drake_grasp.recognition._fit_kernel", "distances"),
+    ("drake_grasp.planning._cluster_kernel", "advance_counts"),
     ("drake_grasp.planning._cluster_kernel", "fixed_pose_counts"),
     ("drake_grasp.core._symmetry_kernels", "sup_bounds"),
     ("drake_grasp.core._symmetry_kernels", "symmetric_brackets"),

@@ -6,10 +6,10 @@ different row counts (the record test's tolerance covers that); the logic (outco
 arguments) is compared exactly.
 
 * ``matmul_rows`` (products in pieces of rows) against the whole product, and ``row_pieces``' partition;
-* the fixed-pose cluster score (pieces, collisions as one ``any``, segment starts from row counts)
-  against ``_score_candidates`` at zero travel, with and without tolerated colliding points;
-* the cluster planner, the symmetric regression and its closed-form bound with the pieces against the
-  same code with whole products;
+* the fixed-pose cluster score (compiled) against ``_score_candidates`` (the advance's compiled pass)
+  at zero travel, with and without tolerated colliding points;
+* the symmetric regression and its closed-form bound with the pieces against the same code with whole
+  products;
 * ``ModelEvaluator`` (its regressor and X_OW kept, ``checked=True`` skipping the pose check) against
   ``evaluate_on_model`` and the regressor called plainly; the checks still run when not told otherwise;
 * the combiner passes ``checked=True`` only to evaluators that accept it, and its in-place term matrix
@@ -109,23 +109,6 @@ def test_fixed_scores_equal_score_candidates_at_zero_travel(case, max_colliding)
         np.testing.assert_array_equal(out, ref["outcome"])
         np.testing.assert_allclose(score, ref["score"], rtol=1e-12, atol=1e-12)
         assert np.count_nonzero(out == cp.OK) > 100 and np.count_nonzero(out == cp.REJECT_COLLISION) > 100
-
-
-def test_cluster_plan_and_fixed_scores_with_pieces_equal_whole_products(case, monkeypatch):
-    """plan_cluster_grasps (its _pairs_in_region) and the fixed-pose score with the products in pieces
-    against the same code with whole products."""
-    from drake_grasp.planning import cluster as cp
-
-    cluster, table, _, _, X = case
-    fast_plan = cp.plan_cluster_grasps(cluster, table)
-    fast_conf = cp.evaluate_on_cluster(X, cluster, table)
-    monkeypatch.setattr(cp, "matmul_rows", plain_matmul)
-    plain_plan = cp.plan_cluster_grasps(cluster, table)
-    np.testing.assert_array_equal(fast_plan.grasps.X, plain_plan.grasps.X)
-    np.testing.assert_allclose(fast_plan.grasps.confidence, plain_plan.grasps.confidence, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(fast_plan.raw_scores, plain_plan.raw_scores, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(fast_conf, cp.evaluate_on_cluster(X, cluster, table), rtol=1e-12, atol=1e-12)
-    assert len(fast_plan.grasps) > 10 and np.count_nonzero(fast_conf) > 100
 
 
 # ---------------------------------------------------------------------------------------------------

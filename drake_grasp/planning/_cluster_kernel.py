@@ -1,16 +1,19 @@
-"""The per-(grasp, point) pass of the fixed-pose cluster score, compiled (numba).
+"""The cluster planner's (grasp, point) passes, compiled (numba).
 
-:func:`drake_grasp.planning.cluster._fixed_scores` judges thousands of pooled grasps on a cluster of a
-few thousand points where they stand. Everything it needs from the points reduces, per grasp, to a few
-counts and extremes of the points in gripper-frame boxes; numpy computes them on dense (grasp, point)
-blocks of projected coordinates and masks (~25 ns per pair on the development VM), this loop in one
-pass without the blocks (a few ns per pair), and stops at a grasp's first colliding point when any
-collision rejects it.
+* :func:`advance_counts` (for ``cluster._score_candidates``): each candidate advances along its approach
+  until contact, the table or the end of its travel, and is judged at its final pose;
+* :func:`fixed_pose_counts` (for ``cluster._fixed_scores``, the combiner's cluster evaluator): thousands
+  of pooled grasps judged where they stand, stopping at a grasp's first colliding point when any
+  collision rejects it.
 
-The tests are those of the numpy pass, term by term (``tests/test_plan_fast_paths.py`` holds the
-result to the planner's own scoring at zero travel). The coordinates are the same three-term dot
-products, summed left to right, so they agree with the BLAS products to the last bit or two: a verdict
-could only differ for a point within ~1e-17 m of a box face.
+Everything the score needs from the points reduces, per grasp, to a few counts and extremes of the
+points in gripper-frame boxes. numpy computed them from dense (grasp, point) blocks of projected
+coordinates and masks and sparse pair lists (~25 ns per pair on the development VM); these loops take
+a few ns per pair. The coordinates are the same three-term dot products, summed left to right, so they
+agree with BLAS products to the last bit or two: a verdict could only differ for a point within ~1e-17 m
+of a box face. On the 25 recorded test clusters the planner's grasps are identical to the numpy
+version's, its scores within 6e-14; ``tests/test_plan_fast_paths.py`` holds the two passes to each
+other at zero travel, and the golden scores test holds the planner.
 """
 
 from __future__ import annotations
@@ -215,3 +218,178 @@ def fixed_pose_counts(points, R, offsets, half_open, y_reach, x_ahead_hi, palm_h
             y_min[k], y_max[k], x_min[k] = ylo, yhi, xlo
         z_lo[k], z_hi[k] = zlo, zhi
     return n_col, n_between, n_ahead, y_min, y_max, x_min, z_lo, z_hi
+
+
+@njit(cache=True, nogil=True)
+def advance_counts(points, R, offsets, half_open, y_reach, M, j_limit, step, max_colliding, palm_half_y,
+                   palm_half_z, palm_x, finger_half_z, finger_thickness, finger_x, z_reach, edge_window,
+                   lookahead):
+    """Each candidate advanced along its approach in steps until contact, table or travel end, and the
+    counts and extremes of the points at its final pose (``cluster._score_candidates``' pairs pass).
+
+    A point at depth x inside a box's y-z cross-section is inside the box for the steps j with
+    x - j step in the box's depth range: from floor((x - x_hi) / step + 1e-9) + 1 to
+    ceil((x - x_lo) / step - 1e-9) - 1. The first step with more than ``max_colliding`` points in the
+    palm and fingers stops the advance one step earlier (or the table's last step ``j_limit``, or the
+    travel ``M``); the points are then judged at that pose, in a second pass.
+
+    Parameters
+    ----------
+    points : ndarray (N, 3)
+        Cluster points, relative to a reference point.
+    R, offsets, half_open, y_reach : as :func:`fixed_pose_counts`.
+    M, j_limit : ndarray (K,) of int64
+        Steps of travel; the last step the table allows (-1: none).
+    step : float
+        Advance per step (m).
+    max_colliding : int
+        Colliding points tolerated.
+    palm_half_y, palm_half_z, finger_half_z, finger_thickness : float
+        Box half extents and the fingers' thickness.
+    palm_x, finger_x : tuple of float
+        (x_lo, x_hi) depth ranges of the palm's and the fingers' boxes.
+    z_reach, edge_window, lookahead : float
+        The region's half height, the edge slab's half height, the look-ahead past the fingertips.
+
+    Returns
+    -------
+    j_eval : ndarray (K,) of int64
+        The step the candidate is judged at.
+    stop : ndarray (K,) of int64
+        0 end of travel, 1 palm contact, 2 finger contact, 3 table (``cluster._STOP_*``).
+    start_collision : ndarray (K,) of bool
+        Too many points in the gripper before any advance.
+    n_colliding, n_between, n_ahead : ndarray (K,) of int64
+        Points in the palm or a finger at ``j_eval``; between the fingers; just past the fingertips
+        outside the opening (both at the final pose).
+    y_min, y_max, x_min, z_lo, z_hi : ndarray (K,)
+        As :func:`fixed_pose_counts`, at the final pose.
+    """
+    K, N = R.shape[0], points.shape[0]
+    xs = np.ascontiguousarray(points[:, 0])
+    ys = np.ascontiguousarray(points[:, 1])
+    zs = np.ascontiguousarray(points[:, 2])
+    j_eval = np.zeros(K, np.int64)
+    stop = np.zeros(K, np.int64)
+    start_collision = np.zeros(K, np.bool_)
+    n_colliding = np.zeros(K, np.int64)
+    n_between = np.zeros(K, np.int64)
+    n_ahead = np.zeros(K, np.int64)
+    y_min = np.zeros(K)
+    y_max = np.zeros(K)
+    x_min = np.zeros(K)
+    z_lo = np.zeros(K)
+    z_hi = np.zeros(K)
+    width = 2
+    for k in range(K):
+        width = max(width, M[k] + 2)
+    diff_palm = np.zeros(width, np.int64)
+    diff_finger = np.zeros(width, np.int64)
+    palm_lo, palm_hi = palm_x
+    fx0, fx1 = finger_x
+    x_region_lo = palm_lo
+    for k in range(K):
+        r00, r01, r02 = R[k, 0, 0], R[k, 0, 1], R[k, 0, 2]
+        r10, r11, r12 = R[k, 1, 0], R[k, 1, 1], R[k, 1, 2]
+        r20, r21, r22 = R[k, 2, 0], R[k, 2, 1], R[k, 2, 2]
+        ox, oy, oz = offsets[k, 0], offsets[k, 1], offsets[k, 2]
+        h = half_open[k]
+        h_out = h + finger_thickness
+        yr = y_reach[k]
+        Mk = M[k]
+        x_region_hi = fx1 + lookahead + Mk * step
+        x_inside = fx1 + Mk * step + 1e-9
+        for j in range(Mk + 2):
+            diff_palm[j] = 0
+            diff_finger[j] = 0
+        # Pass 1: the steps each point spends inside the palm or a finger.
+        for i in range(N):
+            px, py, pz = xs[i], ys[i], zs[i]
+            az = abs(r02 * px + r12 * py + r22 * pz - oz)
+            ay = abs(r01 * px + r11 * py + r21 * pz - oy)
+            x = r00 * px + r10 * py + r20 * pz - ox
+            if not (az < z_reach and ay < yr and x > x_region_lo and x < x_region_hi):
+                continue
+            if ay < palm_half_y and az < palm_half_z:
+                j_in = max(np.int64(np.floor((x - palm_hi) / step + 1e-9)) + 1, 0)
+                j_out = min(np.int64(np.ceil((x - palm_lo) / step - 1e-9)) - 1, Mk)
+                if j_out >= j_in:
+                    diff_palm[j_in] += 1
+                    diff_palm[j_out + 1] -= 1
+            if ay > h and ay < h_out and az < finger_half_z:
+                j_in = max(np.int64(np.floor((x - fx1) / step + 1e-9)) + 1, 0)
+                j_out = min(np.int64(np.ceil((x - fx0) / step - 1e-9)) - 1, Mk)
+                if j_out >= j_in:
+                    diff_finger[j_in] += 1
+                    diff_finger[j_out + 1] -= 1
+        # The first step with too many points in the gripper.
+        palm = 0
+        finger = 0
+        j_bad = -1
+        finger_at_bad = 0
+        total_at = np.int64(0)
+        jl = j_limit[k]
+        for j in range(Mk + 1):
+            palm += diff_palm[j]
+            finger += diff_finger[j]
+            if palm + finger > max_colliding:
+                j_bad = j
+                finger_at_bad = finger
+                break
+        if j_bad < 0:
+            j_final = jl
+            by_contact = False
+        else:
+            j_final = min(j_bad - 1, jl)
+            start_collision[k] = j_bad == 0
+            by_contact = (j_bad - 1 <= jl) and j_bad != 0
+        if by_contact:
+            stop[k] = 2 if finger_at_bad > 0 else 1
+        elif jl < Mk:
+            stop[k] = 3
+        je = max(j_final, 0)
+        j_eval[k] = je
+        palm = 0
+        finger = 0
+        for j in range(je + 1):
+            palm += diff_palm[j]
+            finger += diff_finger[j]
+        total_at = palm + finger
+        n_colliding[k] = total_at
+        # Pass 2: the points at the final pose.
+        s = je * step
+        between = 0
+        ahead = 0
+        ylo, yhi, xlo = np.inf, -np.inf, np.inf
+        zlo, zhi = 0.0, 0.0
+        for i in range(N):
+            px, py, pz = xs[i], ys[i], zs[i]
+            z = r02 * px + r12 * py + r22 * pz - oz
+            y = r01 * px + r11 * py + r21 * pz - oy
+            x = r00 * px + r10 * py + r20 * pz - ox
+            az, ay = abs(z), abs(y)
+            if not (az < z_reach and ay < yr and x > x_region_lo and x < x_region_hi and x >= fx0):
+                continue
+            inside = ay < h
+            if not ((inside and x <= x_inside) or (az < finger_half_z and x > fx1)):
+                continue
+            xf = x - s
+            if xf < fx0:
+                continue
+            if inside and xf <= fx1:
+                if az < finger_half_z:
+                    between += 1
+                    ylo = min(ylo, y)
+                    yhi = max(yhi, y)
+                    xlo = min(xlo, xf)
+                if az < edge_window:
+                    zlo = min(zlo, z)
+                    zhi = max(zhi, z)
+            elif not inside and xf > fx1 and xf <= fx1 + lookahead and az < finger_half_z:
+                ahead += 1
+        n_between[k] = between
+        n_ahead[k] = ahead
+        if between:
+            y_min[k], y_max[k], x_min[k] = ylo, yhi, xlo
+        z_lo[k], z_hi[k] = zlo, zhi
+    return j_eval, stop, start_collision, n_colliding, n_between, n_ahead, y_min, y_max, x_min, z_lo, z_hi

@@ -61,9 +61,8 @@ import numpy as np
 
 from drake_grasp.execution import robot as pr2
 from drake_grasp.core import GraspSet, merge_near_duplicates
-from drake_grasp.core._products import matmul_rows
 from drake_grasp.curves import ScoreCalibration, load_cluster_calibration
-from drake_grasp.planning._cluster_kernel import fixed_pose_counts
+from drake_grasp.planning._cluster_kernel import advance_counts, fixed_pose_counts
 from drake_grasp.perception.segmentation import Cluster, SegmentationResult, TablePlane
 
 # ---------------------------------------------------------------------------------------------------
@@ -430,98 +429,9 @@ def _box_corners_G(opening: np.ndarray) -> np.ndarray:
     return out
 
 
-def _grouped(ufunc, k: np.ndarray, values: np.ndarray, K: int) -> np.ndarray:
-    """(K,) ``ufunc.reduce`` of ``values`` per group ``k`` (non-decreasing); 0 for empty groups."""
-    out = np.zeros(K)
-    if len(k):
-        starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-        out[k[starts]] = ufunc.reduceat(values, starts)
-    return out
-
-
 #: OpenBLAS runs a matrix product single-threaded below this many multiply-adds (M * N * K); the
 #: projections are chunked under it, since on a shared machine threads contend and slow it down.
 _BLAS_SINGLE_THREAD_MNK = 262144
-
-
-def _pairs_in_region(Pc: np.ndarray, pc: np.ndarray, R: np.ndarray, x_range, y_reach: np.ndarray,
-                     z_reach: float, half_open: np.ndarray, x_front: float, x_inside: np.ndarray,
-                     x_ahead: float, z_ahead: float):
-    """(grasp, point) pairs inside each grasp's region of interest, in the three groups the score uses.
-
-    Parameters
-    ----------
-    Pc : (N, 3) points and pc : (K, 3) grasp origins, relative to one reference point.
-    R : (K, 3, 3) grasp rotations (columns x, y, z of G).
-    x_range : (lo, hi (K,)) depths kept; y_reach : (K,) and z_reach : half widths kept.
-    half_open : (K,) half openings (the fingers' inner faces).
-    x_front : smallest depth of the ``front`` group. Its pairs are those inside the opening
-        (|y| < half_open) no deeper than ``x_inside`` (K,), and those deeper than ``x_ahead`` within
-        ``z_ahead`` of the grasp plane.
-
-    Returns
-    -------
-    palm : (k, x) of the pairs in the palm's y-z cross-section;
-    finger : (k, x) of the pairs in a finger's y-z cross-section;
-    front : (k, x, y, z) of the pairs at depth >= ``x_front`` inside the opening up to ``x_inside``
-        (between the fingers at some step of the advance), or past ``x_ahead`` (where the score looks
-        for an object widening beyond the fingertips);
-    with k (P,) grasp indices in increasing order (the grouped reductions rely on it) and x, y, z the
-    points' coordinates in the grasp frame at the start pose. A box's cross-section test is made on the
-    dense (grasp, point) arrays, so the collision groups carry only what the advance needs.
-
-    This is the planner's hot loop: (k, 3) x (3, N) products per axis, in chunks of grasps small
-    enough for single-threaded BLAS and for the (k, N) temporaries to stay in cache.
-    """
-    N = len(Pc)
-    K = len(pc)
-    PT = np.ascontiguousarray(Pc.T)
-    lo = x_range[0]
-    hi = np.broadcast_to(np.asarray(x_range[1], float), (K,))
-    offsets = np.einsum("kji,kj->ki", R, pc)  # (K, 3): each origin's coordinates along G's axes
-    # One C-contiguous (K, 3) array per axis: numpy hands only contiguous operands to BLAS.
-    axes = [np.ascontiguousarray(R[:, :, i]) for i in range(3)]
-    chunk = int(max(1, min(256, _BLAS_SINGLE_THREAD_MNK // max(3 * N, 1))))
-    palm, finger, front = [], [], []
-
-    def rows_of(mask, start):
-        return np.repeat(np.arange(start, start + mask.shape[0]), np.count_nonzero(mask, axis=1))
-
-    for start in range(0, K, chunk):
-        sl = slice(start, start + chunk)
-
-        def project(i):
-            A = matmul_rows(axes[i][sl], PT)  # in pieces of rows: faster, the same values
-            A -= offsets[sl, i][:, None]
-            return A
-
-        Z = project(2)
-        az = np.abs(Z)
-        mask = az < z_reach
-        Y = project(1)
-        ay = np.abs(Y)
-        mask &= ay < y_reach[sl, None]
-        X = project(0)
-        mask &= X > lo
-        mask &= X < hi[sl, None]
-        h = half_open[sl, None]
-        in_palm = mask & (ay < _PALM_HALF_Y) & (az < PALM_HALF_Z)
-        in_finger = mask & (ay > h) & (ay < h + pr2.FINGER_THICKNESS) & (az < pr2.FINGER_HALF_Z)
-        mask &= X >= x_front
-        mask &= ((ay < h) & (X <= x_inside[sl, None])) | ((az < z_ahead) & (X > x_ahead))
-        for group, inside in ((palm, in_palm), (finger, in_finger)):
-            flat = np.flatnonzero(inside)
-            group.append((rows_of(inside, start), X.ravel()[flat]))
-        flat = np.flatnonzero(mask)
-        front.append((rows_of(mask, start), X.ravel()[flat], Y.ravel()[flat], Z.ravel()[flat]))
-
-    def joined(parts, n):
-        if not parts:
-            e = np.zeros(0)
-            return (e.astype(np.int64),) + (e,) * (n - 1)
-        return tuple(np.concatenate(c) for c in zip(*parts))
-
-    return joined(palm, 2), joined(finger, 2), joined(front, 4)
 
 
 def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, box_axes: np.ndarray,
@@ -561,78 +471,31 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
         j_table = np.where(rate < -1e-12, np.floor((h0 - params.table_clearance) / (-rate * step) + 1e-9), np.inf)
     j_limit = np.minimum(M, np.where(np.isfinite(j_table), np.maximum(j_table, -1), M)).astype(np.int64)
 
-    # (grasp, point) pairs inside the gripper's y-z cross-section (the advance keeps y and z).
+    # The advance and the points at the final pose, over (grasp, point) pairs in one compiled pass per
+    # grasp (see _cluster_kernel.advance_counts): points relative to their mean, for accuracy.
     P = np.asarray(points, float)
     N = len(P)
     ref = P.mean(axis=0) if N else np.zeros(3)
-    Pc, pc = P - ref, p0 - ref  # small magnitudes for accuracy
-
+    Pc, pc = P - ref, p0 - ref
     half_open = opening / 2
     y_reach = np.maximum(_PALM_HALF_Y, half_open + pr2.FINGER_THICKNESS)  # palm or finger outer face
     edge_window = pr2.FINGER_HALF_Z + w.edge_margin + 0.01  # how far along z_G the edge test looks
     z_reach = max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
-    # Depths that can matter: from the palm's back to the look-ahead past the fingertips, over the
-    # whole advance (the advance only decreases a point's depth).
-    x_range = (pr2.PALM_BOX_G[0][0], FINGER_X[1] + params.ahead_lookahead + M * step)
-    # Pairs ahead of the palm face at the start (only they can be ahead of it after the advance), and of
-    # those outside the opening only the ones the widening test below looks at.
-    (kp, xp), (kf, xfn), (kk, x, y, z) = _pairs_in_region(Pc, pc, R, x_range, y_reach, z_reach, half_open,
-                                                          FINGER_X[0], FINGER_X[1] + M * step + 1e-9, FINGER_X[1],
-                                                          pr2.FINGER_HALF_Z)
-
-    # Collision counts at every step: a difference array over (grasp, step), palm and fingers apart.
-    # A point at depth x inside a box's cross-section is inside the box for advances in
-    # (x - x_hi, x - x_lo). The boxes are symmetric about the grasp plane (checked at import).
-    width_steps = int(M.max()) + 2 if K else 2
-    diff = np.zeros((2, K * width_steps), np.int64)
-    for row, (ki, xi), (x_lo, x_hi) in ((0, (kp, xp), pr2.PALM_BOX_G[0]), (1, (kf, xfn), FINGER_X)):
-        j_in = np.maximum(np.floor((xi - x_hi) / step + 1e-9).astype(np.int64) + 1, 0)
-        j_out = np.minimum(np.ceil((xi - x_lo) / step - 1e-9).astype(np.int64) - 1, M[ki])
-        keep = j_out >= j_in
-        ki, j_in, j_out = ki[keep], j_in[keep], j_out[keep]
-        diff[row] += np.bincount(ki * width_steps + j_in, minlength=K * width_steps)
-        diff[row] -= np.bincount(ki * width_steps + j_out + 1, minlength=K * width_steps)
-    counts = np.cumsum(diff.reshape(2, K, width_steps), axis=2)  # (2, K, steps)
-    total = counts.sum(axis=0)
-    steps = np.arange(width_steps)
-    bad = (total > params.max_colliding_points) & (steps[None, :] <= M[:, None])
-    j_bad = np.where(bad.any(axis=1), np.argmax(bad, axis=1), width_steps)
-    j_final = np.minimum(j_bad - 1, j_limit)
-    start_collision = j_bad == 0
-    stop = np.full(K, _STOP_END)
-    by_contact = (j_bad - 1 <= j_limit) & (j_bad <= M) & ~start_collision
-    jb = np.minimum(j_bad, width_steps - 1)
-    finger_hit = counts[1, np.arange(K), jb] > 0
-    stop[by_contact & finger_hit] = _STOP_FINGER
-    stop[by_contact & ~finger_hit] = _STOP_PALM
-    stop[~by_contact & (j_limit < M)] = _STOP_TABLE
-    j_eval = np.maximum(j_final, 0)
+    j_eval, stop, start_collision, n_colliding, n_between, n_ahead, y_min, y_max, x_min, z_lo, z_hi = advance_counts(
+        np.ascontiguousarray(Pc), np.ascontiguousarray(R, dtype=float),
+        np.ascontiguousarray(np.einsum("kji,kj->ki", R, pc)), np.ascontiguousarray(half_open, dtype=float),
+        np.ascontiguousarray(y_reach, dtype=float), np.ascontiguousarray(M, dtype=np.int64),
+        np.ascontiguousarray(j_limit, dtype=np.int64), float(step), int(params.max_colliding_points),
+        float(_PALM_HALF_Y), float(PALM_HALF_Z), tuple(map(float, pr2.PALM_BOX_G[0])), float(pr2.FINGER_HALF_Z),
+        float(pr2.FINGER_THICKNESS), (float(FINGER_X[0]), float(FINGER_X[1])), float(z_reach), float(edge_window),
+        float(params.ahead_lookahead))
     s = j_eval * step
-    n_colliding = total[np.arange(K), j_eval]
-
-    # Points between the fingers at the final pose: only pairs ahead of the palm face matter now.
-    xf = x - s[kk]
-    ahead_of_palm = np.flatnonzero(xf >= FINGER_X[0]) if M.any() else slice(None)
-    kk, xf, y, z = (v[ahead_of_palm] for v in (kk, xf, y, z))
-    ay, az, half = np.abs(y), np.abs(z), half_open[kk]
-    in_fingers_x = xf <= FINGER_X[1]
-    inside_opening = ay < half
-    enclosed = in_fingers_x & inside_opening
-    between = enclosed & (az < pr2.FINGER_HALF_Z)
-    kb, yb, xb = kk[between], y[between], xf[between]
-    n_between = np.bincount(kb, minlength=K)
     has = n_between > 0
-    y_min, y_max, x_min = (_grouped(f, kb, v, K) for f, v in ((np.minimum, yb), (np.maximum, yb), (np.minimum, xb)))
     section = y_max - y_min
     # The object's extent along z_G on either side of G, in the slab the fingers close on.
-    slab = enclosed & (az < edge_window)
-    z_lo = np.minimum(_grouped(np.minimum, kk[slab], z[slab], K), 0.0)
-    z_hi = np.maximum(_grouped(np.maximum, kk[slab], z[slab], K), 0.0)
     edge_extent = np.minimum(z_hi, -z_lo)
     # Points just past the fingertips and outside the opening: the object widens beyond it ahead.
-    ahead = ((xf > FINGER_X[1]) & (xf <= FINGER_X[1] + params.ahead_lookahead) & (az < pr2.FINGER_HALF_Z)
-             & ~inside_opening)
-    widens = np.bincount(kk[ahead], minlength=K) >= params.ahead_min_points
+    widens = n_ahead >= params.ahead_min_points
     overhead = -(x_G @ n) >= math.cos(math.radians(params.overhead_angle_deg))
 
     # Score terms.
@@ -925,7 +788,7 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     collision count is the number of points in the palm's or a finger's box at the start pose (depth
     tests through :func:`_fixed_thresholds`), the advance never stops on contact, the final pose is the
     start pose. The points, projections and per-grasp formulas are those of :func:`_score_candidates`
-    and :func:`_pairs_in_region` (same reference point, same products), term by term in the same order.
+    (same reference point, the same three-term products), term by term in the same order.
     """
     K, step, w = len(p0), params.step, params.weights
     n = np.asarray(table.normal, float)
@@ -953,7 +816,7 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     lo = pr2.PALM_BOX_G[0][0]
     hi = FINGER_X[1] + params.ahead_lookahead + M * step  # as x_range of _score_candidates
     palm_above, palm_below, finger_above, finger_below = _fixed_thresholds(step)
-    # Each test of the pass is _pairs_in_region's region (|z| < z_reach, |y| < y_reach, lo < x < hi) and
+    # Each test of the pass is the advance pass's region (|z| < z_reach, |y| < y_reach, lo < x < hi) and
     # a box; where the box lies inside the region the region test is left out (checked here).
     assert (PALM_HALF_Z <= z_reach and pr2.FINGER_HALF_Z <= z_reach and lo < palm_above
             and finger_below < hi.min(initial=np.inf) and lo < FINGER_X[0]
