@@ -285,6 +285,11 @@ def advance_counts(points, R, offsets, half_open, y_reach, M, j_limit, step, max
         width = max(width, M[k] + 2)
     diff_palm = np.zeros(width, np.int64)
     diff_finger = np.zeros(width, np.int64)
+    buf_y = np.empty(_CHUNK)
+    buf_x = np.empty(_CHUNK)
+    buf_z = np.empty(_CHUNK)
+    hit_x = np.empty(N)
+    hit_box = np.empty(N, np.int64)
     palm_lo, palm_hi = palm_x
     fx0, fx1 = finger_x
     x_region_lo = palm_lo
@@ -302,21 +307,30 @@ def advance_counts(points, R, offsets, half_open, y_reach, M, j_limit, step, max
         for j in range(Mk + 2):
             diff_palm[j] = 0
             diff_finger[j] = 0
-        # Pass 1: the steps each point spends inside the palm or a finger.
+        # Pass 1: the steps each point spends inside the palm or a finger. The points in either box's
+        # cross-section are listed first without a branch (so the loop over all points stays cheap),
+        # then their steps are counted.
+        m = 0
         for i in range(N):
             px, py, pz = xs[i], ys[i], zs[i]
             az = abs(r02 * px + r12 * py + r22 * pz - oz)
             ay = abs(r01 * px + r11 * py + r21 * pz - oy)
             x = r00 * px + r10 * py + r20 * pz - ox
-            if not (az < z_reach and ay < yr and x > x_region_lo and x < x_region_hi):
-                continue
-            if ay < palm_half_y and az < palm_half_z:
+            region = (az < z_reach) & (ay < yr) & (x > x_region_lo) & (x < x_region_hi)
+            in_palm = region & (ay < palm_half_y) & (az < palm_half_z)
+            in_finger = region & (ay > h) & (ay < h_out) & (az < finger_half_z)
+            hit_x[m] = x
+            hit_box[m] = np.int64(in_palm) + 2 * np.int64(in_finger)
+            m += in_palm | in_finger
+        for t in range(m):
+            x = hit_x[t]
+            if hit_box[t] & 1:
                 j_in = max(np.int64(np.floor((x - palm_hi) / step + 1e-9)) + 1, 0)
                 j_out = min(np.int64(np.ceil((x - palm_lo) / step - 1e-9)) - 1, Mk)
                 if j_out >= j_in:
                     diff_palm[j_in] += 1
                     diff_palm[j_out + 1] -= 1
-            if ay > h and ay < h_out and az < finger_half_z:
+            if hit_box[t] & 2:
                 j_in = max(np.int64(np.floor((x - fx1) / step + 1e-9)) + 1, 0)
                 j_out = min(np.int64(np.ceil((x - fx0) / step - 1e-9)) - 1, Mk)
                 if j_out >= j_in:
@@ -356,37 +370,45 @@ def advance_counts(points, R, offsets, half_open, y_reach, M, j_limit, step, max
             finger += diff_finger[j]
         total_at = palm + finger
         n_colliding[k] = total_at
-        # Pass 2: the points at the final pose.
+        # Pass 2: the points at the final pose, a chunk at a time as in fixed_pose_counts (branch-free,
+        # the selected coordinates to buffers, then reduced).
         s = je * step
+        x_ahead_hi = fx1 + lookahead
         between = 0
         ahead = 0
         ylo, yhi, xlo = np.inf, -np.inf, np.inf
         zlo, zhi = 0.0, 0.0
-        for i in range(N):
-            px, py, pz = xs[i], ys[i], zs[i]
-            z = r02 * px + r12 * py + r22 * pz - oz
-            y = r01 * px + r11 * py + r21 * pz - oy
-            x = r00 * px + r10 * py + r20 * pz - ox
-            az, ay = abs(z), abs(y)
-            if not (az < z_reach and ay < yr and x > x_region_lo and x < x_region_hi and x >= fx0):
-                continue
-            inside = ay < h
-            if not ((inside and x <= x_inside) or (az < finger_half_z and x > fx1)):
-                continue
-            xf = x - s
-            if xf < fx0:
-                continue
-            if inside and xf <= fx1:
-                if az < finger_half_z:
-                    between += 1
-                    ylo = min(ylo, y)
-                    yhi = max(yhi, y)
-                    xlo = min(xlo, xf)
-                if az < edge_window:
-                    zlo = min(zlo, z)
-                    zhi = max(zhi, z)
-            elif not inside and xf > fx1 and xf <= fx1 + lookahead and az < finger_half_z:
-                ahead += 1
+        for c0 in range(0, N, _CHUNK):
+            c1 = min(N, c0 + _CHUNK)
+            n_btw = 0
+            n_slab = 0
+            for i in range(c0, c1):
+                px, py, pz = xs[i], ys[i], zs[i]
+                z = r02 * px + r12 * py + r22 * pz - oz
+                y = r01 * px + r11 * py + r21 * pz - oy
+                x = r00 * px + r10 * py + r20 * pz - ox
+                az, ay = abs(z), abs(y)
+                inside = ay < h
+                in_fz = az < finger_half_z
+                front = ((az < z_reach) & (ay < yr) & (x > x_region_lo) & (x < x_region_hi) & (x >= fx0)
+                         & ((inside & (x <= x_inside)) | (in_fz & (x > fx1))))
+                xf = x - s
+                keep = front & (xf >= fx0)
+                enclosed = keep & inside & (xf <= fx1)
+                btw = enclosed & in_fz
+                slab_ok = enclosed & (az < edge_window)
+                n_btw += np.int64(btw)
+                n_slab += np.int64(slab_ok)
+                ahead += np.int64(keep & (not inside) & (xf > fx1) & (xf <= x_ahead_hi) & in_fz)
+                j = i - c0
+                buf_y[j] = y if btw else np.nan
+                buf_x[j] = xf if btw else np.inf
+                buf_z[j] = z if slab_ok else 0.0
+            between += n_btw
+            if n_btw:
+                ylo, yhi, xlo = _extremes_y_x(buf_y, buf_x, c1 - c0, ylo, yhi, xlo)
+            if n_slab:
+                zlo, zhi = _extremes_z(buf_z, c1 - c0, zlo, zhi)
         n_between[k] = between
         n_ahead[k] = ahead
         if between:
