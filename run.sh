@@ -94,11 +94,18 @@ ensure_venv() {
 ensure_compiled() {
   # numba compiles the pipeline's passes on first use and caches them beside the sources; its cache follows
   # the files' modification times, and so does this stamp.
+  # A fresh installation (new numba or numpy) compiles again too. Only a speed-up: when it fails, the
+  # passes compile on first use and the command goes on.
   local stamp="$VENV/.drake_grasp_compiled" want
-  want="$(stat -c '%n %Y %s' drake_grasp/compiled.py drake_grasp/*/_*kernel*.py | sha256sum | cut -d' ' -f1)"
+  want="$({ stat -c '%n %Y %s' drake_grasp/compiled.py drake_grasp/*/_*kernel*.py; cat "$VENV/.drake_grasp_installed"; } \
+    | sha256sum | cut -d' ' -f1)"
   [ "$(cat "$stamp" 2>/dev/null)" = "$want" ] && return
   log "compiling the pipeline's numba passes (first time: about 20 s)"
-  "$VENV/bin/python" -m drake_grasp.compiled && echo "$want" > "$stamp"
+  if "$VENV/bin/python" -m drake_grasp.compiled; then
+    echo "$want" > "$stamp"
+  else
+    log "compiling ahead failed (the passes will compile on first use)"
+  fi
 }
 
 cmd="${1:-demo}"

@@ -207,10 +207,7 @@ def test_prefiltered_evaluation_equals_the_full_score(box, cylinder, wide_cylind
         fast = evaluate_on_cluster(X, cluster, table, widths=widths, advance=advance, params=P, calibration=CAL)
         full = score_on_cluster(X, cluster, table, widths=widths, advance=advance, params=P,
                                 calibration=CAL).confidence
-        # The same verdicts (near-boundary grasps included); the values to rounding without advance,
-        # where a compiled pass sums each coordinate's three products in its own order.
-        np.testing.assert_array_equal(fast > 0, full > 0)
-        np.testing.assert_allclose(fast, full, rtol=1e-12, atol=0)
+        np.testing.assert_array_equal(fast, full)
         assert (full > 0).sum() >= len(planned) // 2  # accepted grasps are in the comparison
         # The prefilter does decide many (else the test would not exercise it), and only rejected ones.
         w = P.openings[0] if widths is None else widths + P.opening_margin

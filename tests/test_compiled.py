@@ -51,3 +51,19 @@ def test_the_warm_up_compiles_what_the_pipeline_calls():
     assert len(plan_collaborative(cluster, table, dets).grasps) > 0
     after = {name: list(d.signatures) for name, d in compiled.dispatchers().items()}
     assert after == before  # nothing compiled beyond the warm-up's signatures
+
+
+def test_the_closed_form_bound_keeps_negative_confidences_when_every_known_grasp_is_near():
+    """As numpy's max(where(near, c, 0)): with every known grasp equally similar, the largest of their
+    (negative) confidences, not 0."""
+    from drake_grasp.core._symmetry_kernels import sup_bounds
+
+    Kf = np.zeros((19, 3))
+    out = sup_bounds(np.zeros((1, 19)), Kf, np.array([-0.5, -0.2, -0.7]), 2.5, 1e-9, -8.0, 0.0)
+    np.testing.assert_allclose(out, [-0.2 * np.exp(1e-9)])
+    # One known grasp far below the best: 0 enters the maximum.
+    Kf[0, 2] = -100.0  # k0 of the third pair (query factor q[0] = 1)
+    Qf = np.zeros((1, 19))
+    Qf[0, 0] = 1.0
+    out = sup_bounds(Qf, Kf, np.array([-0.5, -0.2, -0.7]), 2.5, 1e-9, -8.0, 0.0)
+    np.testing.assert_allclose(out, [0.0])

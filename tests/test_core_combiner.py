@@ -174,3 +174,11 @@ def test_in_model_frame():
     f = in_model_frame(lambda X: (seen.append(X), np.ones(len(X)))[1], X_WO)
     f(X_WO @ X_OG)
     np.testing.assert_allclose(seen[0], X_OG, atol=1e-12)
+
+
+def test_merge_refuses_negative_distances_and_angles():
+    g = GraspSet(np.stack([pose((0, 0, 0)), pose((0.005, 0, 0))]), 0.05, [0.9, 0.8])
+    with pytest.raises(ValueError, match="merge_distance"):
+        merge_near_duplicates(g, merge_distance=-0.01)
+    with pytest.raises(ValueError, match="merge_angle"):
+        merge_near_duplicates(g, merge_angle=-0.1)

@@ -171,15 +171,13 @@ def test_fixed_pose_cluster_score_equals_score_on_cluster(mug):
     for widths in (None, 0.07, rng.uniform(0.0, 0.09, len(X))):
         want = cp.score_on_cluster(X, cluster, table, widths=widths, calibration=CLUSTER_FALLBACK).confidence
         got = cp.evaluate_on_cluster(X, cluster, table, widths=widths, calibration=CLUSTER_FALLBACK)
-        # The same verdicts; the values to rounding (the compiled pass sums each coordinate's three
-        # products in its own order, the planner's scoring through BLAS).
-        np.testing.assert_array_equal(got > 0, want > 0)
-        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+        # Bit for bit: both are compiled passes with the same coordinate arithmetic (the fixed-pose one
+        # and the advance one at zero travel).
+        np.testing.assert_array_equal(got, want)
         assert np.count_nonzero(want) > 50
     ev = cp.cluster_evaluator(cluster, table, calibration=CLUSTER_FALLBACK)
-    np.testing.assert_allclose(ev(X[:300]), cp.score_on_cluster(X[:300], cluster, table,
-                                                                 calibration=CLUSTER_FALLBACK).confidence,
-                               rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(ev(X[:300]), cp.score_on_cluster(X[:300], cluster, table,
+                                                                    calibration=CLUSTER_FALLBACK).confidence)
     assert np.all(ev.upper_bound(X[:300]) >= ev(X[:300])) and np.all(ev.upper_bound(X[:300], tight=True) == ev(X[:300]))
 
 

@@ -107,7 +107,7 @@ def test_fixed_scores_equal_score_candidates_at_zero_travel(case, max_colliding)
         cand = cp._Candidates(R, p, np.zeros(len(X)), np.full(len(X), 3))
         ref = cp._score_candidates(pts, table, centre, axes, cluster.extents, cand, opening, params)
         np.testing.assert_array_equal(out, ref["outcome"])
-        np.testing.assert_allclose(score, ref["score"], rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(score, ref["score"])  # the two passes' arithmetic is the same
         assert np.count_nonzero(out == cp.OK) > 100 and np.count_nonzero(out == cp.REJECT_COLLISION) > 100
 
 

@@ -93,7 +93,9 @@ def sup_bounds(Qf, Kf, c, g, margin, log_floor, c_all):
         top = _max4(row, M)
         if top >= log_floor:
             near = top - margin
-            a0 = a1 = a2 = a3 = 0.0
+            # max over the known grasps of (c if near else 0), as numpy's max(where(near, c, 0)): the
+            # lanes start below any value, so negative confidences that are all near stay negative
+            a0 = a1 = a2 = a3 = -np.inf
             m = M - M % 4
             for j in range(0, m, 4):
                 v0 = c[j] if row[j] >= near else 0.0
@@ -116,7 +118,9 @@ def sup_bounds(Qf, Kf, c, g, margin, log_floor, c_all):
 
 @njit(cache=True, nogil=True, inline="always")
 def _i0e(x, step, table_f, table_d, x_max, asym):
-    """exp(-x) I0(x) for x >= 0, as :func:`.symmetry.fast_i0e` (the same table and series).
+    """exp(-x) I0(x) for x >= 0, as :func:`.symmetry.fast_i0e`: the same table, and the same series
+    but for its last step, a multiplication by sqrt(1 / (2 pi x)) instead of a division by
+    sqrt(2 pi x) (values within 1-2 ulp).
 
     Both are computed and one is selected (no branch: whether x is past the table varies from pair
     to pair, and a mispredicted branch costs more than the series)."""

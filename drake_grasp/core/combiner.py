@@ -86,6 +86,8 @@ def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
     the grasps kept so far in the grid cells around it only, and the walk stops as soon as
     ``max_grasps`` are kept, so the cost grows with the grasps examined.
     """
+    merge_distance = positive_scalar(merge_distance, "merge_distance", allow_zero=True)
+    merge_angle = positive_scalar(merge_angle, "merge_angle", allow_zero=True)
     n = len(grasps)
     order = np.argsort(-grasps.confidence, kind="stable")
     limit = n if max_grasps is None else int(max_grasps)
