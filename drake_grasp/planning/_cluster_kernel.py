@@ -26,57 +26,44 @@ from numba import njit
 _CHUNK = 512
 
 
-@njit(cache=True, nogil=True)
-def _extremes_y_x(buf_y, buf_x, n, ylo, yhi, xlo):
-    """min and max of the non-NaN ``buf_y[:n]`` and min of ``buf_x[:n]``, folded into the running ones."""
-    a0 = a1 = a2 = a3 = ylo
-    b0 = b1 = b2 = b3 = yhi
-    c0 = c1 = c2 = c3 = xlo
-    m = n - n % 4
-    for j in range(0, m, 4):
-        y0, y1, y2, y3 = buf_y[j], buf_y[j + 1], buf_y[j + 2], buf_y[j + 3]
-        # (a NaN compares false: the accumulator stays)
-        a0 = y0 if y0 < a0 else a0
-        a1 = y1 if y1 < a1 else a1
-        a2 = y2 if y2 < a2 else a2
-        a3 = y3 if y3 < a3 else a3
-        b0 = y0 if y0 > b0 else b0
-        b1 = y1 if y1 > b1 else b1
-        b2 = y2 if y2 > b2 else b2
-        b3 = y3 if y3 > b3 else b3
-        x0, x1, x2, x3 = buf_x[j], buf_x[j + 1], buf_x[j + 2], buf_x[j + 3]
-        c0 = x0 if x0 < c0 else c0
-        c1 = x1 if x1 < c1 else c1
-        c2 = x2 if x2 < c2 else c2
-        c3 = x3 if x3 < c3 else c3
-    for j in range(m, n):
-        y = buf_y[j]
-        a0 = y if y < a0 else a0
-        b0 = y if y > b0 else b0
-        c0 = buf_x[j] if buf_x[j] < c0 else c0
-    return min(min(a0, a1), min(a2, a3)), max(max(b0, b1), max(b2, b3)), min(min(c0, c1), min(c2, c3))
+@njit(cache=True, nogil=True, inline="always")
+def _frame(R, offsets, k):
+    """Grasp k's rotation entries and origin offsets as scalars, for :func:`_project`."""
+    return (R[k, 0, 0], R[k, 1, 0], R[k, 2, 0], R[k, 0, 1], R[k, 1, 1], R[k, 2, 1],
+            R[k, 0, 2], R[k, 1, 2], R[k, 2, 2], offsets[k, 0], offsets[k, 1], offsets[k, 2])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _project(f, px, py, pz):
+    """A point's coordinates (x, y, z) in the grasp frame ``f`` (:func:`_frame`): each a three-term dot
+    product summed left to right, less the origin's offset."""
+    x = f[0] * px + f[1] * py + f[2] * pz - f[9]
+    y = f[3] * px + f[4] * py + f[5] * pz - f[10]
+    z = f[6] * px + f[7] * py + f[8] * pz - f[11]
+    return x, y, z
 
 
 @njit(cache=True, nogil=True)
-def _extremes_z(buf_z, n, zlo, zhi):
-    """min and max of ``buf_z[:n]``, folded into the running ones."""
-    a0 = a1 = a2 = a3 = zlo
-    b0 = b1 = b2 = b3 = zhi
+def _extremes(buf, n, lo, hi):
+    """min and max of ``buf[:n]``, folded into the running ``lo`` and ``hi``, four independent lanes
+    each (a NaN compares false and leaves them as they are)."""
+    a0 = a1 = a2 = a3 = lo
+    b0 = b1 = b2 = b3 = hi
     m = n - n % 4
     for j in range(0, m, 4):
-        z0, z1, z2, z3 = buf_z[j], buf_z[j + 1], buf_z[j + 2], buf_z[j + 3]
-        a0 = z0 if z0 < a0 else a0
-        a1 = z1 if z1 < a1 else a1
-        a2 = z2 if z2 < a2 else a2
-        a3 = z3 if z3 < a3 else a3
-        b0 = z0 if z0 > b0 else b0
-        b1 = z1 if z1 > b1 else b1
-        b2 = z2 if z2 > b2 else b2
-        b3 = z3 if z3 > b3 else b3
+        v0, v1, v2, v3 = buf[j], buf[j + 1], buf[j + 2], buf[j + 3]
+        a0 = v0 if v0 < a0 else a0
+        a1 = v1 if v1 < a1 else a1
+        a2 = v2 if v2 < a2 else a2
+        a3 = v3 if v3 < a3 else a3
+        b0 = v0 if v0 > b0 else b0
+        b1 = v1 if v1 > b1 else b1
+        b2 = v2 if v2 > b2 else b2
+        b3 = v3 if v3 > b3 else b3
     for j in range(m, n):
-        z = buf_z[j]
-        a0 = z if z < a0 else a0
-        b0 = z if z > b0 else b0
+        v = buf[j]
+        a0 = v if v < a0 else a0
+        b0 = v if v > b0 else b0
     return min(min(a0, a1), min(a2, a3)), max(max(b0, b1), max(b2, b3))
 
 
@@ -143,10 +130,7 @@ def fixed_pose_counts(points, R, offsets, half_open, y_reach, x_ahead_hi, palm_h
     ys = np.ascontiguousarray(points[:, 1])
     zs = np.ascontiguousarray(points[:, 2])
     for k in range(K):
-        r00, r01, r02 = R[k, 0, 0], R[k, 0, 1], R[k, 0, 2]
-        r10, r11, r12 = R[k, 1, 0], R[k, 1, 1], R[k, 1, 2]
-        r20, r21, r22 = R[k, 2, 0], R[k, 2, 1], R[k, 2, 2]
-        ox, oy, oz = offsets[k, 0], offsets[k, 1], offsets[k, 2]
+        f = _frame(R, offsets, k)
         h = half_open[k]
         h_out = h + finger_thickness
         yr = y_reach[k]
@@ -155,9 +139,8 @@ def fixed_pose_counts(points, R, offsets, half_open, y_reach, x_ahead_hi, palm_h
             hit = False
             for j in range(0, N, stride):
                 px, py, pz = xs[j], ys[j], zs[j]
-                az = abs(r02 * px + r12 * py + r22 * pz - oz)
-                ay = abs(r01 * px + r11 * py + r21 * pz - oy)
-                x = r00 * px + r10 * py + r20 * pz - ox
+                x, y, z = _project(f, px, py, pz)
+                az, ay = abs(z), abs(y)
                 if ((az < palm_half_z and ay < palm_half_y and x >= palm_lo and x < palm_hi)
                         or (az < finger_half_z and ay > h and ay < h_out and x >= fing_lo and x < fing_hi)):
                     hit = True
@@ -181,9 +164,7 @@ def fixed_pose_counts(points, R, offsets, half_open, y_reach, x_ahead_hi, palm_h
             n_slab = 0
             for j in range(c0, c1):
                 px, py, pz = xs[j], ys[j], zs[j]
-                z = r02 * px + r12 * py + r22 * pz - oz
-                y = r01 * px + r11 * py + r21 * pz - oy
-                x = r00 * px + r10 * py + r20 * pz - ox
+                x, y, z = _project(f, px, py, pz)
                 az, ay = abs(z), abs(y)
                 in_fz = az < finger_half_z
                 in_palm = (az < palm_half_z) & (ay < palm_half_y) & (x >= palm_lo) & (x < palm_hi)
@@ -205,9 +186,10 @@ def fixed_pose_counts(points, R, offsets, half_open, y_reach, x_ahead_hi, palm_h
             between += n_btw
             n = c1 - c0
             if n_btw:
-                ylo, yhi, xlo = _extremes_y_x(buf_y, buf_x, n, ylo, yhi, xlo)
+                ylo, yhi = _extremes(buf_y, n, ylo, yhi)
+                xlo, _ = _extremes(buf_x, n, xlo, -np.inf)
             if n_slab:
-                zlo, zhi = _extremes_z(buf_z, n, zlo, zhi)
+                zlo, zhi = _extremes(buf_z, n, zlo, zhi)
         if cols and not count_collisions:
             n_col[k] = 1
             continue
@@ -294,10 +276,7 @@ def advance_counts(points, R, offsets, half_open, y_reach, M, j_limit, step, max
     fx0, fx1 = finger_x
     x_region_lo = palm_lo
     for k in range(K):
-        r00, r01, r02 = R[k, 0, 0], R[k, 0, 1], R[k, 0, 2]
-        r10, r11, r12 = R[k, 1, 0], R[k, 1, 1], R[k, 1, 2]
-        r20, r21, r22 = R[k, 2, 0], R[k, 2, 1], R[k, 2, 2]
-        ox, oy, oz = offsets[k, 0], offsets[k, 1], offsets[k, 2]
+        f = _frame(R, offsets, k)
         h = half_open[k]
         h_out = h + finger_thickness
         yr = y_reach[k]
@@ -313,9 +292,8 @@ def advance_counts(points, R, offsets, half_open, y_reach, M, j_limit, step, max
         m = 0
         for i in range(N):
             px, py, pz = xs[i], ys[i], zs[i]
-            az = abs(r02 * px + r12 * py + r22 * pz - oz)
-            ay = abs(r01 * px + r11 * py + r21 * pz - oy)
-            x = r00 * px + r10 * py + r20 * pz - ox
+            x, y, z = _project(f, px, py, pz)
+            az, ay = abs(z), abs(y)
             region = (az < z_reach) & (ay < yr) & (x > x_region_lo) & (x < x_region_hi)
             in_palm = region & (ay < palm_half_y) & (az < palm_half_z)
             in_finger = region & (ay > h) & (ay < h_out) & (az < finger_half_z)
@@ -384,9 +362,7 @@ def advance_counts(points, R, offsets, half_open, y_reach, M, j_limit, step, max
             n_slab = 0
             for i in range(c0, c1):
                 px, py, pz = xs[i], ys[i], zs[i]
-                z = r02 * px + r12 * py + r22 * pz - oz
-                y = r01 * px + r11 * py + r21 * pz - oy
-                x = r00 * px + r10 * py + r20 * pz - ox
+                x, y, z = _project(f, px, py, pz)
                 az, ay = abs(z), abs(y)
                 inside = ay < h
                 in_fz = az < finger_half_z
@@ -406,9 +382,10 @@ def advance_counts(points, R, offsets, half_open, y_reach, M, j_limit, step, max
                 buf_z[j] = z if slab_ok else 0.0
             between += n_btw
             if n_btw:
-                ylo, yhi, xlo = _extremes_y_x(buf_y, buf_x, c1 - c0, ylo, yhi, xlo)
+                ylo, yhi = _extremes(buf_y, c1 - c0, ylo, yhi)
+                xlo, _ = _extremes(buf_x, c1 - c0, xlo, -np.inf)
             if n_slab:
-                zlo, zhi = _extremes_z(buf_z, c1 - c0, zlo, zhi)
+                zlo, zhi = _extremes(buf_z, c1 - c0, zlo, zhi)
         n_between[k] = between
         n_ahead[k] = ahead
         if between:

@@ -22,6 +22,40 @@ import numpy as np
 from numba import njit
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _field(offsets, shapes, origins, f):
+    """Field f's grid: its start in the bank, its shape, the strides of y and x, and its origin."""
+    nx, ny, nz = shapes[f, 0], shapes[f, 1], shapes[f, 2]
+    return offsets[f], nx, ny, nz, ny * nz, nz, origins[f, 0], origins[f, 1], origins[f, 2]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cell_coords(qx, qy, qz, m, c, s, t0, t1, ox, oy, oz, inv_h):
+    """Point m seen from a hypothesis (x, y, cos and sin of its yaw) in its model frame, p_O = Rz(-yaw)
+    (q - t), and in its grid's cell units: (px, py, ux, uy, uz), float32 as ``recognizer._model_points``
+    and the lookups compute them."""
+    dx = qx[m] - t0
+    dy = qy[m] - t1
+    px = c * dx + s * dy
+    py = c * dy - s * dx
+    return px, py, (px - ox) * inv_h, (py - oy) * inv_h, (qz[m] - oz) * inv_h
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _trilinear(data, base, sy, sz, tx, ty, tz):
+    """The cell's corners interpolated along z, then y: (c00, c01, c10, c11, c0, c1), float32 as
+    ``FieldBank.lookup_xyz``; the value is c0 + (c1 - c0) tx."""
+    c000 = np.float32(data[base])
+    c010 = np.float32(data[base + sz])
+    c100 = np.float32(data[base + sy])
+    c110 = np.float32(data[base + sy + sz])
+    c00 = c000 + (np.float32(data[base + 1]) - c000) * tz
+    c01 = c010 + (np.float32(data[base + sz + 1]) - c010) * tz
+    c10 = c100 + (np.float32(data[base + sy + 1]) - c100) * tz
+    c11 = c110 + (np.float32(data[base + sy + sz + 1]) - c110) * tz
+    return c00, c01, c10, c11, c00 + (c01 - c00) * ty, c10 + (c11 - c10) * ty
+
+
 @njit(cache=True, nogil=True)
 def normal_equations(data, offsets, shapes, origins, inv_h, scale, gscale, truncation, fid, qx, qy, qz,
                      tx_, ty_, cos_, sin_, free):
@@ -60,41 +94,16 @@ def normal_equations(data, offsets, shapes, origins, inv_h, scale, gscale, trunc
     two = np.int64(2)
     d_out = np.float32(truncation)
     for h in range(H):
-        f = fid[h]
-        off = offsets[f]
-        nx, ny, nz = shapes[f, 0], shapes[f, 1], shapes[f, 2]
-        sz = nz
-        sy = ny * nz
-        ox, oy, oz = origins[f, 0], origins[f, 1], origins[f, 2]
+        off, nx, ny, nz, sy, sz, ox, oy, oz = _field(offsets, shapes, origins, fid[h])
         c, s, t0, t1, fr = cos_[h], sin_[h], tx_[h], ty_[h], free[h]
         e = a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
         for m in range(M):
-            dx = qx[m] - t0
-            dy = qy[m] - t1
-            px = c * dx + s * dy
-            py = c * dy - s * dx
-            ux = (px - ox) * inv_h
-            uy = (py - oy) * inv_h
-            uz = (qz[m] - oz) * inv_h
+            px, py, ux, uy, uz = _cell_coords(qx, qy, qz, m, c, s, t0, t1, ox, oy, oz, inv_h)
             fx, fy, fz = np.floor(ux), np.floor(uy), np.floor(uz)
             ix, iy, iz = np.int64(fx), np.int64(fy), np.int64(fz)
             if 0 <= ix <= nx - two and 0 <= iy <= ny - two and 0 <= iz <= nz - two:
                 tx, ty, tz = ux - fx, uy - fy, uz - fz
-                base = off + ix * sy + iy * sz + iz
-                c000 = np.float32(data[base])
-                c001 = np.float32(data[base + 1])
-                c010 = np.float32(data[base + sz])
-                c011 = np.float32(data[base + sz + 1])
-                c100 = np.float32(data[base + sy])
-                c101 = np.float32(data[base + sy + 1])
-                c110 = np.float32(data[base + sy + sz])
-                c111 = np.float32(data[base + sy + sz + 1])
-                c00 = c000 + (c001 - c000) * tz
-                c01 = c010 + (c011 - c010) * tz
-                c10 = c100 + (c101 - c100) * tz
-                c11 = c110 + (c111 - c110) * tz
-                c0 = c00 + (c01 - c00) * ty
-                c1 = c10 + (c11 - c10) * ty
+                c00, c01, c10, c11, c0, c1 = _trilinear(data, off + ix * sy + iy * sz + iz, sy, sz, tx, ty, tz)
                 d = (c0 + (c1 - c0) * tx) * scale
                 gx = (c1 - c0) * gscale
                 gy = ((c01 - c00) + ((c11 - c10) - (c01 - c00)) * tx) * gscale
@@ -138,21 +147,10 @@ def distances(data, offsets, shapes, origins, inv_h, scale, truncation, fid, qx,
     H, M = fid.shape[0], qx.shape[0]
     out = np.empty((H, M))
     for h in range(H):
-        f = fid[h]
-        off = offsets[f]
-        nx, ny, nz = shapes[f, 0], shapes[f, 1], shapes[f, 2]
-        sz = nz
-        sy = ny * nz
-        ox, oy, oz = origins[f, 0], origins[f, 1], origins[f, 2]
+        off, nx, ny, nz, sy, sz, ox, oy, oz = _field(offsets, shapes, origins, fid[h])
         c, s, t0, t1 = cos_[h], sin_[h], tx_[h], ty_[h]
         for m in range(M):
-            dx = qx[m] - t0
-            dy = qy[m] - t1
-            px = c * dx + s * dy
-            py = c * dy - s * dx
-            ux = (px - ox) * inv_h
-            uy = (py - oy) * inv_h
-            uz = (qz[m] - oz) * inv_h
+            _, _, ux, uy, uz = _cell_coords(qx, qy, qz, m, c, s, t0, t1, ox, oy, oz, inv_h)
             if nearest:
                 ix, iy, iz = np.int64(np.rint(ux)), np.int64(np.rint(uy)), np.int64(np.rint(uz))
                 if 0 <= ix < nx and 0 <= iy < ny and 0 <= iz < nz:
@@ -164,17 +162,7 @@ def distances(data, offsets, shapes, origins, inv_h, scale, truncation, fid, qx,
             ix, iy, iz = np.int64(fx), np.int64(fy), np.int64(fz)
             if 0 <= ix <= nx - 2 and 0 <= iy <= ny - 2 and 0 <= iz <= nz - 2:
                 tx, ty, tz = ux - fx, uy - fy, uz - fz
-                base = off + ix * sy + iy * sz + iz
-                c000 = np.float32(data[base])
-                c010 = np.float32(data[base + sz])
-                c100 = np.float32(data[base + sy])
-                c110 = np.float32(data[base + sy + sz])
-                c00 = c000 + (np.float32(data[base + 1]) - c000) * tz
-                c01 = c010 + (np.float32(data[base + sz + 1]) - c010) * tz
-                c10 = c100 + (np.float32(data[base + sy + 1]) - c100) * tz
-                c11 = c110 + (np.float32(data[base + sy + sz + 1]) - c110) * tz
-                c0 = c00 + (c01 - c00) * ty
-                c1 = c10 + (c11 - c10) * ty
+                _, _, _, _, c0, c1 = _trilinear(data, off + ix * sy + iy * sz + iz, sy, sz, tx, ty, tz)
                 out[h, m] = np.float64(c0 + (c1 - c0) * tx) * scale
             else:
                 out[h, m] = truncation
