@@ -6,8 +6,10 @@ then works on the (queries x known) arrays. For a pass that only needs a few num
 over the known grasps does the same arithmetic without the arrays. The products are summed left to
 right (BLAS may group them otherwise, so values agree to the last bit or two, not bit for bit).
 
-Reductions are accumulated in four independent lanes: a floating-point ``min``/``max`` carried through
-a loop stops numba's loops from vectorising, and four lanes keep the scalar loop busy.
+The maxima of :func:`sup_bounds` are taken over a row buffer in four independent lanes (a
+floating-point ``max`` carried through a loop stops LLVM from vectorising it, and four lanes keep the
+scalar loop busy); :func:`symmetric_brackets` adds its sums in known-index order, the order of the numpy
+path's ``bincount``.
 """
 
 from __future__ import annotations
