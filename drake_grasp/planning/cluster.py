@@ -454,42 +454,69 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     dict of (K,) arrays: ``advance``, ``outcome``, ``score``, ``n_between``, ``n_colliding``,
     ``section_width``, ``stop``, ``p_final`` and the score terms.
     """
-    K, step, w = len(cand), params.step, params.weights
-    n = np.asarray(table.normal, float)
+    K, step = len(cand), params.step
     R, p0 = cand.R, cand.p0
-    x_G, y_G = R[:, :, 0], R[:, :, 1]
     M = np.floor(np.maximum(cand.travel, 0.0) / step + 1e-9).astype(np.int64)
-
-    # The table: the lowest gripper corner rises or sinks linearly with the advance.
-    corners = _box_corners_G(opening)  # (K, 24, 3)
-    h_corner = corners @ (R.transpose(0, 2, 1) @ n)[:, :, None]  # (K, 24, 1): heights above p0
-    h_corner = h_corner[:, :, 0] + (table.height_above(p0))[:, None]
-    h0 = h_corner.min(axis=1)
-    rate = x_G @ n
-    table_start = h0 < params.table_clearance - 1e-12
-    with np.errstate(divide="ignore", invalid="ignore"):
-        j_table = np.where(rate < -1e-12, np.floor((h0 - params.table_clearance) / (-rate * step) + 1e-9), np.inf)
-    j_limit = np.minimum(M, np.where(np.isfinite(j_table), np.maximum(j_table, -1), M)).astype(np.int64)
-
+    table_start, j_limit = _table_steps(table, R, p0, opening, M, params)
     # The advance and the points at the final pose, over (grasp, point) pairs in one compiled pass per
-    # grasp (see _cluster_kernel.advance_counts): points relative to their mean, for accuracy.
-    P = np.asarray(points, float)
-    N = len(P)
-    ref = P.mean(axis=0) if N else np.zeros(3)
-    Pc, pc = P - ref, p0 - ref
-    half_open = opening / 2
-    y_reach = np.maximum(_PALM_HALF_Y, half_open + pr2.FINGER_THICKNESS)  # palm or finger outer face
-    edge_window = pr2.FINGER_HALF_Z + w.edge_margin + 0.01  # how far along z_G the edge test looks
-    z_reach = max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
-    j_eval, stop, start_collision, n_colliding, n_between, n_ahead, y_min, y_max, x_min, z_lo, z_hi = advance_counts(
-        np.ascontiguousarray(Pc), np.ascontiguousarray(R, dtype=float),
-        np.ascontiguousarray(np.einsum("kji,kj->ki", R, pc)), np.ascontiguousarray(half_open, dtype=float),
-        np.ascontiguousarray(y_reach, dtype=float), np.ascontiguousarray(M, dtype=np.int64),
+    # grasp (see _cluster_kernel.advance_counts).
+    Pc, offsets, half_open, y_reach, edge_window, z_reach = _pass_inputs(points, R, p0, opening, params)
+    j_eval, stop, start_collision, *counts = advance_counts(
+        Pc, np.ascontiguousarray(R, dtype=float), offsets, half_open, y_reach, np.ascontiguousarray(M, dtype=np.int64),
         np.ascontiguousarray(j_limit, dtype=np.int64), float(step), int(params.max_colliding_points),
         float(_PALM_HALF_Y), float(PALM_HALF_Z), tuple(map(float, pr2.PALM_BOX_G[0])), float(pr2.FINGER_HALF_Z),
         float(pr2.FINGER_THICKNESS), (float(FINGER_X[0]), float(FINGER_X[1])), float(z_reach), float(edge_window),
         float(params.ahead_lookahead))
     s = j_eval * step
+    outcome, score, terms, p_final, section = _judge(R, p0, opening, s, stop, start_collision, table_start, j_limit,
+                                                     counts, table, centre_W, box_axes, extents, params)
+    return dict(advance=s, outcome=outcome, score=score, n_between=counts[1], n_colliding=counts[0],
+                section_width=section, stop=stop, p_final=p_final, terms=terms)
+
+
+def _table_steps(table: TablePlane, R: np.ndarray, p0: np.ndarray, opening: np.ndarray, M: np.ndarray,
+                 params: ClusterPlannerParams) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) whether each gripper starts too close to the table, and the last step (of M) its lowest corner
+    stays clear of it (-1: none): the lowest corner rises or sinks linearly with the advance."""
+    n = np.asarray(table.normal, float)
+    corners = _box_corners_G(opening)  # (K, 24, 3)
+    h_corner = corners @ (R.transpose(0, 2, 1) @ n)[:, :, None]  # (K, 24, 1): heights above p0
+    h_corner = h_corner[:, :, 0] + (table.height_above(p0))[:, None]
+    h0 = h_corner.min(axis=1)
+    rate = R[:, :, 0] @ n
+    table_start = h0 < params.table_clearance - 1e-12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        j_table = np.where(rate < -1e-12, np.floor((h0 - params.table_clearance) / (-rate * params.step) + 1e-9),
+                           np.inf)
+    j_limit = np.minimum(M, np.where(np.isfinite(j_table), np.maximum(j_table, -1), M)).astype(np.int64)
+    return table_start, j_limit
+
+
+def _pass_inputs(points: np.ndarray, R: np.ndarray, p0: np.ndarray, opening: np.ndarray,
+                 params: ClusterPlannerParams):
+    """The compiled passes' point and grasp arguments: the points (N, 3) and the grasp origins' offsets
+    (K, 3) along the grasps' axes, both relative to the points' mean (small magnitudes, for accuracy); half
+    the openings; the y reach (the palm's half width or the finger's outer face); the edge slab's and the
+    region's half heights."""
+    P = np.asarray(points, float)
+    ref = P.mean(axis=0) if len(P) else np.zeros(3)
+    half_open = np.ascontiguousarray(opening / 2, dtype=float)
+    y_reach = np.ascontiguousarray(np.maximum(_PALM_HALF_Y, half_open + pr2.FINGER_THICKNESS), dtype=float)
+    edge_window = pr2.FINGER_HALF_Z + params.weights.edge_margin + 0.01  # how far along z_G the edge test looks
+    z_reach = max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
+    offsets = np.ascontiguousarray(np.einsum("kji,kj->ki", R, p0 - ref))
+    return np.ascontiguousarray(P - ref), offsets, half_open, y_reach, edge_window, z_reach
+
+
+def _judge(R, p0, opening, s, stop, start_collision, table_start, j_limit, counts, table: TablePlane,
+           centre_W, box_axes, extents, params: ClusterPlannerParams):
+    """Outcome and score of each grasp at its final pose p0 + s x_G from the compiled pass's counts
+    (n_colliding, n_between, n_ahead, y_min, y_max, x_min, z_lo, z_hi): (outcome, score (-inf unless OK),
+    terms, p_final, section width)."""
+    n_colliding, n_between, n_ahead, y_min, y_max, x_min, z_lo, z_hi = counts
+    K, w = len(p0), params.weights
+    n = np.asarray(table.normal, float)
+    x_G, y_G = R[:, :, 0], R[:, :, 1]
     has = n_between > 0
     section = y_max - y_min
     # The object's extent along z_G on either side of G, in the slab the fingers close on.
@@ -498,7 +525,6 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     widens = n_ahead >= params.ahead_min_points
     overhead = -(x_G @ n) >= math.cos(math.radians(params.overhead_angle_deg))
 
-    # Score terms.
     p_final = p0 + s[:, None] * x_G
     terms = {}
     terms["points"] = w.per_point * np.minimum(n_between, w.point_cap)
@@ -537,9 +563,7 @@ def _score_candidates(points: np.ndarray, table: TablePlane, centre_W: np.ndarra
     outcome[n_colliding > params.max_colliding_points] = REJECT_COLLISION
     outcome[start_collision] = REJECT_COLLISION
     outcome[table_start | (j_limit < 0)] = REJECT_TABLE
-    score = np.where(outcome == OK, score, -np.inf)
-    return dict(advance=s, outcome=outcome, score=score, n_between=n_between, n_colliding=n_colliding,
-                section_width=section, stop=stop, p_final=p_final, terms=terms)
+    return outcome, np.where(outcome == OK, score, -np.inf), terms, p_final, section
 
 
 def _check_cluster(cluster: Cluster, table: TablePlane | None, params: ClusterPlannerParams) -> str:
@@ -790,31 +814,12 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
     start pose. The points, projections and per-grasp formulas are those of :func:`_score_candidates`
     (same reference point, the same three-term products), term by term in the same order.
     """
-    K, step, w = len(p0), params.step, params.weights
-    n = np.asarray(table.normal, float)
-    x_G, y_G = R[:, :, 0], R[:, :, 1]
+    K, step = len(p0), params.step
     M = np.zeros(K, np.int64)
-    # The table (as _score_candidates with M = 0).
-    corners = _box_corners_G(opening)
-    h_corner = corners @ (R.transpose(0, 2, 1) @ n)[:, :, None]
-    h_corner = h_corner[:, :, 0] + (table.height_above(p0))[:, None]
-    h0 = h_corner.min(axis=1)
-    rate = x_G @ n
-    table_start = h0 < params.table_clearance - 1e-12
-    with np.errstate(divide="ignore", invalid="ignore"):
-        j_table = np.where(rate < -1e-12, np.floor((h0 - params.table_clearance) / (-rate * step) + 1e-9), np.inf)
-    j_limit = np.minimum(M, np.where(np.isfinite(j_table), np.maximum(j_table, -1), M)).astype(np.int64)
-
-    P = np.asarray(points, float)
-    N = len(P)
-    ref = P.mean(axis=0) if N else np.zeros(3)
-    Pc, pc = P - ref, p0 - ref
-    half_open = opening / 2
-    y_reach = np.maximum(_PALM_HALF_Y, half_open + pr2.FINGER_THICKNESS)
-    edge_window = pr2.FINGER_HALF_Z + w.edge_margin + 0.01
-    z_reach = max(PALM_HALF_Z, pr2.FINGER_HALF_Z, edge_window)
+    table_start, j_limit = _table_steps(table, R, p0, opening, M, params)
+    Pc, offsets, half_open, y_reach, edge_window, z_reach = _pass_inputs(points, R, p0, opening, params)
     lo = pr2.PALM_BOX_G[0][0]
-    hi = FINGER_X[1] + params.ahead_lookahead + M * step  # as x_range of _score_candidates
+    hi = FINGER_X[1] + params.ahead_lookahead + M * step  # as the advance pass's region
     palm_above, palm_below, finger_above, finger_below = _fixed_thresholds(step)
     # Each test of the pass is the advance pass's region (|z| < z_reach, |y| < y_reach, lo < x < hi) and
     # a box; where the box lies inside the region the region test is left out (checked here).
@@ -822,63 +827,16 @@ def _fixed_scores(points: np.ndarray, table: TablePlane, centre_W: np.ndarray, b
             and finger_below < hi.min(initial=np.inf) and lo < FINGER_X[0]
             and FINGER_X[1] < hi.min(initial=np.inf)) or K == 0
     # The counts and extremes over (grasp, point) pairs, in one compiled pass (see _cluster_kernel).
-    n_col, n_between, n_ahead, y_min, y_max, x_min, z_lo, z_hi = fixed_pose_counts(
-        np.ascontiguousarray(Pc), np.ascontiguousarray(R, dtype=float),
-        np.ascontiguousarray(np.einsum("kji,kj->ki", R, pc)), np.ascontiguousarray(half_open, dtype=float),
-        np.ascontiguousarray(y_reach, dtype=float), np.ascontiguousarray(hi, dtype=float),
+    counts = fixed_pose_counts(
+        Pc, np.ascontiguousarray(R, dtype=float), offsets, half_open, y_reach, np.ascontiguousarray(hi, dtype=float),
         float(_PALM_HALF_Y), float(PALM_HALF_Z), (palm_above, palm_below), float(pr2.FINGER_HALF_Z),
         float(pr2.FINGER_THICKNESS), (finger_above, finger_below), (float(FINGER_X[0]), float(FINGER_X[1])),
         float(edge_window), float(z_reach), params.max_colliding_points > 0, _COLLISION_STRIDE)
-
-    start_collision = n_col > params.max_colliding_points
-    stop = np.full(K, _STOP_END)
-    stop[j_limit < M] = _STOP_TABLE
-    n_colliding = n_col
-    has = n_between > 0
-    section = y_max - y_min
-    edge_extent = np.minimum(z_hi, -z_lo)
-    widens = n_ahead >= params.ahead_min_points
-    overhead = -(x_G @ n) >= math.cos(math.radians(params.overhead_angle_deg))
-
-    s = np.zeros(K) * step
-    p_final = p0 + s[:, None] * x_G
-    terms = {}
-    terms["points"] = w.per_point * np.minimum(n_between, w.point_cap)
-    terms["overhead"] = w.overhead * np.clip(-(x_G @ n), 0.0, 1.0)
-    clearance = np.where(has, (opening - section) / 2, 0.0)
-    terms["fit"] = w.fit * np.clip(clearance / w.fit_margin, 0.0, 1.0)
-    terms["edge"] = w.edge * np.clip(edge_extent / (pr2.FINGER_HALF_Z + w.edge_margin), 0.0, 1.0)
-
-    def horizontal(v):
-        return v - np.outer(v @ n, n)
-    y_h, x_h = horizontal(y_G), horizontal(x_G)
-    use_y = np.linalg.norm(y_h, axis=1) >= 0.5
-    v = np.where(use_y[:, None], y_h, x_h)
-    v_norm = np.linalg.norm(v, axis=1)
-    c1, c2 = np.abs(v @ box_axes[0]), np.abs(v @ box_axes[1])
-    cos_d = np.where(v_norm > 1e-9, np.maximum(c1, c2) / np.maximum(v_norm, 1e-12), 1.0)
-    aligned = np.clip(2 * cos_d**2 - 1, 0.0, 1.0) ** w.alignment_power
-    a, b = float(extents[0]), float(extents[1])
-    e = float(np.clip((a - b) / max(w.elongation * a, 1e-9), 0.0, 1.0))
-    terms["alignment"] = w.alignment * (e * aligned + (1.0 - e))
-    palm_gap = np.where(has, x_min - PALM_FACE_X, 0.0)
-    terms["palm"] = -np.minimum(w.palm_per_mm * 1000 * np.maximum(palm_gap - w.palm_free, 0.0), w.palm_cap)
-    side_offset = np.where(has, np.abs(y_max + y_min) / 2, 0.0)
-    terms["side"] = -np.minimum(w.side_per_mm * 1000 * side_offset, w.side_cap)
-    d_centre = np.linalg.norm(horizontal(p_final - centre_W), axis=1)
-    terms["centre"] = -np.minimum(w.centre_per_mm * 1000 * np.maximum(d_centre - w.centre_free, 0.0), w.centre_cap)
-    terms["widens_ahead"] = -w.widens_ahead * ((stop == _STOP_FINGER) | widens)
-    terms["collisions"] = -w.per_colliding_point * n_colliding
-    score = sum(terms.values())
-
-    outcome = np.full(K, OK)
-    few = n_between < params.min_points_between
-    outcome[few] = REJECT_FEW_POINTS
-    outcome[widens & ~overhead] = REJECT_WIDE
-    outcome[n_colliding > params.max_colliding_points] = REJECT_COLLISION
-    outcome[start_collision] = REJECT_COLLISION
-    outcome[table_start | (j_limit < 0)] = REJECT_TABLE
-    return outcome, np.where(outcome == OK, score, -np.inf)
+    # With no advance the stop is the end of travel, or the table's when it allows no step.
+    stop = np.where(j_limit < M, _STOP_TABLE, _STOP_END)
+    outcome, score, *_ = _judge(R, p0, opening, np.zeros(K), stop, counts[0] > params.max_colliding_points,
+                                table_start, j_limit, counts, table, centre_W, box_axes, extents, params)
+    return outcome, score
 
 
 def _fixed_confidence(X: np.ndarray, cluster: Cluster, table: TablePlane, widths, params: ClusterPlannerParams,
