@@ -21,6 +21,13 @@ from numba import njit
 FACTOR_ROWS = 19
 
 
+def stack_factors(factors) -> np.ndarray:
+    """(n, 19) the passes' layout of :func:`.symmetry.bilinear_features`' six (n, k) factors (given in its
+    order k0, a, b, A2, B2, C2): k0, A2, a, B2, b, C2 side by side, C-contiguous."""
+    k0, a, b, A2, B2, C2 = factors
+    return np.ascontiguousarray(np.hstack([k0, A2, a, B2, b, C2]))
+
+
 @njit(cache=True, nogil=True)
 def _max4(buf, n):
     """max of buf[:n] (n >= 1), four lanes."""

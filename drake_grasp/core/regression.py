@@ -46,7 +46,7 @@ from scipy.spatial import cKDTree
 
 from . import symmetry as _sym
 from ._products import matmul_rows
-from ._symmetry_kernels import sup_bounds, symmetric_brackets, symmetric_pair_terms
+from ._symmetry_kernels import stack_factors, sup_bounds, symmetric_brackets, symmetric_pair_terms
 from ._validation import as_poses, as_vector, positive_scalar
 from .neighbors import CellGrid
 from .similarity import log_similarity_dense, quaternion_pair_features, unit_quaternions
@@ -366,19 +366,21 @@ class GraspRegressor:
         and below the cutoff the largest confidence of all is used.
         """
         self.build_index()
-        if not hasattr(self, "_sup_factors"):
-            Kk0, Ka, Kb, KA2, KB2, KC2 = self._sym_bilinear
-            self._sup_factors = np.ascontiguousarray(np.hstack([Kk0, KA2, Ka, KB2, Kb, KC2]).T)
         c = self._sym_c_s
+        _, _, Qf = self._sym_queries(Xq)
+        margin = 1e-9
+        # One compiled pass per query over the known grasps (see ._symmetry_kernels).
+        return sup_bounds(Qf, self._sym_factors, c, 0.25 * self.kappa, margin,
+                          -0.5 * self.cutoff_sigmas ** 2 + margin, float(max(0.0, c.max())))
+
+    def _sym_queries(self, Xq):
+        """The queries' reduced features Fq (11, n) (heights relative to the known set's mean), index
+        embeddings (n, 4) and bilinear factors in the compiled passes' layout (n, 19)."""
         rho_q, z_q, Rc_q = _sym.reduce_poses(Xq, self._R_MA)
         Fq = _sym.features(rho_q, z_q, Rc_q, self.sigma_p)
         Fq[1] -= self._sym_z0
-        Qk0, Qa, Qb, QA2, QB2, QC2 = _sym.bilinear_features(Fq, self.kappa, "query")
-        Qf = np.ascontiguousarray(np.hstack([Qk0, QA2, Qa, QB2, Qb, QC2]))
-        margin = 1e-9
-        # One compiled pass per query over the known grasps (see ._symmetry_kernels).
-        return sup_bounds(Qf, self._sup_factors, np.ascontiguousarray(c, dtype=float), 0.25 * self.kappa, margin,
-                          -0.5 * self.cutoff_sigmas ** 2 + margin, float(max(0.0, c.max())))
+        eq = np.ascontiguousarray(_sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa))
+        return Fq, eq, stack_factors(_sym.bilinear_features(Fq, self.kappa, "query"))
 
     # -- index -------------------------------------------------------------------------------
     def build_index(self) -> "GraspRegressor":
@@ -637,6 +639,8 @@ class GraspRegressor:
         self._sym_c_s = self.c_known[o]
         self._sym_c_nonneg = bool(np.all(self._sym_c_s >= 0))
         self._sym_bilinear = _sym.bilinear_features(self._sym_feat_s, self.kappa, "known")
+        # The same factors in the compiled passes' layout, (19, M).
+        self._sym_factors = np.ascontiguousarray(stack_factors(self._sym_bilinear).T)
 
     def _sym_candidates(self, eq):
         """(query, known) pairs, known in index order, whose embedding distance is within the
@@ -658,32 +662,23 @@ class GraspRegressor:
         return i[keep], k[keep]
 
     def _symmetric(self, Xq, method, tolerance: float = 0.0):
-        n, M = len(Xq), len(self)
+        n = len(Xq)
         self.build_index()
-        rho_q, z_q, Rc_q = _sym.reduce_poses(Xq, self._R_MA)
-        Fq = _sym.features(rho_q, z_q, Rc_q, self.sigma_p)
-        Fq[1] -= self._sym_z0
-        eq = _sym.index_embedding(rho_q, z_q, Rc_q, self.sigma_p, self.kappa)
+        Fq, eq, Qf = self._sym_queries(Xq)
         out = np.empty(n)
         if method == "truncated" and self._sym_mode() == "block" and self._sym_c_nonneg:
             # The shortcut's brackets for every query in one compiled pass over the known grasps
             # (._symmetry_kernels); only the queries they do not settle get the pair integrals.
-            Qk0, Qa, Qb, QA2, QB2, QC2 = _sym.bilinear_features(Fq, self.kappa, "query")
-            if not hasattr(self, "_bracket_factors"):
-                Kk0, Ka, Kb, KA2, KB2, KC2 = self._sym_bilinear
-                self._bracket_factors = np.ascontiguousarray(np.hstack([Kk0, KA2, Ka, KB2, Kb, KC2]).T)
-            Qf = np.ascontiguousarray(np.hstack([Qk0, QA2, Qa, QB2, Qb, QC2]))
             c2 = float(self.cutoff_sigmas ** 2)
             second, A_lo, S_hi, A_hi, S_lo, pairs = symmetric_brackets(
-                Qf, self._bracket_factors, np.ascontiguousarray(eq), self._sym_emb_s, self._sym_emb_sq, c2,
-                np.ascontiguousarray(self._sym_c_s, dtype=float), self._sym_order, 0.25 * self.kappa,
-                *_sym.I0E_TABLE)
+                Qf, self._sym_factors, eq, self._sym_emb_s, self._sym_emb_sq, c2, self._sym_c_s, self._sym_order,
+                0.25 * self.kappa, *_sym.I0E_TABLE)
             self.last_pairs += pairs
             out, done = _bracket_verdicts(second, A_lo, S_hi, A_hi, S_lo, tolerance)
             rest = np.flatnonzero(~done)
             if len(rest):  # the same pairs and coefficients, for the pair integrals
-                qi, ki, terms = symmetric_pair_terms(Qf[rest], self._bracket_factors, np.ascontiguousarray(eq[rest]),
-                                                     self._sym_emb_s, self._sym_emb_sq, c2)
+                qi, ki, terms = symmetric_pair_terms(Qf[rest], self._sym_factors, eq[rest], self._sym_emb_s,
+                                                     self._sym_emb_sq, c2)
                 out[rest] = self._sym_integrate(list(terms), qi, ki, len(rest)) if len(qi) else 0.0
         elif method == "dense" or self._sym_mode() == "block":
             out = self._sym_blocks(Fq, eq, method, tolerance)
