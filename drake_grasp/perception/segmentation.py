@@ -336,9 +336,7 @@ def segment_cloud(points: np.ndarray, params: SegmenterParams = SegmenterParams(
         raise ValueError(f"points must have shape (N, 3), got {points.shape}")
     n_input = len(points)
     finite = _finite_rows(points)
-    n_valid = int(np.count_nonzero(finite))
-    if n_valid < n_input:
-        points = points[finite]
+    n_valid = int(np.count_nonzero(finite))  # (the crop leaves the others out)
     counts = dict(n_input_points=n_input, n_valid_points=n_valid)
     if n_input == 0:
         return SegmentationResult(None, [], "empty cloud", **counts)
