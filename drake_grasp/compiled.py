@@ -55,7 +55,7 @@ def warm_up(seed: int = 0) -> dict[str, int]:
     from numba's cache). Returns the number of compiled signatures of each."""
     import trimesh
 
-    from drake_grasp.core import GraspRegressor, GraspSet, merge_near_duplicates
+    from drake_grasp.core import GraspRegressor, merge_near_duplicates
     from drake_grasp.perception.segmentation import segment_cloud
     from drake_grasp.planning.cluster import evaluate_on_cluster, plan_cluster_grasps
     from drake_grasp.recognition.distance_field import FieldBank, build_distance_field
@@ -72,8 +72,7 @@ def warm_up(seed: int = 0) -> dict[str, int]:
     # its closed-form bound.
     X_known = plan.grasps.X.copy()
     X_known[:, :3, 3] -= np.asarray(cluster.centroid)
-    known = GraspSet(X_known, 0.05, rng.uniform(0.2, 0.9, len(X_known)))
-    reg = GraspRegressor(known.X, known.confidence, symmetry_axis=[0.0, 0.0, 1.0])
+    reg = GraspRegressor(X_known, rng.uniform(0.2, 0.9, len(X_known)), symmetry_axis=[0.0, 0.0, 1.0])
     queries = X_known.copy()
     queries[:, :3, 3] += rng.normal(0.0, 0.01, (len(queries), 3))
     reg(queries, tolerance=0.0)

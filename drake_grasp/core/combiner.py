@@ -96,8 +96,8 @@ def merge_near_duplicates(grasps: GraspSet, merge_distance: float = 0.01,
     P, R = np.ascontiguousarray(grasps.positions, dtype=float), grasps.rotations
     s_min = np.cos(0.5 * min(merge_angle, np.pi)) ** 2
     # Cells wider than the merge distance (with slack for rounding, so close pairs are in neighbouring
-    # cells), and at most ~128 along the set's largest extent.
-    cell = max(float(merge_distance) * (1 + 1e-9) + 1e-12, float(np.ptp(P, axis=0).max()) / 128)
+    # cells), and at most ~64 along the set's largest extent (the grid's head array stays within 2 MB).
+    cell = max(float(merge_distance) * (1 + 1e-9) + 1e-12, float(np.ptp(P, axis=0).max()) / 64)
     kept = greedy_merge(P, np.ascontiguousarray(R[:, :, 0]),
                         np.ascontiguousarray(np.concatenate([R[:, :, 1], R[:, :, 2]], axis=1)),
                         order.astype(np.int64), float(merge_distance) ** 2, float(s_min), cell, limit)
